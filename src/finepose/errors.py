@@ -67,3 +67,11 @@ class CalibrationError(FineposeError, ValueError):
 
 class TrackingError(FineposeError, ValueError):
     """The tracker could not measure a pose (too few markers, bad geometry)."""
+
+
+class DegenerateMotionError(CalibrationError, DegenerateError):
+    """A calibration motion set does not determine the answer (too few poses, one rotation axis)."""
+
+
+class MarkerIdentificationError(FineposeError, ValueError):
+    """Markers cannot be told apart by their distances to the centroid."""

@@ -373,17 +373,24 @@ def kabsch(P, Q, weights=None, *, with_scale: bool = False, min_condition: float
         w = np.ones(n)
     else:
         w = _as_float_array(weights, "weights")
-        if w.shape != (n,) or np.any(w < 0) or not np.all(np.isfinite(w)):
+        if w.shape != (n,) or not np.all(np.isfinite(w)) or np.any(w < 0):
             raise InputError(f"weights: expected {n} non-negative finite values, got shape {w.shape}")
     if np.count_nonzero(w > 0) < 3:
         raise DegenerateError(f"a rigid fit needs at least 3 points with positive weight, got {np.count_nonzero(w > 0)}")
-    w = w / w.sum()
+    return _kabsch_core(P, Q, w, with_scale=with_scale, min_condition=min_condition)
+
+
+def _kabsch_core(P, Q, w, *, with_scale=False, min_condition=1e-6) -> KabschResult:
+    """:func:`kabsch` without input validation: ``P, Q`` (N, 3) finite, ``w`` (N,) or None."""
+    if w is None:
+        w = np.full(P.shape[0], 1.0 / P.shape[0])
+    else:
+        w = w / w.sum()
     cp = w @ P
     cq = w @ Q
     Pc = P - cp
     Qc = Q - cq
-    sw = np.sqrt(w)[:, None]
-    sv_p = np.linalg.svd(sw * Pc, compute_uv=False)
+    sv_p = np.linalg.svd(np.sqrt(w)[:, None] * Pc, compute_uv=False)
     if sv_p[0] <= 0:
         raise DegenerateError("all points coincide: the rotation is undetermined")
     condition = float(sv_p[1] / sv_p[0])
@@ -394,15 +401,19 @@ def kabsch(P, Q, weights=None, *, with_scale: bool = False, min_condition: float
         )
     H = (w[:, None] * Pc).T @ Qc  # (3, 3) cross-covariance
     U, S, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    d = 1.0 if d == 0 else d
-    D = np.diag([1.0, 1.0, d])
-    R = Vt.T @ D @ U.T
+    R = Vt.T @ U.T
+    d = 1.0
+    if np.linalg.det(R) < 0:  # reflection: flip the weakest axis (det = +1 enforced)
+        d = -1.0
+        R = Vt.T @ np.diag([1.0, 1.0, -1.0]) @ U.T
     s = 1.0
     if with_scale:
         var_p = np.sum(w[:, None] * Pc**2)
-        s = float(np.sum(S * np.diag(D)) / var_p)
+        s = float((S[0] + S[1] + d * S[2]) / var_p)
     t = cq - s * R @ cp
     res = np.linalg.norm(Q - (s * P @ R.T + t), axis=1)
     rms = float(np.sqrt(np.sum(w * res**2)))
-    return KabschResult(T=transform_from(R, t), scale=s, residuals=res, rms=rms, condition=condition)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return KabschResult(T=T, scale=s, residuals=res, rms=rms, condition=condition)

@@ -47,7 +47,10 @@ def main(argv: list[str] | None = None) -> int:
     except (FineposeError, OSError, ValueError) as exc:
         if args.debug:
             raise
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if isinstance(exc, OSError) and exc.filename is not None:
+            msg = f"cannot open {exc.filename}: {exc.strerror or exc}"
+        else:
+            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         print(f"finepose {args.command}: error: {msg}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,0 +1,146 @@
+"""``finepose register`` and ``finepose layout``: marker registration and layout quality from point files (mm)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+
+from .. import __version__
+from ..errors import InputError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "register",
+        help="match measured markers to a reference set and print the pose",
+        description=(
+            "Find which measured point is which reference marker from inter-marker distances alone "
+            "and print T_ref_meas (p_ref = T_ref_meas @ p_meas), the pairs and the residuals. "
+            "Files are point files in mm (x y z or id x y z; .txt, .csv, .xyz, SScanSS 2 .fiducial)."
+        ),
+    )
+    p.add_argument("reference", metavar="REFERENCE", help="reference marker file (sample frame, mm)")
+    p.add_argument("measured", metavar="MEASURED", help="measured point file (camera frame, mm)")
+    p.add_argument("--tolerance-mm", type=float, default=0.05, help="distance tolerance in mm (default 0.05)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=_register)
+
+    q = sub.add_parser(
+        "layout",
+        help="report how well a reference marker layout can be registered",
+        description=(
+            "Layout-quality report: distance gaps, signature margin, ambiguous (symmetric) subsets, "
+            "conditioning and the predicted target registration error."
+        ),
+    )
+    q.add_argument("reference", metavar="REFERENCE", help="reference marker file (mm)")
+    q.add_argument("--tolerance-mm", type=float, default=0.05, help="distance tolerance in mm (default 0.05)")
+    q.add_argument("--fle-um", type=float, default=10.0, help="RMS marker localisation error in um (default 10)")
+    q.add_argument(
+        "--target",
+        action="append",
+        default=None,
+        metavar="X,Y,Z",
+        help="target point in mm for the predicted TRE (repeatable; default: the layout centroid)",
+    )
+    q.add_argument("--json", action="store_true", help="print JSON instead of a report")
+    q.set_defaults(func=_layout)
+
+
+def _tolerance(args) -> float:
+    tol = args.tolerance_mm
+    if not np.isfinite(tol) or tol <= 0:
+        raise InputError(f"--tolerance-mm must be a positive number, got {tol}")
+    return tol * 1e-3
+
+
+def _register(args) -> int:
+    from ..registration import register_markers
+    from ..sample import load_markers
+
+    ref = load_markers(args.reference)
+    meas = load_markers(args.measured)
+    r = register_markers(ref.P_sample, meas.P_sample, _tolerance(args))
+    T_mm = r.T_ref_meas.copy()
+    T_mm[:3, 3] *= 1e3
+    ref_ids = ref.ids if ref.ids is not None else np.arange(len(ref)).astype(str)
+    meas_ids = meas.ids if meas.ids is not None else np.arange(len(meas)).astype(str)
+    if args.json:
+        out = {
+            "finepose_version": __version__,
+            "command": " ".join(["finepose"] + sys.argv[1:]),
+            "T_ref_meas": T_mm.tolist(),
+            "pairs": r.pairs.tolist(),
+            "pair_ids": [[str(meas_ids[i]), str(ref_ids[k])] for i, k in r.pairs],
+            "residuals_mm": (r.residuals * 1e3).tolist(),
+            "rms_mm": r.rms * 1e3,
+            "unmatched": r.unmatched.tolist(),
+            "missing": r.missing.tolist(),
+            "dropped": list(r.dropped),
+        }
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"matched {len(r.pairs)} of {len(meas)} measured points to {len(ref)} reference markers; "
+          f"RMS residual {r.rms * 1e3:.4f} mm")
+    print("T_ref_meas (p_ref = T_ref_meas @ p_meas; translation in mm):")
+    for row in T_mm:
+        print("  " + " ".join(f"{v:14.8f}" for v in row))
+    print(f"{'measured':>10} {'reference':>10} {'residual mm':>12}")
+    for (i, k), res in zip(r.pairs, r.residuals):
+        print(f"{meas_ids[i]:>10} {ref_ids[k]:>10} {res * 1e3:12.4f}")
+    if len(r.unmatched):
+        print("unmatched measured points (spurious): " + ", ".join(str(meas_ids[i]) for i in r.unmatched))
+    if len(r.missing):
+        print("reference markers not seen: " + ", ".join(str(ref_ids[k]) for k in r.missing))
+    return 0
+
+
+def _parse_target(text: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.replace(";", ",").split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != 3 or not np.all(np.isfinite(vals)):
+        raise InputError(f"--target expects X,Y,Z in mm, got {text!r}")
+    return vals
+
+
+def _layout(args) -> int:
+    from ..sample import load_markers
+    from ..sample.layout import layout_quality
+
+    ref = load_markers(args.reference)
+    if args.fle_um <= 0 or not np.isfinite(args.fle_um):
+        raise InputError(f"--fle-um must be a positive number, got {args.fle_um}")
+    targets = None
+    if args.target:
+        targets = np.array([_parse_target(t) for t in args.target]) * 1e-3
+    rep = layout_quality(ref.P_sample, _tolerance(args), targets=targets, fle_rms=args.fle_um * 1e-6)
+    if args.json:
+        print(json.dumps({"finepose_version": __version__, **rep.to_dict()}, indent=2))
+        return 0
+    ids = ref.ids if ref.ids is not None else np.arange(len(ref)).astype(str)
+    a, b = rep.signature_margin_pair
+    print(f"layout of {rep.n_markers} markers, tolerance {rep.tolerance * 1e3:.3f} mm: "
+          + ("OK" if rep.ok else "NEEDS ATTENTION"))
+    print(f"  smallest gap between inter-marker distances  {rep.min_distance_gap * 1e3:10.4f} mm "
+          f"({rep.confusable_distance_pairs} distance pairs closer than the tolerance)")
+    print(f"  signature margin (markers {ids[a]} vs {ids[b]})      {rep.signature_margin * 1e3:10.4f} mm"
+          + ("" if rep.signature_margin >= rep.tolerance else "  < tolerance: these markers look alike"))
+    if rep.largest_ambiguous_size:
+        print(f"  largest ambiguous subset: {rep.largest_ambiguous_size} markers "
+              "(seen alone, it matches the layout two ways):")
+        for s in rep.ambiguous_subsets[:5]:
+            pairs = ", ".join(f"{ids[m]}->{ids[k]}" for m, k in zip(s.markers, s.images))
+            print(f"    {pairs}")
+        print(f"  any {rep.largest_ambiguous_size + 1} or more visible markers are matched unambiguously")
+    else:
+        print("  no subset of 3 or more markers matches the layout a second way")
+    print(f"  conditioning: f_k = {', '.join(f'{v * 1e3:.2f}' for v in rep.principal_rms)} mm, "
+          f"condition number {rep.condition_number:.2f}, spread ratio {rep.spread_ratio:.3f}")
+    for t, e in zip(rep.targets, rep.predicted_tre):
+        print(f"  predicted TRE at ({t[0] * 1e3:.2f}, {t[1] * 1e3:.2f}, {t[2] * 1e3:.2f}) mm: "
+              f"{e * 1e6:.2f} um RMS for {rep.fle_rms * 1e6:.1f} um FLE")
+    return 0

@@ -1,0 +1,1 @@
+"""The digital twin: simulated robot, cameras, sample, laser tracker and instrument."""
