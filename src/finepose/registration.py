@@ -333,14 +333,20 @@ def _f_critical(alpha: float, dof: int) -> float:
     return float(stats.f.isf(alpha, 3, dof))
 
 
-def _drop_outliers(P, Q, pairs, weights, *, alpha: float, min_pairs: int):
-    """Appendix A step 29, made statistical: drop the worst pair while an F-test calls it an outlier."""
+def _drop_outliers(P, Q, pairs, weights, *, alpha: float, min_pairs: int, floor: float):
+    """Appendix A step 29, made statistical: drop the worst pair while an F-test calls it an outlier.
+
+    Residuals below ``floor`` are never dropped: they cannot be wrong matches, and on
+    (near) exact data the F-test would otherwise judge round-off.
+    """
     dropped = []
     fit = _fit(P, Q, pairs, weights)
     while pairs.shape[0] > max(min_pairs, 4):
         k = pairs.shape[0]
         r2 = fit.residuals**2
         worst = int(np.argmax(r2))
+        if fit.residuals[worst] <= floor:
+            break
         rest = np.delete(pairs, worst, axis=0)
         fit_rest = _fit(P, Q, rest, weights)
         dof = 3 * (k - 1) - 6
@@ -393,7 +399,8 @@ def register_markers(
         Largest distance of a measured point from its fitted marker for it to count as
         that marker; ``2 * tolerance`` by default.
     outlier_alpha : float
-        Family-wise false-alarm rate of the step-29 outlier test.
+        Family-wise false-alarm rate of the step-29 outlier test (an F-test of the worst
+        pair against the others). Pairs with residuals below ``tolerance / 10`` are kept.
 
     Returns
     -------
@@ -481,7 +488,9 @@ def register_markers(
         pairs2 = _assign(apply(invert(fit.T), P), Q, gate)
         if len(pairs2) >= len(pairs):
             pairs = pairs2
-        pairs, fit, dropped = _drop_outliers(P, Q, pairs, weights, alpha=outlier_alpha, min_pairs=min_matches)
+        pairs, fit, dropped = _drop_outliers(
+            P, Q, pairs, weights, alpha=outlier_alpha, min_pairs=min_matches, floor=0.1 * tol
+        )
     except DegenerateError as exc:
         raise DegenerateRegistrationError(f"matched markers are degenerate: {exc}") from None
 

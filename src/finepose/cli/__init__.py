@@ -17,6 +17,7 @@ from ..errors import FineposeError
 
 # Sub-command modules, in the order they appear in --help.
 _COMMAND_MODULES = [
+    "finepose.cli.demo_cmd",
     "finepose.cli.registration_cmd",
 ]
 
