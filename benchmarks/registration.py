@@ -55,14 +55,14 @@ def _correct(pairs, T_ref_meas, truth, P, T_true, exact: bool) -> bool:
     return bool(err < 4 * NOISE)
 
 
-def run(n: int, trials: int, rng) -> dict:
+def run(n: int, trials: int, rng, *, n_spurious: int = 5, missing: float = 0.2) -> dict:
     stats = {k: {"ok": 0, "times": [], "errors": 0} for k in ("finepose", "networkx", "appendix_a")}
     ambiguous = 0
     done = 0
     for _ in range(trials):
         P, _ = plate_layout(n, rng=rng)
         T_meas_sample = transform_from_rotvec(rng.normal(size=3), rng.uniform(-0.3, 0.3, 3) + [0, 0, 1.0])
-        Q, truth = observe_points(P, T_meas_sample, missing=0.2, n_spurious=5, noise=NOISE, rng=rng)
+        Q, truth = observe_points(P, T_meas_sample, missing=missing, n_spurious=n_spurious, noise=NOISE, rng=rng)
         t0 = time.perf_counter()
         try:
             r = register_markers(P, Q, TOL)
@@ -96,17 +96,22 @@ def main() -> None:
     args = ap.parse_args()
     trials = 20 if args.quick else args.trials
     rng = np.random.default_rng(args.seed)
-    print(f"registration benchmark: 20 % missing, 5 spurious, noise {NOISE * 1e6:.0f} um RMS, tolerance "
-          f"{TOL * 1e6:.0f} um, {trials} trials per n")
-    print(f"{'n':>3} {'method':<11} {'correct':>9} {'errors':>6} {'median ms':>10} {'p95 ms':>8} {'speed-up':>9}")
+    for title, n_spurious in (("5 spurious points", 5), ("stress: 15 spurious points", 15)):
+        print(f"\nregistration benchmark ({title}): 20 % missing, noise {NOISE * 1e6:.0f} um RMS, tolerance "
+              f"{TOL * 1e6:.0f} um, {trials} trials per n")
+        _table(trials, rng, n_spurious)
+
+
+def _table(trials, rng, n_spurious) -> None:
+    print(f"{'n':>3} {'method':<11} {'correct':>9} {'errors':>6} {'median ms':>10} {'p95 ms':>8} {'time ratio':>10}")
     for n in (10, 20, 30):
-        res = run(n, trials, rng)
+        res = run(n, trials, rng, n_spurious=n_spurious)
         med = {k: np.median(v["times"]) * 1e3 for k, v in res["stats"].items()}
         for name, s in res["stats"].items():
             rate = 100.0 * s["ok"] / max(res["trials"], 1)
             p95 = np.percentile(s["times"], 95) * 1e3
             print(f"{n:>3} {name:<11} {rate:>8.1f}% {s['errors']:>6} {med[name]:>10.3f} {p95:>8.3f} "
-                  f"{med[name] / med['finepose']:>8.1f}x")
+                  f"{med[name] / med['finepose']:>9.1f}x")
         print(f"{'':>3} ({res['ambiguous']} of {trials} layouts reported ambiguous by finepose, excluded)")
 
 
