@@ -153,6 +153,37 @@ def _check_intrinsics(intr) -> Intrinsics:
     return intr
 
 
+def _distort_xy(d, x, y):
+    """Core distortion; ``d`` is 12 coefficients (floats or arrays broadcasting with x, y)."""
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d
+    r2 = x * x + y * y
+    r4 = r2 * r2
+    rad = (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    xd = x * rad + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) + s1 * r2 + s2 * r4
+    yd = y * rad + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y + s3 * r2 + s4 * r4
+    return xd, yd
+
+
+def _distort_jac(d, x, y):
+    """Core distortion Jacobian entries (j00, j01, j10, j11) = d(xd, yd)/d(x, y)."""
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = d
+    r2 = x * x + y * y
+    a = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    b = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
+    rad = a / b
+    da = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+    db = k4 + r2 * (2.0 * k5 + 3.0 * k6 * r2)
+    drad = (da * b - a * db) / (b * b)  # d radial / d r²
+    sx = s1 + 2.0 * s2 * r2
+    sy = s3 + 2.0 * s4 * r2
+    xy2 = 2.0 * x * y * drad + 2.0 * p1 * x + 2.0 * p2 * y
+    j00 = rad + 2.0 * x * x * drad + 2.0 * p1 * y + 6.0 * p2 * x + 2.0 * x * sx
+    j01 = xy2 + 2.0 * y * sx
+    j10 = xy2 + 2.0 * x * sy
+    j11 = rad + 2.0 * y * y * drad + 6.0 * p1 * y + 2.0 * p2 * x + 2.0 * y * sy
+    return j00, j01, j10, j11
+
+
 def _radial_parts(intr: Intrinsics, x, y):
     k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = intr.dist
     r2 = x * x + y * y
@@ -166,32 +197,15 @@ def _radial_parts(intr: Intrinsics, x, y):
 def distort(intr: Intrinsics, xy) -> np.ndarray:
     """Apply the lens distortion to normalised coordinates ``(..., 2)`` -> distorted normalised ``(..., 2)``."""
     xy = np.asarray(xy, dtype=np.float64)
-    x, y = xy[..., 0], xy[..., 1]
-    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = intr.dist
-    r2, r4, a, b = _radial_parts(intr, x, y)
-    rad = a / b
-    xd = x * rad + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) + s1 * r2 + s2 * r4
-    yd = y * rad + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y + s3 * r2 + s4 * r4
-    return np.stack([xd, yd], axis=-1)
+    return np.stack(_distort_xy(intr.dist, xy[..., 0], xy[..., 1]), axis=-1)
 
 
 def distort_jacobian(intr: Intrinsics, xy) -> np.ndarray:
     """Jacobian ``d(x_d, y_d)/d(x, y)`` of the distortion, ``(..., 2, 2)``."""
     xy = np.asarray(xy, dtype=np.float64)
-    x, y = xy[..., 0], xy[..., 1]
-    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = intr.dist
-    r2, r4, a, b = _radial_parts(intr, x, y)
-    rad = a / b
-    da = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-    db = k4 + r2 * (2.0 * k5 + 3.0 * k6 * r2)
-    drad = (da * b - a * db) / (b * b)  # d radial / d r²
-    sx = s1 + 2.0 * s2 * r2
-    sy = s3 + 2.0 * s4 * r2
+    j00, j01, j10, j11 = _distort_jac(intr.dist, xy[..., 0], xy[..., 1])
     J = np.empty(xy.shape[:-1] + (2, 2))
-    J[..., 0, 0] = rad + 2.0 * x * x * drad + 2.0 * p1 * y + 6.0 * p2 * x + 2.0 * x * sx
-    J[..., 0, 1] = 2.0 * x * y * drad + 2.0 * p1 * x + 2.0 * p2 * y + 2.0 * y * sx
-    J[..., 1, 0] = 2.0 * x * y * drad + 2.0 * p1 * x + 2.0 * p2 * y + 2.0 * x * sy
-    J[..., 1, 1] = rad + 2.0 * y * y * drad + 6.0 * p1 * y + 2.0 * p2 * x + 2.0 * y * sy
+    J[..., 0, 0], J[..., 0, 1], J[..., 1, 0], J[..., 1, 1] = j00, j01, j10, j11
     return J
 
 
@@ -327,30 +341,45 @@ def project_intrinsics_jacobian(intr: Intrinsics, P_cam) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- inverse model
+def _undistort_core(d, fx, fy, skew, xt, yt, *, tol_px: float, max_iter: int):
+    """Newton solve of distort(x, y) = (xt, yt) for arrays; coefficients broadcast.
+
+    Returns x, y, converged mask and the pixel residual norms.
+    """
+    x, y = xt.copy(), yt.copy()
+    goal = tol_px * 1e-3
+    for _ in range(max_iter):
+        xd, yd = _distort_xy(d, x, y)
+        rx, ry = xd - xt, yd - yt
+        ru, rv = fx * rx + skew * ry, fy * ry
+        res = np.sqrt(ru * ru + rv * rv)
+        if not np.any(res > goal):  # NaN residuals also stop here and fail the check below
+            break
+        j00, j01, j10, j11 = _distort_jac(d, x, y)
+        det = j00 * j11 - j01 * j10
+        det = np.where(np.abs(det) < 1e-12, 1e-12, det)
+        x = x - (j11 * rx - j01 * ry) / det
+        y = y - (-j10 * rx + j00 * ry) / det
+    xd, yd = _distort_xy(d, x, y)
+    rx, ry = xd - xt, yd - yt
+    res = np.hypot(fx * rx + skew * ry, fy * ry)
+    # A solution on a folded branch of the model (Jacobian not positive, or the point
+    # flipped through the centre) is not the physical ray.
+    j00, j01, j10, j11 = _distort_jac(d, x, y)
+    unfolded = (j00 * j11 - j01 * j10 > 0) & (xd * x + yd * y >= 0)
+    ok = np.isfinite(res) & (res <= tol_px) & unfolded
+    return x, y, ok, res
+
+
 def _undistort_newton(intr: Intrinsics, xyd: np.ndarray, *, tol_px: float, max_iter: int):
     """Newton solve of distort(x) = xyd; returns (x, converged mask, max pixel residual)."""
-    x = xyd.copy()
-    A = _pixel_matrix(intr)
     if not any(intr.dist):
-        return x, np.ones(x.shape[:-1], dtype=bool), 0.0
-    res_px = np.full(x.shape[:-1], np.inf)
-    for _ in range(max_iter):
-        r = distort(intr, x) - xyd  # (..., 2) normalised residual
-        res_px = np.linalg.norm(r @ A.T, axis=-1)
-        if np.all(res_px < tol_px * 1e-3):
-            break
-        J = distort_jacobian(intr, x)
-        det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
-        det = np.where(np.abs(det) < 1e-12, 1e-12, det)
-        dx = (J[..., 1, 1] * r[..., 0] - J[..., 0, 1] * r[..., 1]) / det
-        dy = (-J[..., 1, 0] * r[..., 0] + J[..., 0, 0] * r[..., 1]) / det
-        x = x - np.stack([dx, dy], axis=-1)
-        if not np.all(np.isfinite(x)):
-            x = np.where(np.isfinite(x), x, 0.0)
-    r = distort(intr, x) - xyd
-    res_px = np.linalg.norm(r @ A.T, axis=-1)
-    ok = res_px <= tol_px
-    return x, ok, float(res_px.max(initial=0.0))
+        return xyd.copy(), np.ones(xyd.shape[:-1], dtype=bool), 0.0
+    x, y, ok, res = _undistort_core(
+        intr.dist, intr.fx, intr.fy, intr.skew, xyd[..., 0], xyd[..., 1], tol_px=tol_px, max_iter=max_iter
+    )
+    worst = float(np.nanmax(np.where(np.isfinite(res), res, np.inf), initial=0.0))
+    return np.stack([x, y], axis=-1), ok, worst
 
 
 def undistort(intr: Intrinsics, xyd, *, tol_px: float = 1e-6, max_iter: int = 50) -> np.ndarray:

@@ -202,6 +202,26 @@ class CameraRig:
         cams[i] = replace(cams[i], **changes)
         return CameraRig(cams, name=self.name)
 
+    @property
+    def stacked(self) -> dict:
+        """Per-camera parameters as arrays for vectorised code (read-only, cached).
+
+        Keys: ``fx, fy, cx, cy, skew`` (C,) px; ``dist`` tuple of 12 arrays (C,);
+        ``R`` (C, 3, 3); ``t`` (C, 3) m (from ``T_cam_rig``).
+        """
+        if getattr(self, "_stack", None) is None:
+            ks = [c.intrinsics for c in self._cameras]
+            st = {name: np.array([getattr(k, name) for k in ks]) for name in ("fx", "fy", "cx", "cy", "skew")}
+            D = np.array([k.dist for k in ks])
+            st["dist"] = tuple(D[:, n].copy() for n in range(12))
+            st["R"] = self._T[:, :3, :3].copy()
+            st["t"] = self._T[:, :3, 3].copy()
+            for v in list(st.values()) + list(st["dist"]):
+                if isinstance(v, np.ndarray):
+                    v.setflags(write=False)
+            self._stack = st
+        return self._stack
+
     # ----------------------------------------------------------------- geometry
     def to_cameras(self, P_rig) -> np.ndarray:
         """Points ``(N, 3)`` in the rig frame -> ``(C, N, 3)`` in each camera frame."""

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError, ShapeError
-from .model import _from_pixels, _project_jacobian_unchecked, _undistort_newton
+from .model import _distort_jac, _distort_xy, _undistort_core
 from .rig import CameraRig
 
 __all__ = ["TriangulationResult", "triangulate", "two_view_optimal", "normalized_observations"]
@@ -99,18 +99,16 @@ def _covariances(uv_shape, cov_uv, sigma_px) -> np.ndarray:
 
 
 def normalized_observations(rig: CameraRig, uv: np.ndarray, mask: np.ndarray, *, tol_px: float = 1e-6):
-    """Undistorted normalised coordinates ``(M, C, 2)`` of observed pixels; mask of converged ones ``(M, C)``."""
-    M, C = mask.shape
-    xy = np.zeros((M, C, 2))
-    ok = mask.copy()
-    for c in range(C):
-        m = mask[:, c]
-        if np.any(m):
-            intr = rig[c].intrinsics
-            x, conv, _ = _undistort_newton(intr, _from_pixels(intr, uv[m, c]), tol_px=tol_px, max_iter=50)
-            xy[m, c] = x
-            ok[m, c] = conv
-    return xy, ok
+    """Undistorted normalised coordinates ``(M, C, 2)`` of observed pixels ``(M, C, 2)``; converged mask ``(M, C)``.
+
+    All cameras are undistorted in one batched Newton solve.
+    """
+    st = rig.stacked
+    uvz = np.where(mask[..., None], uv, 0.0)
+    yt = (uvz[..., 1] - st["cy"]) / st["fy"]
+    xt = (uvz[..., 0] - st["cx"] - st["skew"] * yt) / st["fx"]
+    x, y, ok, _ = _undistort_core(st["dist"], st["fx"], st["fy"], st["skew"], xt, yt, tol_px=tol_px, max_iter=50)
+    return np.stack([x, y], axis=-1), mask & ok
 
 
 def _dlt(T: np.ndarray, xy: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -139,53 +137,58 @@ def _max_ray_angle(rig: CameraRig, xy: np.ndarray, mask: np.ndarray) -> np.ndarr
 
 
 def _gauss_newton(rig, X, uv, W, mask, *, max_iter: int, tol_m: float):
-    """Batched Gauss-Newton on all points at once; returns X, H, chi2, residual norms, depths, iterations."""
-    T = rig.T_cam_rig
-    C = len(rig)
+    """Batched Gauss-Newton on all points and cameras at once.
+
+    Returns X, H (normal matrix at the last evaluation), chi2, residual norms, depths, iterations.
+    The last evaluation is at most one step (< ``tol_m`` once converged) before ``X``.
+    """
     M = X.shape[0]
-    it = 0
     active = np.ones(M, dtype=bool)
+    it = 0
     for it in range(1, max_iter + 1):
-        H, g, chi2, res, depth = _normal_equations(rig, T, X, uv, W, mask)
-        # Guard against singular H for degenerate rows (they are rejected later).
+        H, g, chi2, res, depth = _normal_equations(rig, X, uv, W, mask)
+        # A tiny ridge keeps degenerate rows solvable (they are rejected by the caller).
         Hs = H + np.eye(3) * (1e-30 + 1e-12 * np.trace(H, axis1=1, axis2=2))[:, None, None]
         dX = np.linalg.solve(Hs, g[..., None])[..., 0]
         dX[~active] = 0.0
         X = X + dX
-        step = np.linalg.norm(dX, axis=1)
-        active &= step > tol_m
+        active &= np.linalg.norm(dX, axis=1) > tol_m
         if not np.any(active):
-            break
-    H, g, chi2, res, depth = _normal_equations(rig, T, X, uv, W, mask)
+            return X, H, chi2, res, depth, it
+    H, g, chi2, res, depth = _normal_equations(rig, X, uv, W, mask)
     return X, H, chi2, res, depth, it
 
 
-def _normal_equations(rig, T, X, uv, W, mask):
-    C = len(rig)
-    M = X.shape[0]
-    H = np.zeros((M, 3, 3))
-    g = np.zeros((M, 3))
-    chi2 = np.zeros(M)
-    res = np.zeros((M, C))
-    depth = np.full((M, C), np.inf)
-    for c in range(C):
-        m = mask[:, c]
-        if not np.any(m):
-            continue
-        R, t = T[c, :3, :3], T[c, :3, 3]
-        Pc = X[m] @ R.T + t
-        depth[m, c] = Pc[:, 2]
-        z = np.where(Pc[:, 2] > 1e-9, Pc[:, 2], 1e-9)
-        Pc = np.concatenate([Pc[:, :2], z[:, None]], axis=1)
-        uv_hat, J = _project_jacobian_unchecked(rig[c].intrinsics, Pc)
-        J = J @ R  # (k, 2, 3) d uv / d X_rig
-        r = uv[m, c] - uv_hat  # (k, 2)
-        Wc = W[m, c]
-        JtW = np.swapaxes(J, 1, 2) @ Wc  # (k, 3, 2)
-        H[m] += JtW @ J
-        g[m] += (JtW @ r[..., None])[..., 0]
-        chi2[m] += np.einsum("ki,kij,kj->k", r, Wc, r)
-        res[m, c] = np.linalg.norm(r, axis=1)
+def _normal_equations(rig, X, uv, W, mask):
+    """Dense (M points × C cameras) reprojection residuals and normal equations; unobserved views weigh 0."""
+    st = rig.stacked
+    R, t = st["R"], st["t"]
+    Pc = np.einsum("cij,mj->mci", R, X) + t  # (M, C, 3)
+    depth = np.where(mask, Pc[..., 2], np.inf)
+    z = np.where(mask & (Pc[..., 2] > 1e-9), Pc[..., 2], 1.0)
+    iz = 1.0 / z
+    x, y = Pc[..., 0] * iz, Pc[..., 1] * iz
+    xd, yd = _distort_xy(st["dist"], x, y)
+    j00, j01, j10, j11 = _distort_jac(st["dist"], x, y)
+    fx, fy, sk = st["fx"], st["fy"], st["skew"]
+    ru = np.where(mask, uv[..., 0] - (fx * xd + sk * yd + st["cx"]), 0.0)
+    rv = np.where(mask, uv[..., 1] - (fy * yd + st["cy"]), 0.0)
+    # d(u, v)/d(x, y) then d(x, y)/d(P_cam): (M, C, 2, 3)
+    a00, a01 = fx * j00 + sk * j10, fx * j01 + sk * j11
+    a10, a11 = fy * j10, fy * j11
+    J = np.empty(Pc.shape[:2] + (2, 3))
+    J[..., 0, 0], J[..., 0, 1] = a00 * iz, a01 * iz
+    J[..., 0, 2] = -(a00 * x + a01 * y) * iz
+    J[..., 1, 0], J[..., 1, 1] = a10 * iz, a11 * iz
+    J[..., 1, 2] = -(a10 * x + a11 * y) * iz
+    J = J @ R  # d uv / d X_rig
+    Wm = W * mask[..., None, None]
+    r = np.stack([ru, rv], axis=-1)
+    JtW = np.swapaxes(J, -1, -2) @ Wm  # (M, C, 3, 2)
+    H = np.einsum("mcij,mcjk->mik", JtW, J)
+    g = np.einsum("mcij,mcj->mi", JtW, r)
+    chi2 = np.einsum("mci,mcij,mcj->m", r, Wm, r)
+    res = np.sqrt(ru * ru + rv * rv)
     return H, g, chi2, res, depth
 
 
@@ -197,7 +200,7 @@ def triangulate(
     sigma_px=None,
     min_ray_angle_rad: float = np.deg2rad(1.0),
     max_iter: int = 20,
-    tol_m: float = 1e-13,
+    tol_m: float = 1e-12,
     check_optimal: bool = False,
 ) -> TriangulationResult:
     """Triangulate points seen by two or more cameras of a rig.
@@ -241,8 +244,7 @@ def triangulate(
     W = np.linalg.inv(covm)
     uvz = np.where(mask[..., None], uv, 0.0)
 
-    xy, ok = normalized_observations(rig, uvz, mask)
-    mask = mask & ok
+    xy, mask = normalized_observations(rig, uvz, mask)
     reasons = np.array([""] * M, dtype=object)
     n_views = mask.sum(axis=1)
     reasons[n_views < 2] = REASON_FEW_VIEWS
@@ -353,8 +355,16 @@ def two_view_optimal(rig: CameraRig, i: int, j: int, uv_i, uv_j) -> np.ndarray:
     pi = xi @ Ki[:2, :2].T + Ki[:2, 2]
     pj = xj @ Kj[:2, :2].T + Kj[:2, 2]
     F = np.linalg.inv(Kj).T @ rig.essential(i, j) @ np.linalg.inv(Ki)
-    ci, cj = cv2.correctMatches(F, pi[None], pj[None])
-    ci, cj = ci[0], cj[0]
+    # The optimum is invariant to a similarity of the image coordinates; centring and
+    # scaling by the focal length keeps the sextic's coefficients well above DBL_EPSILON.
+    Ai = np.array([[np.sqrt(Ki[0, 0] * Ki[1, 1]), 0, Ki[0, 2]], [0, np.sqrt(Ki[0, 0] * Ki[1, 1]), Ki[1, 2]], [0, 0, 1]])
+    Aj = np.array([[np.sqrt(Kj[0, 0] * Kj[1, 1]), 0, Kj[0, 2]], [0, np.sqrt(Kj[0, 0] * Kj[1, 1]), Kj[1, 2]], [0, 0, 1]])
+    Fq = Aj.T @ F @ Ai
+    Fq /= np.linalg.norm(Fq)
+    qi = (pi - Ai[:2, 2]) / Ai[0, 0]
+    qj = (pj - Aj[:2, 2]) / Aj[0, 0]
+    ci, cj = cv2.correctMatches(Fq, qi[None], qj[None])
+    ci, cj = ci[0] * Ai[0, 0] + Ai[:2, 2], cj[0] * Aj[0, 0] + Aj[:2, 2]
     Kii, Kji = np.linalg.inv(Ki), np.linalg.inv(Kj)
     ni = ci @ Kii[:2, :2].T + Kii[:2, 2]
     nj = cj @ Kji[:2, :2].T + Kji[:2, 2]

@@ -19,6 +19,9 @@ from ..errors import FineposeError
 _COMMAND_MODULES = [
     "finepose.cli.demo_cmd",
     "finepose.cli.registration_cmd",
+    "finepose.cli.rrbc_cmd",
+    "finepose.cli.metrics_cmd",
+    "finepose.cli.robot_cmd",
 ]
 
 

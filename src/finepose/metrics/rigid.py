@@ -99,7 +99,7 @@ def _orientation_triplet(P: np.ndarray) -> np.ndarray:
         raise DegenerateError("marker triplet is collinear: its orientation (Eqs. 16-19) is undefined")
     n3 = n3 / s3
     n2 = n2 / s2
-    n1 = np.cross(n3, n2)  # Eq. (19)
+    n1 = np.cross(n2, n3)  # Eq. (19) with the factors swapped: as printed, n3 x n2 gives det = -1
     return np.stack([n1, n2, n3], axis=-1)  # Eq. (16): columns n1, n2, n3
 
 
@@ -121,7 +121,9 @@ def _orientation_svd(P: np.ndarray) -> np.ndarray:
 def orientation_from_markers(P) -> np.ndarray:
     """Orientation ``B`` ``(J, 3, 3)`` of identified marker tuples ``(J, N, 3)``.
 
-    ``N = 3``: Eqs. (16)-(19) with the markers ordered ``S, M, L``. ``N > 3``: the principal axes
+    ``N = 3``: Eqs. (16)-(19) with the markers ordered ``S, M, L``, except that ``n1 = n2 x n3``:
+    the printed ``n1 = n3 x n2`` makes ``[n1 n2 n3]`` a reflection (det -1). Relative angles
+    (``psi``, ``Delta``) are the same either way. ``N > 3``: the principal axes
     of the centred ``N x 3`` marker matrix (SVD), signs fixed by the third moment of the
     projections, third axis their cross product.
     """

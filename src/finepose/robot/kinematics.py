@@ -41,6 +41,7 @@ __all__ = [
     "SINGULAR_SHOULDER",
     "SINGULAR_WRIST",
     "forward_kinematics",
+    "inverse_joints",
     "inverse_kinematics",
     "inverse_nearest",
     "joints_from_theta",
@@ -48,11 +49,10 @@ __all__ = [
 ]
 
 # Branch order of the 8 solutions (shoulder, elbow, wrist), the order of opw_kinematics.
-# shoulder 'front': the arm plane contains the wrist centre on the side J1 points to;
+# shoulder 'front': the wrist centre lies on the side of the J1 axis that J1 points to;
 # 'back': J1 turned by ~180 deg, the arm reaches backwards over its base.
-# elbow 'up'/'down': the elbow lies above/below the shoulder-to-wrist-centre line
-# (for a2 = 0; for a2 != 0 the same two families, continuously).
-# wrist 'noflip': theta5 >= 0; 'flip': theta5 < 0 (J4 turned by 180 deg, J6 by 180 deg).
+# elbow 'up'/'down': the elbow lies above/below the shoulder-to-wrist-centre line (a2 = 0).
+# wrist 'noflip': theta5 >= 0; 'flip': theta5 < 0 (J4 and J6 turned by 180 deg).
 BRANCH_LABELS: tuple[tuple[str, str, str], ...] = (
     ("front", "up", "noflip"),
     ("front", "down", "noflip"),
@@ -74,12 +74,17 @@ SINGULAR_SHOULDER = np.uint8(2)  # wrist centre on the J1 axis (beyond the b off
 SINGULAR_ELBOW = np.uint8(4)  # arm fully stretched or folded: the two elbow branches merge
 
 _TWO_PI = 2.0 * np.pi
-_REACH_TOL = 1e-10  # relative slack in the acos arguments before a pose counts as out of reach
+_REACH_TOL = 1e-10  # slack of the acos arguments before a pose counts as out of reach
 _LIMIT_TOL = 1e-12  # rad; a joint this close outside a limit still counts as inside
+_WRIST_FREE = 1e-10  # |sin th5| below which th4 is taken as free (exact wrist singularity)
+_SHOULDER_FREE = 1e-12  # m; wrist centre this close to the J1 axis (b = 0): th1 is free
 
 
 def _vec(x, n: int, name: str) -> np.ndarray:
-    a = np.array(x, dtype=np.float64).reshape(-1)
+    try:
+        a = np.array(x, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise ShapeError(f"{name}: expected {n} numbers, got {type(x).__name__} ({exc})") from None
     if a.shape != (n,):
         raise ShapeError(f"{name}: expected {n} values, got array with shape {np.shape(x)}")
     if not np.all(np.isfinite(a)):
@@ -88,7 +93,7 @@ def _vec(x, n: int, name: str) -> np.ndarray:
     return a
 
 
-def _frozen(a: np.ndarray) -> np.ndarray:
+def _frozen(a) -> np.ndarray:
     a = np.array(a, dtype=np.float64)
     a.setflags(write=False)
     return a
@@ -116,10 +121,10 @@ class OPWArm:
     T_flange_tool : (4, 4) float
         Default tool transform (tool centre point in the flange frame).
     link_masses : (6,) float
-        Point masses in kg that move with joint ``i`` (index 0 = the J1 turret).
+        Lumped mass in kg moved by joint ``i`` and no joint after it (index 0 = the J1 turret).
     link_coms : (6, 3) float
         Centre of mass of each link in metres, in the frame just after joint ``i``
-        (origin on the joint axis, see ``docs/robot.md``).
+        (see ``docs/robot.md`` for where each frame sits).
     payload_kg : float
         Rated (nominal) payload in kg; the default load of a simulated arm.
     payload_com : (3,) float
@@ -127,9 +132,9 @@ class OPWArm:
     max_payload_kg : float
         Maximum payload in kg.
     stiffness : (6,) float
-        Joint stiffness in N m/rad used for gravity compliance; ``inf`` for a rigid joint.
+        Joint stiffness in N m/rad for the gravity compliance; ``inf`` for a rigid joint.
     repeatability_m : float
-        ISO 9283 pose repeatability RP of the arm in metres (datasheet "±" value).
+        ISO 9283 pose repeatability RP of the arm in metres (the datasheet "±" value).
     gravity : (3,) float
         Gravity acceleration in the base frame, m/s^2 (floor mounting: ``(0, 0, -9.80665)``).
     home : (6,) float
@@ -164,8 +169,13 @@ class OPWArm:
 
     def __post_init__(self):
         set_ = object.__setattr__
+        if not isinstance(self.name, str) or not self.name:
+            raise InputError(f"arm name: expected a non-empty string, got {self.name!r}")
         for k in ("a1", "a2", "b", "c1", "c2", "c3", "c4"):
-            v = float(getattr(self, k))
+            try:
+                v = float(getattr(self, k))
+            except (TypeError, ValueError):
+                raise InputError(f"arm {self.name!r}: OPW length {k} must be a number, got {getattr(self, k)!r}") from None
             if not np.isfinite(v):
                 raise InputError(f"arm {self.name!r}: OPW length {k} must be finite, got {v}")
             set_(self, k, v)
@@ -180,12 +190,15 @@ class OPWArm:
         if lim.shape != (6, 2) or np.any(np.isnan(lim)):
             raise ShapeError(f"limits: expected (6, 2) [lower, upper] radians, got shape {lim.shape}")
         if np.any(lim[:, 0] >= lim[:, 1]):
-            bad = np.nonzero(lim[:, 0] >= lim[:, 1])[0] + 1
-            raise InputError(f"arm {self.name!r}: lower limit must be below the upper limit for joints {bad.tolist()}")
+            bad = (np.nonzero(lim[:, 0] >= lim[:, 1])[0] + 1).tolist()
+            raise InputError(f"arm {self.name!r}: the lower limit must be below the upper limit (joints {bad})")
         set_(self, "limits", _frozen(lim))
         for k in ("T_link6_flange", "T_flange_tool"):
             set_(self, k, _frozen(as_transform(getattr(self, k), k)))
-        set_(self, "link_masses", _vec(self.link_masses, 6, "link_masses"))
+        masses = _vec(self.link_masses, 6, "link_masses")
+        if np.any(masses < 0):
+            raise InputError(f"arm {self.name!r}: link_masses must be non-negative, got {masses.tolist()}")
+        set_(self, "link_masses", masses)
         coms = np.array(self.link_coms, dtype=np.float64)
         if coms.shape != (6, 3) or not np.all(np.isfinite(coms)):
             raise ShapeError(f"link_coms: expected (6, 3) finite metres, got shape {coms.shape}")
@@ -202,8 +215,6 @@ class OPWArm:
             if not np.isfinite(v) or v < 0:
                 raise InputError(f"arm {self.name!r}: {k} must be a finite non-negative number, got {v}")
             set_(self, k, v)
-        if np.any(self.link_masses < 0):
-            raise InputError(f"arm {self.name!r}: link_masses must be non-negative")
 
     # ------------------------------------------------------------------ convenience
     @property
@@ -226,7 +237,7 @@ class OPWArm:
 
     def inverse(self, T_base_flange) -> np.ndarray:
         """All 8 IK branches ``(..., 8, 6)`` rad; NaN rows where unreachable or outside limits."""
-        return inverse_kinematics(self, T_base_flange).q
+        return inverse_joints(self, T_base_flange)
 
     def inverse_solutions(self, T_base_flange, *, singular_tol: float = 1e-6) -> "IKSolutions":
         """All 8 IK branches with validity, reasons and singularity flags (see :class:`IKSolutions`)."""
@@ -243,7 +254,7 @@ class OPWArm:
         return np.all((q >= lo - _LIMIT_TOL) & (q <= hi + _LIMIT_TOL), axis=-1)
 
     def check_joints(self, q, name: str = "q") -> np.ndarray:
-        """Validate one joint vector ``(6,)``: finite and inside the limits, else raise.
+        """Validate one joint vector ``(6,)``: finite and inside the limits; return a copy.
 
         Raises
         ------
@@ -252,7 +263,10 @@ class OPWArm:
         JointLimitError
             A joint is outside its limits; the message names the joints and the limits in degrees.
         """
-        q = np.asarray(q, dtype=np.float64)
+        try:
+            q = np.asarray(q, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ShapeError(f"{name}: expected 6 joint angles in rad, got {type(q).__name__} ({exc})") from None
         if q.shape != (6,):
             raise ShapeError(f"{name}: expected a joint vector with shape (6,), got array with shape {q.shape}")
         if not np.all(np.isfinite(q)):
@@ -286,6 +300,10 @@ def theta_from_joints(arm: OPWArm, q) -> np.ndarray:
 def joints_from_theta(arm: OPWArm, theta) -> np.ndarray:
     """Joints ``q = sign * (theta + offset)`` ``(..., 6)`` from OPW angles ``theta`` ``(..., 6)``, rad."""
     return (np.asarray(theta, dtype=np.float64) + arm.offsets) * arm.signs
+
+
+def _is_identity(T: np.ndarray) -> bool:
+    return bool(np.array_equal(T, np.eye(4)))
 
 
 # --------------------------------------------------------------------------- forward
@@ -346,10 +364,6 @@ def forward_kinematics(arm: OPWArm, q) -> np.ndarray:
     return T
 
 
-def _is_identity(T: np.ndarray) -> bool:
-    return bool(np.array_equal(T, np.eye(4)))
-
-
 # --------------------------------------------------------------------------- inverse
 @dataclass(frozen=True)
 class IKSolutions:
@@ -370,8 +384,8 @@ class IKSolutions:
     out_of_limits : (..., 8, 6) bool
         Which joints of a reachable branch are outside their limits.
     singular : (..., 8) uint8
-        Bit flags ``SINGULAR_WRIST`` / ``SINGULAR_SHOULDER`` / ``SINGULAR_ELBOW``; a singular
-        branch is still a valid, exact solution (one of infinitely many there).
+        Bit flags ``SINGULAR_WRIST`` / ``SINGULAR_SHOULDER`` / ``SINGULAR_ELBOW`` of reachable
+        branches; a singular branch is still an exact solution (one of infinitely many there).
     labels : tuple of 8 (shoulder, elbow, wrist) str
         ``BRANCH_LABELS``, the meaning of each branch index.
     """
@@ -390,52 +404,8 @@ class IKSolutions:
         return np.count_nonzero(self.valid, axis=-1)
 
 
-def _acos_clamped(x, unreachable):
-    """acos of x, clamped where |x| exceeds 1 by rounding; marks |x| > 1 + tol as unreachable."""
-    bad = np.abs(x) > 1.0 + _REACH_TOL
-    unreachable |= bad
-    return np.arccos(np.clip(x, -1.0, 1.0))
-
-
-def _wrist(R, co1, s1, c23, s23, out6, b, flip_base):
-    """Wrist angles of one arm solution; writes th4, th5, th6 of the noflip and flip branches.
-
-    R is the tuple of the nine elements r_ij of R_base_link6; out6 is the (6, 8, N) theta array,
-    b the arm-solution index 0..3, flip_base the index offset of the flipped branch (4).
-    """
-    r11, r12, r13, r21, r22, r23, r31, r32, r33 = R
-    # Rows of R_03^T with R_03 = Rz(th1) Ry(th23): e1, e2, e3.
-    e1x, e1y, e1z = co1 * c23, s1 * c23, -s23
-    e2x, e2y = -s1, co1
-    e3x, e3y, e3z = co1 * s23, s1 * s23, c23
-    # Third and first columns of R_36 = R_03^T R_06 (= Rz(th4) Ry(th5) Rz(th6)).
-    x = e1x * r13 + e1y * r23 + e1z * r33
-    y = e2x * r13 + e2y * r23
-    z = e3x * r13 + e3y * r23 + e3z * r33
-    u1 = e1x * r11 + e1y * r21 + e1z * r31
-    u2 = e2x * r11 + e2y * r21
-    u3 = e3x * r11 + e3y * r21 + e3z * r31
-    s5 = np.hypot(x, y)  # = sin(th5) >= 0, accurate near 0 (unlike sqrt(1 - z^2))
-    th5 = np.arctan2(s5, z)
-    tiny = s5 < 1e-12
-    # At an exact wrist singularity th4 is free: take 0 (th6 then carries th4 + th6).
-    th4 = np.where(tiny, 0.0, np.arctan2(y, x))
-    safe = np.where(tiny, 1.0, s5)
-    c4 = np.where(tiny, 1.0, x / safe)
-    s4 = np.where(tiny, 0.0, y / safe)
-    # th6 from the exact remainder Rz(th6) = Ry(th5)^T Rz(th4)^T R_36, first column; stays exact
-    # near the wrist singularity where atan2(r32, -r31) loses all precision.
-    A1 = c4 * u1 + s4 * u2
-    A2 = c4 * u2 - s4 * u1
-    th6 = np.arctan2(A2, z * A1 - s5 * u3)
-    out6[3, b], out6[4, b], out6[5, b] = th4, th5, th6
-    # Flipped wrist: Rz(th4 + pi) Ry(-th5) Rz(th6 + pi) is the same rotation.
-    out6[3, b + flip_base], out6[4, b + flip_base], out6[5, b + flip_base] = th4 + np.pi, -th5, th6 + np.pi
-    return s5
-
-
 def inverse_kinematics(arm: OPWArm, T_base_flange, *, singular_tol: float = 1e-6) -> IKSolutions:
-    """Closed-form inverse kinematics: all 8 branches of each pose.
+    """Closed-form inverse kinematics: all 8 branches of each pose, with diagnostics.
 
     Parameters
     ----------
@@ -453,6 +423,64 @@ def inverse_kinematics(arm: OPWArm, T_base_flange, *, singular_tol: float = 1e-6
         ``q`` ``(..., 8, 6)`` rad with NaN rows for invalid branches, validity, reasons, flags.
         Branch ``i`` has the labels ``BRANCH_LABELS[i]``.
     """
+    return _solve(arm, T_base_flange, singular_tol=float(singular_tol), full=True)
+
+
+def inverse_joints(arm: OPWArm, T_base_flange) -> np.ndarray:
+    """All 8 IK branches ``(..., 8, 6)`` rad of poses ``(..., 4, 4)``; NaN rows for invalid branches.
+
+    The fast path of :func:`inverse_kinematics`: the same numbers, without the flags.
+    """
+    return _solve(arm, T_base_flange, singular_tol=0.0, full=False)
+
+
+def _acos_clamped(x, unreachable):
+    """acos of x, clamped where |x| exceeds 1 by rounding; marks |x| > 1 + tol as unreachable."""
+    unreachable |= np.abs(x) > 1.0 + _REACH_TOL
+    return np.arccos(np.clip(x, -1.0, 1.0))
+
+
+def _wrist(R, co1, s1, c23, s23, theta, j, th4_free):
+    """Wrist angles of arm solution ``j`` (0..3); writes th4, th5, th6 of branches j and j + 4.
+
+    ``R`` holds the nine elements r_ik of R_base_link6 as (N,) arrays, ``theta`` is the
+    (6, 8, N) output, ``th4_free`` the th4 (N,) or scalar to take where the wrist is singular.
+    Returns sin(th5) >= 0 (N,).
+    """
+    r11, r12, r13, r21, r22, r23, r31, r32, r33 = R
+    # Rows of R_03^T with R_03 = Rz(th1) Ry(th23).
+    e1x, e1y, e1z = co1 * c23, s1 * c23, -s23
+    e2x, e2y = -s1, co1
+    e3x, e3y, e3z = co1 * s23, s1 * s23, c23
+    # Third and first columns of R_36 = R_03^T R_06 = Rz(th4) Ry(th5) Rz(th6).
+    x = e1x * r13 + e1y * r23 + e1z * r33
+    y = e2x * r13 + e2y * r23
+    z = e3x * r13 + e3y * r23 + e3z * r33
+    u1 = e1x * r11 + e1y * r21 + e1z * r31
+    u2 = e2x * r11 + e2y * r21
+    u3 = e3x * r11 + e3y * r21 + e3z * r31
+    s5 = np.hypot(x, y)  # sin(th5) >= 0, accurate near 0 (unlike sqrt(1 - z^2))
+    th5 = np.arctan2(s5, z)
+    th4 = np.arctan2(y, x)
+    # At a wrist singularity th4 is free: take th4_free. Below |sin th5| = 1e-10 this moves the
+    # flange rotation by at most |sin th5| * pi < 4e-10 rad; th6 then carries th4 +/- th6.
+    tiny = s5 < _WRIST_FREE
+    if np.any(tiny):
+        th4 = np.where(tiny, th4_free, th4)
+    c4, s4 = np.cos(th4), np.sin(th4)
+    # th6 from the exact remainder Rz(th6) = Ry(th5)^T Rz(th4)^T R_36 (first column); it stays
+    # exact near the wrist singularity where atan2(r32, -r31) loses all precision.
+    A1 = c4 * u1 + s4 * u2
+    A2 = c4 * u2 - s4 * u1
+    th6 = np.arctan2(A2, z * A1 - s5 * u3)
+    theta[3, j], theta[4, j], theta[5, j] = th4, th5, th6
+    # Flipped wrist: Rz(th4 + pi) Ry(-th5) Rz(th6 + pi) is the same rotation.
+    theta[3, j + 4], theta[4, j + 4], theta[5, j + 4] = th4 + np.pi, -th5, th6 + np.pi
+    return s5
+
+
+def _solve(arm: OPWArm, T_base_flange, *, singular_tol: float, full: bool, theta_free=None):
+    """All branches; ``theta_free`` (N, 6) or None gives th1 and th4 to use where they are free."""
     T = as_transform(T_base_flange, "T_base_flange")
     lead = T.shape[:-2]
     T = T.reshape(-1, 4, 4)
@@ -461,102 +489,108 @@ def inverse_kinematics(arm: OPWArm, T_base_flange, *, singular_tol: float = 1e-6
     a1, a2, b, c1, c2, c3, c4 = arm.opw
     n = T.shape[0]
     # Structure of arrays: nine rotation elements and the position, each (N,) contiguous.
-    r11, r12, r13 = (np.ascontiguousarray(T[:, 0, j]) for j in range(3))
-    r21, r22, r23 = (np.ascontiguousarray(T[:, 1, j]) for j in range(3))
-    r31, r32, r33 = (np.ascontiguousarray(T[:, 2, j]) for j in range(3))
-    px, py, pz = (np.ascontiguousarray(T[:, i, 3]) for i in range(3))
+    Tt = np.ascontiguousarray(T.reshape(n, 16).T)  # (16, N)
+    r11, r12, r13, px, r21, r22, r23, py, r31, r32, r33, pz = Tt[:12]
 
     # Wrist centre C = u0 - c4 R e_z.
     cx = px - c4 * r13
     cy = py - c4 * r23
     cz = pz - c4 * r33
-    rho2 = cx * cx + cy * cy
-    nx1_sq = rho2 - b * b
-    unreach_all = nx1_sq < -_REACH_TOL * max(b * b, 1e-300) - 1e-18  # inside the b-cylinder
+    nx1_sq = cx * cx + cy * cy - b * b
+    unreach_all = nx1_sq < -_REACH_TOL * (b * b + 1e-6)  # inside the cylinder of radius b
     nx1_abs = np.sqrt(np.maximum(nx1_sq, 0.0))  # distance from the J1 axis beyond the b offset
-    shoulder_sing = nx1_abs < singular_tol
     nx1 = nx1_abs - a1
 
     tmp1 = np.arctan2(cy, cx)
-    tmp2 = np.arctan2(b, nx1 + a1)
+    if b == 0.0:
+        # Wrist centre on the J1 axis: th1 is free. Default pi/2, so that th1 and th1 - pi
+        # (front and back) both lie inside J1 ranges such as +-160 deg; or the given one.
+        free = nx1_abs < _SHOULDER_FREE
+        if np.any(free):
+            th1_free = np.pi / 2 if theta_free is None else theta_free[:, 0]
+            tmp1 = np.where(free, th1_free, tmp1)
+    tmp2 = np.arctan2(b, nx1_abs)
     th1_i = tmp1 - tmp2
     th1_ii = tmp1 + tmp2 - np.pi
 
     dz = cz - c1
-    s1_2 = nx1 * nx1 + dz * dz
+    dz2 = dz * dz
+    s1_2 = nx1 * nx1 + dz2
     nx2 = nx1 + 2.0 * a1
-    s2_2 = nx2 * nx2 + dz * dz
+    s2_2 = nx2 * nx2 + dz2
     k_2 = a2 * a2 + c3 * c3
     k = np.sqrt(k_2)
-    s1 = np.sqrt(s1_2)
-    s2 = np.sqrt(s2_2)
     psi3 = np.arctan2(a2, c3)
 
     unreach_i = unreach_all.copy()
     unreach_ii = unreach_all.copy()
-    # Law of cosines at shoulder and elbow (Brandstötter et al. 2014, th2 and th3).
-    with np.errstate(divide="ignore", invalid="ignore"):
-        arg2_i = (s1_2 + c2 * c2 - k_2) / (2.0 * np.where(s1 > 0, s1, 1.0) * c2)
-        arg2_ii = (s2_2 + c2 * c2 - k_2) / (2.0 * np.where(s2 > 0, s2, 1.0) * c2)
-    arg3_i = (s1_2 - c2 * c2 - k_2) / (2.0 * c2 * k)
-    arg3_ii = (s2_2 - c2 * c2 - k_2) / (2.0 * c2 * k)
-    acos2_i = _acos_clamped(arg2_i, unreach_i)
-    acos2_ii = _acos_clamped(arg2_ii, unreach_ii)
-    acos3_i = _acos_clamped(arg3_i, unreach_i)
-    acos3_ii = _acos_clamped(arg3_ii, unreach_ii)
-    elbow_sing_i = np.sin(acos3_i) < singular_tol
-    elbow_sing_ii = np.sin(acos3_ii) < singular_tol
+    # Elbow bend by the law of cosines (Brandstötter et al. 2014, th3); |arg| > 1 means the
+    # wrist centre is out of reach (the triangle inequality fails).
+    inv3 = 1.0 / (2.0 * c2 * k)
+    e22 = c2 * c2 + k_2
+    acos3_i = _acos_clamped((s1_2 - e22) * inv3, unreach_i)
+    acos3_ii = _acos_clamped((s2_2 - e22) * inv3, unreach_ii)
+    # Shoulder angle from the same bend, atan2(k sin b, c2 + k cos b), instead of a second acos:
+    # it equals the paper's acos((s^2 + c2^2 - k^2) / (2 s c2)) but stays consistent with the
+    # elbow near full stretch, where both acos lose half their digits (FK(IK) error 1e-8 m).
+    sin3_i, sin3_ii = np.sin(acos3_i), np.sin(acos3_ii)
+    acos2_i = np.arctan2(k * sin3_i, c2 + k * np.cos(acos3_i))
+    acos2_ii = np.arctan2(k * sin3_ii, c2 + k * np.cos(acos3_ii))
 
     at_i = np.arctan2(nx1, dz)
     at_ii = np.arctan2(nx2, dz)
-    th2 = (-acos2_i + at_i, acos2_i + at_i, -acos2_ii - at_ii, acos2_ii - at_ii)
+    th2 = (at_i - acos2_i, at_i + acos2_i, -acos2_ii - at_ii, acos2_ii - at_ii)
     th3 = (acos3_i - psi3, -acos3_i - psi3, acos3_ii - psi3, -acos3_ii - psi3)
-    th1 = (th1_i, th1_i, th1_ii, th1_ii)
 
     theta = np.empty((6, 8, n))  # joint-major layout: (joint, branch, pose)
-    Rel = (r11, r12, r13, r21, r22, r23, r31, r32, r33)
-    wrist_sing = np.empty((4, n), dtype=bool)
+    theta[0, [0, 1, 4, 5]] = th1_i
+    theta[0, [2, 3, 6, 7]] = th1_ii
+    R = (r11, r12, r13, r21, r22, r23, r31, r32, r33)
+    cs1 = (np.cos(th1_i), np.sin(th1_i))
+    cs2 = (np.cos(th1_ii), np.sin(th1_ii))
+    s5 = np.empty((4, n))
+    th4_free = 0.0 if theta_free is None else theta_free[:, 3]
     for j in range(4):
-        co1, sn1 = (np.cos(th1_i), np.sin(th1_i)) if j < 2 else (np.cos(th1_ii), np.sin(th1_ii))
-        t23 = th2[j] + th3[j]
-        s5 = _wrist(Rel, co1, sn1, np.cos(t23), np.sin(t23), theta, j, 4)
-        theta[0, j] = theta[0, j + 4] = th1[j]
+        co1, sn1 = cs1 if j < 2 else cs2
         theta[1, j] = theta[1, j + 4] = th2[j]
         theta[2, j] = theta[2, j + 4] = th3[j]
-        wrist_sing[j] = s5 < singular_tol
+        t23 = th2[j] + th3[j]
+        s5[j] = _wrist(R, co1, sn1, np.cos(t23), np.sin(t23), theta, j, th4_free)
 
-    # Joint values, then wrap each joint by 2 pi k into its limits where one fits.
+    # Joint values, then each joint shifted by 2 pi k into its limits where one fits.
     q = (theta + arm.offsets[:, None, None]) * arm.signs[:, None, None]
     q, out = _wrap_into_limits(q, arm.limits)
 
     unreach = np.empty((8, n), dtype=bool)
     unreach[[0, 1, 4, 5]] = unreach_i
     unreach[[2, 3, 6, 7]] = unreach_ii
+    limit_bad = np.any(out, axis=0) & ~unreach
+
+    def to_lead(a):  # (6, 8, N) -> (..., 8, 6)
+        return np.ascontiguousarray(a.transpose(2, 1, 0)).reshape(lead + (8, 6))
+
+    if not full:
+        np.copyto(q, np.nan, where=(unreach | limit_bad)[None])
+        return to_lead(q)
+
     out &= ~unreach[None]
-    limit_bad = np.any(out, axis=0)
     reason = np.where(unreach, REASON_UNREACHABLE, np.uint8(0)) | np.where(limit_bad, REASON_JOINT_LIMIT, np.uint8(0))
-    valid = reason == 0
-
     sing = np.zeros((8, n), dtype=np.uint8)
-    ws = np.concatenate([wrist_sing, wrist_sing], axis=0)
-    sing |= np.where(ws, SINGULAR_WRIST, np.uint8(0))
-    sing |= np.where(shoulder_sing[None], SINGULAR_SHOULDER, np.uint8(0))
-    es = np.stack([elbow_sing_i, elbow_sing_i, elbow_sing_ii, elbow_sing_ii] * 2)
-    sing |= np.where(es, SINGULAR_ELBOW, np.uint8(0))
+    sing |= np.where(np.concatenate([s5, s5]) < singular_tol, SINGULAR_WRIST, np.uint8(0))
+    sing |= np.where((nx1_abs < singular_tol)[None], SINGULAR_SHOULDER, np.uint8(0))
+    el_i = sin3_i < singular_tol
+    el_ii = sin3_ii < singular_tol
+    sing |= np.where(np.stack([el_i, el_i, el_ii, el_ii] * 2), SINGULAR_ELBOW, np.uint8(0))
     sing = np.where(unreach, np.uint8(0), sing)
-
-    q_raw = np.where(unreach[None], np.nan, q)
-    q_valid = np.where(valid[None], q, np.nan)
-    # (6, 8, N) -> (..., 8, 6)
-    q_valid = np.ascontiguousarray(q_valid.transpose(2, 1, 0)).reshape(lead + (8, 6))
-    q_raw = np.ascontiguousarray(q_raw.transpose(2, 1, 0)).reshape(lead + (8, 6))
-    out = np.ascontiguousarray(out.transpose(2, 1, 0)).reshape(lead + (8, 6))
+    np.copyto(q, np.nan, where=unreach[None])
+    q_raw = to_lead(q)
+    np.copyto(q, np.nan, where=limit_bad[None])
     return IKSolutions(
-        q=q_valid,
+        q=to_lead(q),
         q_raw=q_raw,
-        valid=valid.T.reshape(lead + (8,)),
+        valid=(reason == 0).T.reshape(lead + (8,)),
         reason=reason.T.reshape(lead + (8,)),
-        out_of_limits=out,
+        out_of_limits=to_lead(out),
         singular=sing.T.reshape(lead + (8,)),
     )
 
@@ -571,7 +605,18 @@ def _wrap_into_limits(q: np.ndarray, limits: np.ndarray):
     for j in range(6):
         lo, hi = limits[j]
         lo_t, hi_t = lo - _LIMIT_TOL, hi + _LIMIT_TOL
-        base = np.remainder(q[j] + np.pi, _TWO_PI) - np.pi  # in [-pi, pi)
+        base = np.remainder(q[j] + np.pi, _TWO_PI)
+        base -= np.pi  # in [-pi, pi)
+        if lo_t <= -np.pi and hi_t >= np.pi:
+            # [-pi, pi) lies inside the limits and holds the representative of smallest |q|.
+            out_q[j] = base
+            outside[j] = False
+            continue
+        if lo_t >= -np.pi and hi_t < np.pi:
+            # The limits lie inside [-pi, pi): no other representative can fit.
+            out_q[j] = base
+            outside[j] = (base < lo_t) | (base > hi_t)
+            continue
         ks = range(int(np.ceil((lo_t - np.pi) / _TWO_PI)), int(np.floor((hi_t + np.pi) / _TWO_PI)) + 1)
         best = base.copy()
         best_abs = np.full(base.shape, np.inf)
@@ -586,13 +631,14 @@ def _wrap_into_limits(q: np.ndarray, limits: np.ndarray):
     return out_q, outside
 
 
+# --------------------------------------------------------------------------- nearest
 def inverse_nearest(arm: OPWArm, T_base_flange, q_near, *, weights=None) -> np.ndarray:
     """The valid IK solution nearest to a reference joint vector.
 
     Among the valid branches (and, for joints whose range exceeds 2 pi, every 2 pi shift inside
     the limits) it returns the one with the smallest weighted Euclidean joint distance
-    ``sqrt(sum_j w_j (q_j - q_near_j)^2)``. At a wrist singularity the free J4 is set to the
-    reference J4 (and J6 takes up the rest) when that stays inside the limits.
+    ``sqrt(sum_j w_j (q_j - q_near_j)^2)``. Where a joint is free (exact wrist singularity: J4;
+    wrist centre on the J1 axis with ``b = 0``: J1) it takes the reference's value.
 
     Parameters
     ----------
@@ -609,59 +655,32 @@ def inverse_nearest(arm: OPWArm, T_base_flange, q_near, *, weights=None) -> np.n
     q : (..., 6) float
         Nearest valid solution, rad; NaN rows where no branch is valid.
     """
-    sol = inverse_kinematics(arm, T_base_flange)
     q_near = _as_joints(q_near)
     if not np.all(np.isfinite(q_near)):
         raise ShapeError("q_near: contains NaN or infinite values")
     w = np.ones(6) if weights is None else _vec(weights, 6, "weights")
     if np.any(w < 0):
         raise InputError(f"weights: expected 6 non-negative values, got {w.tolist()}")
-    Q = sol.q  # (..., 8, 6)
-    lead = np.broadcast_shapes(Q.shape[:-2], q_near.shape[:-1])
-    Q = np.broadcast_to(Q, lead + (8, 6)).copy()
-    ref = np.broadcast_to(q_near, lead + (6,))[..., None, :]
-    sing = np.broadcast_to(sol.singular, lead + (8,))
-    # Wrist singularity: move the free J4 to the reference, keep J4 (+/-) J6 fixed.
-    ws = (sing & SINGULAR_WRIST) != 0
-    if np.any(ws):
-        Q = _resolve_wrist_singularity(arm, Q, ref, ws)
+    T = as_transform(T_base_flange, "T_base_flange")
+    lead = np.broadcast_shapes(T.shape[:-2], q_near.shape[:-1])
+    T = np.broadcast_to(T, lead + (4, 4))
+    ref = np.broadcast_to(q_near, lead + (6,))
+    theta_ref = (ref * arm.signs - arm.offsets).reshape(-1, 6)
+    Q = _solve(arm, T, singular_tol=0.0, full=False, theta_free=theta_ref)  # (..., 8, 6)
+    ref = ref[..., None, :]
     # Joints with more than one 2 pi representative inside the limits: take the nearest.
     lo, hi = arm.limits[:, 0], arm.limits[:, 1]
-    for j in np.nonzero(hi - lo > np.pi)[0]:
+    for j in np.nonzero(hi - lo > _TWO_PI - 1e-9)[0]:
         qj = Q[..., j]
-        shift = np.round((ref[..., j] - qj) / _TWO_PI) * _TWO_PI
+        r = ref[..., j]
+        shift = np.round((r - qj) / _TWO_PI) * _TWO_PI
         for cand in (qj + shift, qj + shift - _TWO_PI, qj + shift + _TWO_PI):
             ok = (cand >= lo[j] - _LIMIT_TOL) & (cand <= hi[j] + _LIMIT_TOL)
-            better = ok & (np.abs(cand - ref[..., j]) < np.abs(qj - ref[..., j]))
-            qj = np.where(better, cand, qj)
+            qj = np.where(ok & (np.abs(cand - r) < np.abs(qj - r)), cand, qj)
         Q[..., j] = qj
-    d2 = np.sum(w * (Q - ref) ** 2, axis=-1)  # (..., 8); NaN for invalid
+    d2 = np.sum(w * (Q - ref) ** 2, axis=-1)  # (..., 8); NaN for invalid branches
     d2 = np.where(np.isnan(d2), np.inf, d2)
     best = np.argmin(d2, axis=-1)
     q = np.take_along_axis(Q, best[..., None, None], axis=-2)[..., 0, :]
     none = ~np.isfinite(np.take_along_axis(d2, best[..., None], axis=-1)[..., 0])
     return np.where(none[..., None], np.nan, q)
-
-
-def _resolve_wrist_singularity(arm: OPWArm, Q, ref, ws):
-    """Redistribute J4/J6 of wrist-singular branches so that J4 equals the reference J4.
-
-    Only where ``|sin th5| < 1e-10``: there the pose depends on ``th4 + th6`` (``th5 ~ 0``) or
-    ``th4 - th6`` (``th5 ~ pi``) alone, and moving J4 changes the flange rotation by at most
-    ``|th5| * |dth4| < 4e-10`` rad. Between that and the flag threshold the pose still fixes J4.
-    """
-    th = Q * arm.signs - arm.offsets
-    th_ref = np.broadcast_to(ref * arm.signs - arm.offsets, th.shape)
-    exact = ws & (np.abs(np.sin(th[..., 4])) < 1e-10)
-    c5 = np.cos(th[..., 4])
-    keep = np.where(c5 >= 0, th[..., 3] + th[..., 5], th[..., 3] - th[..., 5])
-    new4 = th_ref[..., 3]
-    new6 = np.where(c5 >= 0, keep - new4, new4 - keep)
-    cand = th.copy()
-    cand[..., 3] = new4
-    cand[..., 5] = new6
-    qc = (cand + arm.offsets) * arm.signs
-    qc_w, outside = _wrap_into_limits(np.moveaxis(qc, -1, 0), arm.limits)
-    qc_w = np.moveaxis(qc_w, 0, -1)
-    ok = exact & ~np.any(outside, axis=0)
-    return np.where(ok[..., None], qc_w, Q)

@@ -53,7 +53,8 @@ def _normalise_rows(V: np.ndarray, name: str) -> np.ndarray:
     bad = np.nonzero(n[..., 0] < 1e-12)[0]
     if bad.size:
         raise InputError(f"{name}: row {int(bad[0])} is a zero vector; a normal needs a direction")
-    return V / n
+    # Leave rows that are already unit untouched, so that normalising is idempotent bit for bit.
+    return V / np.where(np.abs(n - 1.0) < 1e-15, 1.0, n)
 
 
 def _as_index(indices, n: int) -> np.ndarray:

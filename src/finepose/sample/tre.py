@@ -22,10 +22,12 @@ first-order predictions are provided:
   ``Sigma_i`` (the linearisation used by Danilchenko & Fitzpatrick, "General
   approach to first-order error prediction in rigid point registration",
   IEEE TMI 30(3), 2011, and Moghari & Abolmaesumi, IEEE TMI 26(3), 2007).
-  Linearising the residual ``R p_i + t - q_i`` at the true pose with the
-  world-side perturbation ``R = exp([dtheta]) R_true``, ``t = t_true + dt``
-  (docs/conventions.md) gives ``J_i = [-[p_i]x, I]`` (3, 6) and, for a fit
-  with weights ``W_i`` (scalar ``w_i I`` for :func:`finepose.geometry.kabsch`),
+  Write the fitted transform as ``T_hat = Exp(delta) @ T_true`` with
+  ``Exp(delta) = transform_from_rotvec(dtheta, dt)``, a world-side
+  perturbation (docs/conventions.md): a point ``p`` of the frame in which the
+  errors are stated moves by ``dtheta x p + dt``, so the residual of marker
+  ``i`` linearises with ``J_i = [-[p_i]x, I]`` (3, 6) and, for a fit with
+  weights ``W_i`` (scalar ``w_i I`` for :func:`finepose.geometry.kabsch`),
 
       Sigma_pose = A^-1 B A^-1,  A = sum_i J_i^T W_i J_i,  B = sum_i J_i^T W_i Sigma_i W_i J_i,
       Sigma_TRE(r) = [-[r]x, I] Sigma_pose [-[r]x, I]^T.
@@ -173,7 +175,10 @@ def _require_not_collinear(lc: LayoutConditioning) -> None:
 
 
 def _as_targets(targets) -> tuple[np.ndarray, tuple]:
-    r = np.asarray(targets, dtype=np.float64) if not isinstance(targets, np.ndarray) else targets.astype(np.float64)
+    try:
+        r = np.asarray(targets, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ShapeError(f"targets: expected a numeric array of shape (..., 3) ({exc})") from None
     if r.ndim < 1 or r.shape[-1] != 3:
         raise ShapeError(f"targets: expected shape (..., 3), got array with shape {r.shape}")
     if not np.all(np.isfinite(r)):

@@ -1,0 +1,1 @@
+"""Ready-made experiments on the twin (ISO cube test, seed 001 RRBC study)."""

@@ -1,0 +1,1 @@
+"""CCC markers: synthetic images (:mod:`.render`) and sub-pixel detection (:mod:`.detect`)."""

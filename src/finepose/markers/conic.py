@@ -1,0 +1,283 @@
+"""Conics for circle-marker centres: ellipse <-> conic matrix, dual-conic fit from gradients, pencil pole.
+
+A point conic is a symmetric ``(3, 3)`` matrix ``C`` with ``xᵀ C x = 0`` for the
+homogeneous points ``x = (u, v, 1)`` on it; its dual ``C* = C⁻¹`` holds the
+tangent lines, ``lᵀ C* l = 0``. The centre of an ellipse is the pole of the line
+at infinity, ``C⁻¹ (0, 0, 1)ᵀ`` (Hartley & Zisserman 2004, section 2.2.3 and
+Result 2.13; ``C' = H⁻ᵀ C H⁻¹`` under a homography ``H``, Eq. (2.6)).
+
+Perspective bias of circle centres. A circle's image is an ellipse whose centre
+is *not* the image of the circle's centre. Two concentric circles of radii
+``r1 < r2`` have, in the plane's own coordinates, ``C1 = diag(1, 1, -r1²)`` and
+``C2 = diag(1, 1, -r2²)``; ``C1 - C2 = diag(0, 0, r2² - r1²)`` is the line at
+infinity counted twice, and the centre ``(0, 0, 1)`` is the eigenvector of the
+*simple* eigenvalue of ``C2⁻¹ C1 = diag(1, 1, r1²/r2²)``. Both statements are
+invariant under the homography that maps the plane to the image: the image of
+the true centre is the generalised eigenvector ``C1 x = μ C2 x`` of the simple
+eigenvalue, i.e. the pole (w.r.t. either conic) of the vanishing line of the
+plane, which is the rank-one member of the pencil ``C1 - λ C2`` (Kim et al. 2005,
+"Geometric and algebraic constraints of projected concentric circles and their
+applications to camera calibration", IEEE PAMI 27(4), Eq. (7)-(10)).
+
+Dual-conic fit (Ouellet & Hébert 2009, "Precise ellipse estimation without contour
+point extraction", Machine Vision and Applications 21, Eq. (5)-(9)): every pixel
+with image gradient ``g`` at position ``x`` gives the line ``l = (g, -gᵀx)``
+through ``x`` normal to ``g``; near an edge these lines are tangent to the
+ellipse, so ``lᵀ C* l ≈ 0``. Weighted linear least squares in the five free
+entries of ``C*`` (``C*_33 = 1``) gives the conic without extracting edge points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import DegenerateError, ShapeError
+
+__all__ = [
+    "DualConicFit",
+    "conic_centre",
+    "conic_from_ellipse",
+    "ellipse_from_conic",
+    "fit_dual_conic",
+    "pencil_centre",
+    "pencil_centre_jacobian",
+    "r2_extrapolated_centre",
+]
+
+
+def conic_from_ellipse(centre, axes, angle) -> np.ndarray:
+    """Point conic ``(..., 3, 3)`` of ellipses.
+
+    Parameters
+    ----------
+    centre : (..., 2) float
+        Ellipse centres.
+    axes : (..., 2) float
+        Semi-axes ``(a, b)``, positive.
+    angle : (...,) float
+        Angle of the ``a`` axis from the first coordinate axis, radians.
+    """
+    c = np.asarray(centre, dtype=np.float64)
+    ax = np.asarray(axes, dtype=np.float64)
+    th = np.asarray(angle, dtype=np.float64)
+    if c.shape[-1:] != (2,) or ax.shape[-1:] != (2,):
+        raise ShapeError(f"centre and axes: expected (..., 2), got {c.shape} and {ax.shape}")
+    co, si = np.cos(th), np.sin(th)
+    R = np.stack([np.stack([co, -si], -1), np.stack([si, co], -1)], -2)  # (..., 2, 2)
+    D = np.zeros(ax.shape[:-1] + (2, 2))
+    D[..., 0, 0] = 1.0 / ax[..., 0] ** 2
+    D[..., 1, 1] = 1.0 / ax[..., 1] ** 2
+    A = R @ D @ np.swapaxes(R, -1, -2)
+    C = np.zeros(A.shape[:-2] + (3, 3))
+    C[..., :2, :2] = A
+    Ac = np.einsum("...ij,...j->...i", A, c)
+    C[..., :2, 2] = -Ac
+    C[..., 2, :2] = -Ac
+    C[..., 2, 2] = np.einsum("...i,...i->...", c, Ac) - 1.0
+    return C
+
+
+def conic_centre(C) -> np.ndarray:
+    """Centre ``(..., 2)`` of point conics ``(..., 3, 3)``: the pole of the line at infinity (Eq. (2.6) of H&Z)."""
+    C = np.asarray(C, dtype=np.float64)
+    A = C[..., :2, :2]
+    b = C[..., :2, 2]
+    return -np.linalg.solve(A, b[..., None])[..., 0]
+
+
+def ellipse_from_conic(C) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centre ``(2,)``, semi-axes ``(2,)`` (``a ≥ b``) and angle (rad) of the ellipse of a ``(3, 3)`` point conic.
+
+    Raises
+    ------
+    DegenerateError
+        The conic is not a real ellipse.
+    """
+    C = np.asarray(C, dtype=np.float64)
+    if C.shape != (3, 3):
+        raise ShapeError(f"C: expected (3, 3), got {C.shape}")
+    c = conic_centre(C)
+    A = C[:2, :2]
+    k = -(C[2, 2] + C[:2, 2] @ c)  # xᵀ A x = k about the centre
+    w, V = np.linalg.eigh(A / k) if k != 0 else (np.array([-1.0, -1.0]), np.eye(2))
+    if np.any(w <= 0):
+        raise DegenerateError("conic is not a real ellipse (hyperbola, parabola or imaginary)")
+    ax = 1.0 / np.sqrt(w)  # eigh sorts ascending -> axes descending
+    angle = float(np.arctan2(V[1, 0], V[0, 0]))
+    return c, ax, angle
+
+
+@dataclass(frozen=True)
+class DualConicFit:
+    """Result of :func:`fit_dual_conic`.
+
+    Attributes
+    ----------
+    dual : (3, 3) float
+        Dual conic ``C*`` normalised to ``C*_33 = 1``, in the input coordinates.
+    conic : (3, 3) float
+        Point conic ``C = C*⁻¹``.
+    centre : (2,) float
+        Ellipse centre ``(C*_13, C*_23)``.
+    params : (5,) float
+        ``(C*_11, 2 C*_12, C*_22, 2 C*_13, 2 C*_23)``, the least-squares unknowns.
+    params_cov : (5, 5) float
+        Their covariance from the weighted residuals (independent-residual model).
+    rms : float
+        Weighted RMS of the algebraic residuals.
+    n : int
+        Number of lines used.
+    """
+
+    dual: np.ndarray
+    conic: np.ndarray
+    centre: np.ndarray
+    params: np.ndarray
+    params_cov: np.ndarray
+    rms: float
+    n: int
+
+
+def dual_from_params(p) -> np.ndarray:
+    """``(3, 3)`` dual conic from the five :class:`DualConicFit` parameters (``C*_33 = 1``)."""
+    a, b, c, d, e = p
+    return np.array([[a, b / 2, d / 2], [b / 2, c, e / 2], [d / 2, e / 2, 1.0]])
+
+
+def fit_dual_conic(points, normals, weights) -> DualConicFit:
+    """Fit a dual conic to lines through ``points`` with normals ``normals`` (Ouellet & Hébert 2009, Eq. (9)).
+
+    Parameters
+    ----------
+    points : (N, 2) float
+        Positions the lines pass through (pixels or normalised coordinates;
+        for conditioning they should be centred near the ellipse and scaled to
+        about unit radius).
+    normals : (N, 2) float
+        Line normals (image gradients); any length, they are normalised.
+    weights : (N,) float
+        Weights of the squared residuals (``|g|²`` in the paper).
+
+    Returns
+    -------
+    DualConicFit
+
+    Raises
+    ------
+    DegenerateError
+        Fewer than 5 lines or a singular system (all lines through one point, ...).
+    """
+    x = np.asarray(points, dtype=np.float64)
+    g = np.asarray(normals, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64).reshape(-1)
+    if x.ndim != 2 or x.shape[1] != 2 or g.shape != x.shape or w.shape != (x.shape[0],):
+        raise ShapeError(f"points, normals, weights: expected (N, 2), (N, 2), (N,); got {x.shape}, {g.shape}, {w.shape}")
+    n = x.shape[0]
+    if n < 6:
+        raise DegenerateError(f"dual-conic fit needs at least 6 edge pixels, got {n}")
+    gn = np.linalg.norm(g, axis=1)
+    ok = gn > 0
+    l1, l2 = g[ok, 0] / gn[ok], g[ok, 1] / gn[ok]
+    l3 = -(l1 * x[ok, 0] + l2 * x[ok, 1])
+    sw = np.sqrt(w[ok])
+    M = np.stack([l1 * l1, l1 * l2, l2 * l2, l1 * l3, l2 * l3], axis=1) * sw[:, None]
+    rhs = -(l3 * l3) * sw
+    MtM = M.T @ M
+    try:
+        p = np.linalg.solve(MtM, M.T @ rhs)
+        inv = np.linalg.inv(MtM)
+    except np.linalg.LinAlgError:
+        raise DegenerateError("dual-conic fit: singular normal equations (edge lines do not surround an ellipse)") from None
+    if not np.all(np.isfinite(p)):
+        raise DegenerateError("dual-conic fit: no finite solution")
+    r = M @ p - rhs
+    m = M.shape[0]
+    s2 = float(r @ r) / max(m - 5, 1) / max(float(np.mean(w[ok])), 1e-300)
+    F = dual_from_params(p)
+    try:
+        C = np.linalg.inv(F)
+    except np.linalg.LinAlgError:
+        raise DegenerateError("dual-conic fit: degenerate dual conic") from None
+    cov = inv * s2 * float(np.mean(w[ok]))
+    return DualConicFit(F, C, np.array([p[3] / 2, p[4] / 2]), p, cov, float(np.sqrt(s2)), int(m))
+
+
+def pencil_centre(C1, C2) -> np.ndarray:
+    """Image of the common centre of two concentric circles from their image conics.
+
+    The generalised eigenvector of ``C1 x = μ C2 x`` for the simple eigenvalue
+    (the other two are equal for exact data; module docstring, Kim et al. 2005).
+
+    Parameters
+    ----------
+    C1, C2 : (3, 3) float
+        Point conics of the two circles' images (any scale, any order).
+
+    Returns
+    -------
+    (2,) float
+        Inhomogeneous image point.
+
+    Raises
+    ------
+    DegenerateError
+        No real, finite eigenvector (the conics are not images of concentric circles).
+    """
+    C1 = np.asarray(C1, dtype=np.float64)
+    C2 = np.asarray(C2, dtype=np.float64)
+    try:
+        w, V = np.linalg.eig(np.linalg.solve(C2, C1))
+    except np.linalg.LinAlgError:
+        raise DegenerateError("pencil_centre: singular conic") from None
+    # The simple eigenvalue is the one farthest from the other two.
+    d = np.abs(w[:, None] - w[None, :])
+    k = int(np.argmax(np.sort(d, axis=1)[:, 1]))
+    v = V[:, k]
+    if abs(w[k].imag) > 1e-9 * max(abs(w[k]), 1e-300):
+        raise DegenerateError("pencil_centre: the simple eigenvalue is complex (conics not concentric circles)")
+    v = np.real(v * np.exp(-1j * np.angle(v[np.argmax(np.abs(v))])))
+    if abs(v[2]) < 1e-12 * np.linalg.norm(v):
+        raise DegenerateError("pencil_centre: centre at infinity")
+    return v[:2] / v[2]
+
+
+def pencil_centre_jacobian(p1, p2, *, step: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`pencil_centre` of two dual-conic parameter vectors and its Jacobian ``(2, 10)`` (central differences)."""
+    p1 = np.asarray(p1, dtype=np.float64)
+    p2 = np.asarray(p2, dtype=np.float64)
+
+    def f(q):
+        return pencil_centre(np.linalg.inv(dual_from_params(q[:5])), np.linalg.inv(dual_from_params(q[5:])))
+
+    q0 = np.concatenate([p1, p2])
+    c0 = f(q0)
+    J = np.empty((2, 10))
+    for i in range(10):
+        h = step * max(1.0, abs(q0[i]))
+        dq = np.zeros(10)
+        dq[i] = h
+        J[:, i] = (f(q0 + dq) - f(q0 - dq)) / (2 * h)
+    return c0, J
+
+
+def r2_extrapolated_centre(c1, c2, r1, r2) -> np.ndarray:
+    """Linear extrapolation of two ellipse centres to zero radius in ``r²``.
+
+    The centre of the image ellipse of a circle of radius ``r`` moves along a
+    line as ``r²`` grows (``h(r²) = r² a - c_z c``, module docstring of
+    :mod:`finepose.camera.simulate`); to first order in the bias,
+    ``c(0) = (r2² c1 - r1² c2) / (r2² - r1²)``. Exact only to first order;
+    :func:`pencil_centre` is exact.
+
+    Parameters
+    ----------
+    c1, c2 : (..., 2) float
+        Ellipse centres of the circles of radii ``r1`` and ``r2`` (``r1 != r2``).
+    r1, r2 : float or (...,) float
+    """
+    c1 = np.asarray(c1, dtype=np.float64)
+    c2 = np.asarray(c2, dtype=np.float64)
+    a, b = np.asarray(r1, dtype=np.float64) ** 2, np.asarray(r2, dtype=np.float64) ** 2
+    return (b[..., None] * c1 - a[..., None] * c2) / (b - a)[..., None]

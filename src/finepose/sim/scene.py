@@ -1,0 +1,428 @@
+"""The digital-twin scene: robot, cameras, sample, laser tracker, and the truth behind them.
+
+A :class:`Scene` is built from a TOML file (``finepose/scenes/stress-spec.toml`` is the
+default, seed 000's STRESS-SPEC set-up). It owns the *true* world — the real arm (nominal
+model plus :class:`~finepose.robot.ErrorModel`), the true camera rig, the true marker
+positions, ``T_base_rig`` and ``T_flange_sample`` — and hands the servo side only what a
+real system would have:
+
+* a :class:`~finepose.robot.SimulatedRobot` whose controller knows the nominal model;
+* a :class:`~finepose.tracking.Tracker` built on the *estimated* rig (the true one with a
+  calibration error) and on the *scanned* reference markers (true ones plus scan error);
+* ``T_base_rig`` and ``T_flange_sample`` *estimated* by running the robot-world/hand-eye
+  calibration in the twin (:meth:`Scene.calibrate`: robot to N poses, the tracker measures,
+  :func:`~finepose.calibration.solve_axyb`).
+
+Truth is reached only through methods named ``true_*``; the experiments use them to score.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import FileFormatError, InputError, TrackingError
+from ..geometry import (
+    apply,
+    chordal_mean,
+    invert,
+    matrix_from_rotvec,
+    transform_from,
+    transform_from_rotvec,
+)
+from ..utils import as_rng
+
+__all__ = ["Scene", "SceneConfig", "load_scene_config", "default_scene_path", "facing_rotation"]
+
+RIGS = {"two-camera": "seed000-pair", "six-camera": "six-camera"}
+
+_DEFAULTS = {
+    "scene": {"name": "stress-spec", "seed": 0},
+    "robot": {"preset": "tx2-60l", "errors": "default", "error_scale": 1.0, "payload_kg": 1.5,
+              "payload_com_mm": [0.0, 0.0, 60.0], "max_translation_step_mm": 200.0},
+    "rig": {"preset": "two-camera", "calibration_error": "default", "workspace_centre_base_mm": [550.0, 0.0, 450.0]},
+    "sample": {"size_mm": [100.0, 75.0, 10.0], "markers": 20, "side_fraction": 0.15,
+               "diameter_range_mm": [0.5, 4.0], "min_separation_mm": 6.0, "scan_error_um": 8.0,
+               "flange_offset_mm": [0.0, 0.0, 80.0], "flange_rotvec_deg": [0.0, 0.0, 10.0],
+               "target_mm": [0.0, 0.0, 5.0]},
+    "tracker": {"tolerance_um": 60.0, "frames": 1},
+    "laser_tracker": {"model": "laser-tracker", "distance_m": 2.0},
+    "calibration": {"poses": 20, "rotation_deg": 20.0, "translation_mm": 40.0, "frames": 4,
+                    "cad_error_mm": 3.0, "cad_error_deg": 1.0},
+}
+
+
+def default_scene_path() -> Path:
+    """Path of the shipped default scene file (``stress-spec.toml``)."""
+    return Path(str(resources.files("finepose") / "scenes" / "stress-spec.toml"))
+
+
+def _merge(defaults: dict, given: dict, where: str) -> dict:
+    out = {}
+    for section, keys in defaults.items():
+        sec = dict(keys)
+        user = given.get(section, {})
+        if not isinstance(user, dict):
+            raise FileFormatError(f"{where}: [{section}] must be a table")
+        for k, v in user.items():
+            if k not in keys:
+                raise FileFormatError(
+                    f"{where}: unknown key {section}.{k}. Valid keys: " + ", ".join(sorted(keys))
+                )
+            default = keys[k]
+            if isinstance(default, list):
+                if not isinstance(v, list) or len(v) != len(default) or not all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) for x in v
+                ):
+                    raise FileFormatError(f"{where}: {section}.{k} must be a list of {len(default)} numbers, got {v!r}")
+                v = [float(x) for x in v]
+            elif isinstance(default, bool) or isinstance(default, str):
+                if not isinstance(v, type(default)):
+                    raise FileFormatError(f"{where}: {section}.{k} must be a {type(default).__name__}, got {v!r}")
+            elif isinstance(default, (int, float)):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                    raise FileFormatError(f"{where}: {section}.{k} must be a number, got {v!r}")
+                v = type(default)(v) if isinstance(default, int) and float(v).is_integer() else float(v)
+            sec[k] = v
+        out[section] = sec
+    for section in given:
+        if section not in defaults:
+            raise FileFormatError(f"{where}: unknown section [{section}]. Valid sections: " + ", ".join(defaults))
+    return out
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Validated scene settings (the TOML file's tables, defaults filled in)."""
+
+    data: dict
+    source: str
+
+    def __getitem__(self, section: str) -> dict:
+        return self.data[section]
+
+
+def load_scene_config(path=None, *, overrides: dict | None = None) -> SceneConfig:
+    """Read and validate a scene TOML file (default: the shipped ``stress-spec.toml``).
+
+    Unknown sections or keys, wrong types and out-of-range values raise
+    :class:`FileFormatError` naming the key.
+    """
+    p = default_scene_path() if path is None else Path(path)
+    try:
+        given = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise FileFormatError(f"scene file {p}: not valid TOML: {exc}") from None
+    for section, keys in (overrides or {}).items():
+        given.setdefault(section, {}).update(keys)
+    data = _merge(_DEFAULTS, given, f"scene file {p}")
+    _check_ranges(data, f"scene file {p}")
+    return SceneConfig(data=data, source=str(p))
+
+
+def _check_ranges(d: dict, where: str) -> None:
+    def need(cond, key, what):
+        if not cond:
+            raise FileFormatError(f"{where}: {key} {what}")
+
+    need(d["rig"]["preset"] in RIGS, "rig.preset", f"must be one of {', '.join(RIGS)}, got {d['rig']['preset']!r}")
+    need(d["rig"]["calibration_error"] in ("default", "none"), "rig.calibration_error", "must be 'default' or 'none'")
+    need(d["robot"]["errors"] in ("default", "ideal"), "robot.errors", "must be 'default' or 'ideal'")
+    need(d["robot"]["error_scale"] >= 0, "robot.error_scale", "must be >= 0")
+    need(d["robot"]["payload_kg"] >= 0, "robot.payload_kg", "must be >= 0")
+    need(3 <= int(d["sample"]["markers"]) <= 200, "sample.markers", "must be between 3 and 200")
+    lo, hi = d["sample"]["diameter_range_mm"]
+    need(0 < lo <= hi, "sample.diameter_range_mm", "must be 0 < min <= max")
+    need(min(d["sample"]["size_mm"]) > 0, "sample.size_mm", "must be positive")
+    need(d["sample"]["scan_error_um"] >= 0, "sample.scan_error_um", "must be >= 0")
+    need(d["tracker"]["tolerance_um"] > 0, "tracker.tolerance_um", "must be > 0")
+    need(int(d["tracker"]["frames"]) >= 1, "tracker.frames", "must be >= 1")
+    need(int(d["calibration"]["poses"]) >= 3, "calibration.poses", "must be >= 3")
+    need(int(d["calibration"]["frames"]) >= 1, "calibration.frames", "must be >= 1")
+
+
+def facing_rotation(rig) -> np.ndarray:
+    """Rotation ``R_rig_sample`` that turns the sample's +z (marker side) towards the cameras.
+
+    The facing direction is the mean unit vector from the rig origin to the camera centres;
+    the sample's x axis stays as close to the rig's x axis as possible.
+    """
+    c = rig.centres
+    f = np.sum(c / np.linalg.norm(c, axis=1, keepdims=True), axis=0)
+    f /= np.linalg.norm(f)
+    x = np.array([1.0, 0.0, 0.0]) - f[0] * f
+    if np.linalg.norm(x) < 1e-6:
+        x = np.array([0.0, 1.0, 0.0]) - f[1] * f
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(f, x), f])
+
+
+class Scene:
+    """The digital twin of one set-up. See the module docstring.
+
+    Parameters
+    ----------
+    config : SceneConfig or path, optional
+        Default: the shipped ``stress-spec.toml``.
+    rig : {"two-camera", "six-camera"}, optional
+        Overrides ``rig.preset``.
+    seed : int, optional
+        Overrides ``scene.seed``: draws the world (arm errors, calibration error, layout, scan error).
+    """
+
+    def __init__(self, config=None, *, rig: str | None = None, seed: int | None = None):
+        from ..camera.rig import CameraRig
+        from ..camera.simulate import CalibrationError, DetectionNoise, perturb_rig
+        from ..robot import ErrorModel, SimulatedRobot, preset
+        from ..sim.layouts import plate_layout
+        from ..sim.sensors import sensor_model
+        from ..tracking import Tracker
+
+        cfg = config if isinstance(config, SceneConfig) else load_scene_config(config)
+        if rig is not None:
+            if rig not in RIGS:
+                raise InputError(f"Unknown rig {rig!r}. Choose from: " + ", ".join(repr(r) for r in RIGS))
+            cfg = SceneConfig(data={**cfg.data, "rig": {**cfg["rig"], "preset": rig}}, source=cfg.source)
+        self.config = cfg
+        self.seed = int(cfg["scene"]["seed"] if seed is None else seed)
+        self.rig_name = cfg["rig"]["preset"]
+        world = np.random.default_rng([self.seed, 17])
+        self._rng = np.random.default_rng([self.seed, 23])  # measurement noise, robot noise
+
+        # --- sample: true markers and their scan
+        s = cfg["sample"]
+        size = np.array(s["size_mm"]) * 1e-3
+        P, N = plate_layout(int(s["markers"]), size=size, side_fraction=float(s["side_fraction"]),
+                            min_separation=float(s["min_separation_mm"]) * 1e-3, rng=world)
+        lo, hi = np.array(s["diameter_range_mm"]) * 1e-3
+        self.P_sample_true = P
+        self.normals_sample = N
+        self.diameters = np.exp(world.uniform(np.log(lo), np.log(hi), P.shape[0]))
+        scan = float(s["scan_error_um"]) * 1e-6
+        self.scan_error_m = scan
+        self.P_sample_ref = P + world.normal(scale=scan / np.sqrt(3.0), size=P.shape)
+        self.sample_size = size
+        self.p_target_sample = np.array(s["target_mm"]) * 1e-3
+        self.T_flange_sample_true = transform_from_rotvec(np.radians(s["flange_rotvec_deg"]),
+                                                          np.array(s["flange_offset_mm"]) * 1e-3)
+
+        # --- cameras
+        self.rig_true = CameraRig.preset(RIGS[self.rig_name])
+        if cfg["rig"]["calibration_error"] == "default":
+            self.calibration_error = CalibrationError()
+        else:
+            self.calibration_error = CalibrationError.none()
+        self.rig_est = perturb_rig(self.rig_true, self.calibration_error, rng=world)
+        self.detection_noise = DetectionNoise()
+        self.R_rig_sample_facing = facing_rotation(self.rig_true)
+        # Rig placement: the sample faces base +x, the workspace centre where the config says.
+        R0 = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # rig z -> base x
+        z_rig = np.array([0.0, 0.0, 1.0])
+        f = self.R_rig_sample_facing[:, 2]
+        Q = _rotation_taking(f, z_rig)
+        self.T_base_rig_true = transform_from(R0 @ Q, np.array(cfg["rig"]["workspace_centre_base_mm"]) * 1e-3)
+
+        # --- robot
+        r = cfg["robot"]
+        arm = preset(r["preset"])
+        errors = ErrorModel.ideal(arm) if r["errors"] == "ideal" else ErrorModel.sample(
+            arm, rng=world, scale=float(r["error_scale"]))
+        T0 = self.T_base_rig_true @ self.desired_pose(np.zeros(3)) @ invert(self.T_flange_sample_true)
+        q0 = arm.inverse_nearest(T0, arm.home)
+        if not np.all(np.isfinite(q0)):
+            raise InputError("scene: the robot cannot reach the workspace centre; move rig.workspace_centre_base_mm")
+        self.robot = SimulatedRobot(arm, errors=errors, rng=self._rng, q0=q0, payload_kg=float(r["payload_kg"]),
+                                    payload_com=np.array(r["payload_com_mm"]) * 1e-3,
+                                    max_translation_step=float(r["max_translation_step_mm"]) * 1e-3)
+
+        # --- tracker (servo side: estimated rig, scanned markers)
+        t = cfg["tracker"]
+        self.tolerance = float(t["tolerance_um"]) * 1e-6
+        self.frames = int(t["frames"])
+        self.tracker = Tracker(self.rig_est, self.P_sample_ref, normals=self.normals_sample,
+                               tolerance=self.tolerance, reference_sigma_m=scan / np.sqrt(3.0))
+        self.occluders = ()
+
+        # --- laser tracker (ground truth instrument, seed 000 §3.1)
+        lt = cfg["laser_tracker"]
+        self.laser_tracker = sensor_model(lt["model"])
+        d = float(lt["distance_m"])
+        self.T_tracker_rig = transform_from(np.eye(3), np.array([0.0, -0.3, d]))
+
+        # --- the instrument: its gauge-volume centre is the rig origin (where the cameras look)
+        self.gauge_volume_rig = np.zeros(3)
+        self.R_rig_sample_des_true = self.R_rig_sample_facing
+
+        # --- servo-side calibration results (filled by calibrate() and calibrate_gauge_volume())
+        self.T_rig_sample_gauge: np.ndarray | None = None
+        self.T_base_rig_est: np.ndarray | None = None
+        self.T_flange_sample_est: np.ndarray | None = None
+        self.calibration_info = None
+
+    # ------------------------------------------------------------------ poses
+    def desired_pose(self, target_rig) -> np.ndarray:
+        """``T_rig_sample`` that puts the target point at ``target_rig`` (3,) m, facing the cameras."""
+        R = self.R_rig_sample_facing
+        return transform_from(R, np.asarray(target_rig, dtype=float) - R @ self.p_target_sample)
+
+    # ------------------------------------------------------------------ truth (scoring only)
+    def true_T_rig_sample(self) -> np.ndarray:
+        """The sample's true pose in the true rig frame (simulator only)."""
+        return invert(self.T_base_rig_true) @ self.robot.true_pose() @ self.T_flange_sample_true
+
+    def true_target_rig(self) -> np.ndarray:
+        """True position (3,) of the target point in the rig frame, metres."""
+        return apply(self.true_T_rig_sample(), self.p_target_sample)
+
+    def laser_tracker_target(self) -> np.ndarray:
+        """The laser tracker's reading of the target point, in the tracker frame (3,), metres."""
+        p_tr = apply(self.T_tracker_rig, self.true_target_rig())
+        return self.laser_tracker.measure(p_tr[None], self._rng)[0]
+
+    # ------------------------------------------------------------------ measurement (servo side)
+    def detect(self):
+        """Simulated detections of the sample at its current true pose (one frame per camera)."""
+        from ..camera.simulate import simulate_detections
+
+        T = self.true_T_rig_sample()
+        P_rig = apply(T, self.P_sample_true)
+        N_rig = self.normals_sample @ T[:3, :3].T
+        return simulate_detections(self.rig_true, P_rig, N_rig, self.diameters, rng=self._rng,
+                                   noise=self.detection_noise, occluders=self.occluders)
+
+    def measure(self, frames: int = 1):
+        """Measure the sample pose with the tracker, averaging ``frames`` camera frames.
+
+        Returns a :class:`finepose.servo.PoseMeasurement`; raises :class:`TrackingError` if
+        no frame gives a pose.
+        """
+        from ..servo import PoseMeasurement
+
+        poses, covs, counts = [], [], []
+        last_error = None
+        for _ in range(max(1, int(frames))):
+            try:
+                m = self.tracker.measure(self.detect().detections)
+            except TrackingError as exc:
+                last_error = exc
+                continue
+            poses.append(m.T_rig_sample)
+            covs.append(m.covariance)
+            counts.append(m.n_markers)
+        if not poses:
+            raise TrackingError(f"no frame gave a pose: {last_error}")
+        k = len(poses)
+        T = np.stack(poses)
+        R = chordal_mean(T[:, :3, :3]) if k > 1 else T[0, :3, :3]
+        t = T[:, :3, 3].mean(axis=0)
+        cov = np.mean(covs, axis=0) / k
+        return PoseMeasurement(transform_from(R, t), cov, int(min(counts)), k)
+
+    # ------------------------------------------------------------------ calibration in the twin
+    def calibrate(self, *, rng=None, method: str = "refine"):
+        """Robot-world/hand-eye calibration as on the real instrument (seed 000 §2.3.1).
+
+        The robot visits ``calibration.poses`` poses around the workspace centre, planned from
+        CAD-nominal transforms (the truth perturbed by ``cad_error``); at each the tracker
+        measures ``B_j = T_rig_sample`` and the controller reports ``A_j = T_base_flange``;
+        ``A_j X = Y B_j`` gives ``X = T_flange_sample`` and ``Y = T_base_rig``.
+        """
+        from ..calibration import solve_axyb
+
+        c = self.config["calibration"]
+        g = as_rng(self._rng if rng is None else rng)
+        cad_pos, cad_ang = float(c["cad_error_mm"]) * 1e-3, np.radians(float(c["cad_error_deg"]))
+        T_base_rig_cad = transform_from_rotvec(g.normal(scale=cad_ang / np.sqrt(3), size=3),
+                                               g.normal(scale=cad_pos / np.sqrt(3), size=3)) @ self.T_base_rig_true
+        T_flange_sample_cad = self.T_flange_sample_true @ transform_from_rotvec(
+            g.normal(scale=cad_ang / np.sqrt(3), size=3), g.normal(scale=cad_pos / np.sqrt(3), size=3))
+        n = int(c["poses"])
+        A, B = [], []
+        ang, tr = np.radians(float(c["rotation_deg"])), float(c["translation_mm"]) * 1e-3
+        for j in range(n):
+            axis = g.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            Rj = matrix_from_rotvec(axis * ang * g.uniform(0.5, 1.0))
+            Tj = self.desired_pose(g.uniform(-tr, tr, 3))
+            Tj = transform_from(Rj @ Tj[:3, :3], Tj[:3, 3])
+            self.robot.move_pose(T_base_rig_cad @ Tj @ invert(T_flange_sample_cad))
+            try:
+                m = self.measure(int(c["frames"]))
+            except TrackingError:
+                continue
+            A.append(self.robot.pose())
+            B.append(m.T_rig_sample)
+        if len(A) < 3:
+            raise TrackingError(f"calibration: only {len(A)} of {n} poses could be measured")
+        X, Y, info = solve_axyb(np.stack(A), np.stack(B), method=method)
+        self.T_flange_sample_est, self.T_base_rig_est, self.calibration_info = X, Y, info
+        return X, Y, info
+
+    def calibrate_gauge_volume(self, *, uncertainty_m: float = 0.0, frames: int = 8, rng=None) -> np.ndarray:
+        """Find the gauge volume in the tracker's (estimated) rig frame: ``T_rig_sample`` at the target.
+
+        As on the instrument: the sample is brought near the gauge-volume centre, an
+        independent alignment (neutron entry scans or a theodolite; here the truth plus
+        ``uncertainty_m`` of isotropic error per axis) gives its offset from the centre, and
+        the tracker measures it. The desired pose of the target point at the gauge volume is
+        the measured pose shifted by that offset. Servo targets are then defined relative to
+        this pose, so tracker errors common to the calibration and the servo cancel, as they do
+        on the real instrument.
+        """
+        g = as_rng(self._rng if rng is None else rng)
+        self.move_home()
+        m = self.measure(frames)
+        T_true = self.true_T_rig_sample()
+        p_true = apply(T_true, self.p_target_sample)
+        offset = self.gauge_volume_rig - p_true + g.normal(scale=uncertainty_m, size=3)
+        # Orientation: the desired orientation relative to the beam, seen through the tracker.
+        R_des = m.T_rig_sample[:3, :3] @ T_true[:3, :3].T @ self.R_rig_sample_des_true
+        p_meas = apply(m.T_rig_sample, self.p_target_sample)
+        self.T_rig_sample_gauge = transform_from(R_des, p_meas + offset - R_des @ self.p_target_sample)
+        return self.T_rig_sample_gauge
+
+    def desired_from_gauge(self, offset_rig) -> np.ndarray:
+        """Desired ``T_rig_sample`` (tracker frame) that puts the target point ``offset_rig`` (3,) m
+        from the gauge-volume centre; needs :meth:`calibrate_gauge_volume`."""
+        if self.T_rig_sample_gauge is None:
+            raise InputError("calibrate_gauge_volume() must run before targets relative to the gauge volume")
+        T = self.T_rig_sample_gauge.copy()
+        T[:3, 3] += np.asarray(offset_rig, dtype=float)
+        return T
+
+    def true_error(self, offset_rig):
+        """True position error (m) and angle error (rad) of the target point against the gauge
+        volume centre + ``offset_rig``, and the true orientation wanted there."""
+        from ..geometry import rotation_angle_between
+
+        T = self.true_T_rig_sample()
+        p = apply(T, self.p_target_sample)
+        e = float(np.linalg.norm(p - (self.gauge_volume_rig + np.asarray(offset_rig, dtype=float))))
+        a = float(rotation_angle_between(T[:3, :3], self.R_rig_sample_des_true))
+        return e, a
+
+    def move_home(self) -> None:
+        """Move to the workspace centre (nominal command from the calibrated transforms, if any)."""
+        T_base_rig = self.T_base_rig_est if self.T_base_rig_est is not None else self.T_base_rig_true
+        X = self.T_flange_sample_est if self.T_flange_sample_est is not None else self.T_flange_sample_true
+        self.robot.move_pose(T_base_rig @ self.desired_pose(np.zeros(3)) @ invert(X))
+
+
+def _rotation_taking(a, b) -> np.ndarray:
+    """Smallest rotation taking unit vector ``a`` to unit vector ``b``."""
+    a = np.asarray(a, float) / np.linalg.norm(a)
+    b = np.asarray(b, float) / np.linalg.norm(b)
+    v = np.cross(a, b)
+    s, c = np.linalg.norm(v), float(a @ b)
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        axis = np.cross(a, [1.0, 0.0, 0.0])
+        if np.linalg.norm(axis) < 1e-6:
+            axis = np.cross(a, [0.0, 1.0, 0.0])
+        return matrix_from_rotvec(axis / np.linalg.norm(axis) * np.pi)
+    return matrix_from_rotvec(v / s * np.arctan2(s, c))
