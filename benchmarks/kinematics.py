@@ -5,7 +5,11 @@ The baseline is what a generic optimisation-based solver does (SScanSS 2's IK, f
 nominal seed (the arm's home joints), bounded by the joint limits; it returns one solution per
 pose, or none when it does not converge. Both run in this process on one core.
 
-    python benchmarks/kinematics.py [--quick] [--arm tx2-60l]
+    python benchmarks/kinematics.py [--quick] [--arm tx2-60l] [--error-model]
+
+``--error-model`` also prints what the default error model gives on every preset (the numbers
+quoted in docs/robot.md): absolute position/orientation error over poses uniform in the joint
+ranges, each source alone, and the ISO 9283 repeatability measured on the simulator.
 """
 
 from __future__ import annotations
@@ -57,12 +61,74 @@ def time_best(fn, repeats: int) -> float:
     return best
 
 
+def error_model_table(n_arms: int, n_poses: int) -> None:
+    """Absolute error and repeatability of the default error model, measured, per preset."""
+    from finepose.robot import ErrorModel, SimulatedRobot, preset_names
+
+    zero = dict(joint_offsets=np.zeros(6), link_errors=np.zeros((6, 6)), compliance=np.zeros(6), backlash=np.zeros(6))
+    print(f"default ErrorModel, {n_arms} sampled arms x {n_poses} poses uniform in the joint ranges")
+    print(f"{'arm':<16} {'mean mm':>8} {'median':>8} {'p95':>7} {'angle deg':>9} | {'offsets':>7} {'links':>6} "
+          f"{'gravity':>7} {'backlash':>8} | {'ISO RP mm':>9}")
+    for name in preset_names():
+        arm = preset(name)
+        q = np.random.default_rng(0).uniform(arm.limits[:, 0], arm.limits[:, 1], (n_poses, 6))
+        T = arm.forward(q)
+        stats, parts = [], {k: [] for k in zero}
+        for seed in range(n_arms):
+            em = ErrorModel.sample(arm, rng=seed)
+            Tt = em.true_forward(q, approach=np.ones(6))
+            e = np.linalg.norm(Tt[:, :3, 3] - T[:, :3, 3], axis=1)
+            ang = np.degrees(np.median(rotation_angle_between(Tt, T)))
+            stats.append((e.mean(), np.median(e), np.percentile(e, 95), ang))
+            for key in zero:
+                only = em.replace(**{k: v for k, v in zero.items() if k != key})
+                Tk = only.true_forward(q, approach=np.ones(6))
+                parts[key].append(np.mean(np.linalg.norm(Tk[:, :3, 3] - T[:, :3, 3], axis=1)))
+        s = np.median(np.array(stats), axis=0)
+        # ISO 9283 RP: 5 poses around home (160 mm cube diagonal plane), 30 unidirectional cycles.
+        robot = SimulatedRobot(arm, rng=1)
+        T0 = arm.forward(arm.home)
+        rps = []
+        for d in ([0, 0, 0], [0.08, 0.08, 0.08], [0.08, -0.08, -0.08], [-0.08, -0.08, 0.08], [-0.08, 0.08, -0.08]):
+            Tp = T0.copy()
+            Tp[:3, 3] += d
+            Ts = Tp.copy()
+            Ts[:3, 3] += [0, 0, 0.05]
+            P = []
+            for _ in range(30):
+                robot.move_pose(Ts)
+                robot.move_pose(Tp)
+                P.append(robot.true_pose()[:3, 3])
+            ell = np.linalg.norm(np.array(P) - np.mean(P, axis=0), axis=1)
+            rps.append(ell.mean() + 3 * ell.std(ddof=1))
+        pm = {k: np.median(v) * 1e3 for k, v in parts.items()}
+        print(f"{name:<16} {s[0] * 1e3:>8.3f} {s[1] * 1e3:>8.3f} {s[2] * 1e3:>7.3f} {s[3]:>9.4f} | "
+              f"{pm['joint_offsets']:>7.3f} {pm['link_errors']:>6.3f} {pm['compliance']:>7.3f} "
+              f"{pm['backlash']:>8.3f} | "
+              f"{np.mean(rps) * 1e3:>9.4f}")
+    arm = preset("lwr4-j3-locked")
+    q = np.random.default_rng(0).uniform(arm.limits[:, 0], arm.limits[:, 1], (n_poses, 6))
+    T = arm.forward(q)
+    for scale in (1.0, 6.0):
+        pe, ae = [], []
+        for seed in range(n_arms):
+            Tt = ErrorModel.sample(arm, rng=seed, scale=scale).true_forward(q, approach=np.ones(6))
+            pe.append(np.median(np.linalg.norm(Tt[:, :3, 3] - T[:, :3, 3], axis=1)))
+            ae.append(np.degrees(np.median(rotation_angle_between(Tt, T))))
+        print(f"lwr4-j3-locked scale={scale:g}: median position error {np.median(pe) * 1e3:.3f} mm, "
+              f"median angle error {np.median(ae):.3f} deg (seed 001 Table 1 A-sim: 9.128 mm, 0.952 deg)")
+    print()
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer poses (CI smoke run)")
     ap.add_argument("--arm", default="tx2-60l", help="preset (default tx2-60l)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--error-model", action="store_true", help="also print the error-model table")
     args = ap.parse_args(argv)
+    if args.error_model:
+        error_model_table(5 if args.quick else 20, 300 if args.quick else 2000)
 
     arm = preset(args.arm)
     rng = np.random.default_rng(args.seed)

@@ -4,7 +4,7 @@ Given the 2D centres every camera saw, decide which detections are the same
 marker. The method works over all views at once:
 
 1. **Pair candidates.** For every camera pair ``(i, j)`` and detections ``a, b``
-   the symmetric epipolar distance (HZ Eq. (9.12), ``x_jᵀ E x_i = 0`` on
+   the symmetric epipolar distance (Hartley & Zisserman 2004, ch. 9: ``x_jᵀ E x_i = 0`` on
    undistorted normalised coordinates, converted to pixels with each camera's
    focal length) must be below ``max_epipolar_px``; the closest points of the two
    rays must lie in front of both cameras (and inside ``workspace`` if given);

@@ -23,7 +23,7 @@ radius ``r``) by one camera:
 Ellipse centre (exact): a point on the circle is ``X = M (a, b, 1)ᵀ`` with
 ``M = [r e1, r e2, c]`` (``e1, e2`` spanning the circle plane, camera frame),
 ``a² + b² = 1``, i.e. the conic ``C0 = diag(1, 1, -1)``. Its image is the conic
-``C = M⁻ᵀ C0 M⁻¹`` (Hartley & Zisserman 2004, Result 2.13 / Eq. (2.6)), whose
+``C = M⁻ᵀ C0 M⁻¹`` (Hartley & Zisserman 2004, Result 2.13), whose
 centre is the pole of the line at infinity, ``C⁻¹ (0, 0, 1)ᵀ = M C0⁻¹ Mᵀ (0, 0, 1)ᵀ
 = r² (e1 e1_z + e2 e2_z) - c c_z``.
 """

@@ -4,8 +4,8 @@ For a point ``X`` (rig frame) seen by cameras ``c`` with centre covariances
 ``Σ_c`` (px²), the estimate minimises ``Σ_c r_cᵀ Σ_c⁻¹ r_c`` with
 ``r_c = uv_c - π_c(R_c X + t_c)``. To first order its covariance is
 ``(Σ_c J_cᵀ Σ_c⁻¹ J_c)⁻¹`` with ``J_c = ∂π_c/∂X`` (Hartley & Zisserman 2004,
-*Multiple View Geometry*, 2nd ed., Result 5.12 / Eq. (5.10): backward propagation
-of covariance). The linear start is HZ section 12.2 (homogeneous DLT) on
+*Multiple View Geometry*, 2nd ed., section 5.2: backward propagation of
+covariance). The linear start is HZ section 12.2 (homogeneous DLT) on
 undistorted normalised coordinates; ``two_view_optimal`` is Hartley & Sturm's
 optimal two-view method (HZ Algorithm 12.1, via ``cv2.correctMatches``).
 """
@@ -260,7 +260,7 @@ def triangulate(
             reasons[k] = f"{REASON_PARALLEL} (largest angle between rays {np.rad2deg(ang[idx == k][0]):.3g}° < {np.rad2deg(min_ray_angle_rad):.3g}°)"
         X[live] = X_dlt
         live[idx[parallel]] = False
-        # Points behind a camera at the linear solution (HZ 12.2 gives the sign via w).
+        # Points behind a camera at the linear solution.
         if np.any(live):
             d0 = np.einsum("cij,mj->mci", rig.T_cam_rig[:, :3, :3], X[live]) + rig.T_cam_rig[None, :, :3, 3]
             behind = ((d0[..., 2] <= 0) & mask[live]).any(axis=1)

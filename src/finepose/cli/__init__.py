@@ -22,6 +22,7 @@ _COMMAND_MODULES = [
     "finepose.cli.rrbc_cmd",
     "finepose.cli.metrics_cmd",
     "finepose.cli.robot_cmd",
+    "finepose.cli.camera_cmd",
 ]
 
 

@@ -1,92 +1,94 @@
-"""``finepose demo``: the main job, run end to end in the digital twin."""
+"""``finepose demo``: the main job, end to end in the digital twin (seed 000's cube test)."""
 
 from __future__ import annotations
 
 import json
+import sys
+import time
+from pathlib import Path
 
-import numpy as np
-
-from .. import __version__
 from ..errors import InputError
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "demo",
-        help="run the digital-twin demonstration and print a summary",
+        help="run the visual-servoing cube test in the digital twin and write a report",
         description=(
-            "Run finepose end to end in the digital twin. Today this is the registration study: a "
-            "simulated 100 x 75 x 10 mm plate with an irregular marker layout is measured from random "
-            "poses with missing markers, spurious points and point noise; every measurement is "
-            "registered without known correspondences and compared with the truth."
+            "Build the STRESS-SPEC digital twin, calibrate it (robot-world/hand-eye, gauge volume), "
+            "run seed 000's cube test (10-40 mm cubes, centre and 8 corners) with three controllers "
+            "(open loop, the paper's Eq. 3 loop, finepose) and ISO 9283 accuracy/repeatability, print a "
+            "summary and write results.json, report.html and the figures into --out."
         ),
     )
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--quick", action="store_true", help="fewer trials")
-    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--out", default="finepose-demo", metavar="DIR", help="output folder (default finepose-demo)")
+    p.add_argument("--rig", choices=("two-camera", "six-camera"), default="two-camera", help="camera rig")
+    p.add_argument("--quick", action="store_true", help="10 and 40 mm cubes and 3 ISO cycles only")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated world (default 0)")
+    p.add_argument("--scene", default=None, metavar="TOML", help="scene file (default: the shipped stress-spec.toml)")
+    p.add_argument("--json", action="store_true", help="print results.json to stdout instead of the table")
+    p.add_argument("--no-report", action="store_true", help="write results.json only (no figures, no HTML)")
     p.set_defaults(func=_demo)
 
 
+class _Progress:
+    """A one-line progress bar on stderr (silent when stderr is not a terminal and --json is used)."""
+
+    def __init__(self, total: int, *, enabled: bool):
+        self.total, self.done, self.enabled = max(total, 1), 0, enabled
+        self.t0 = time.perf_counter()
+
+    def __call__(self) -> None:
+        self.done += 1
+        if not self.enabled:
+            return
+        frac = min(self.done / self.total, 1.0)
+        bar = "#" * int(30 * frac)
+        elapsed = time.perf_counter() - self.t0
+        sys.stderr.write(f"\r  [{bar:<30}] {100 * frac:3.0f} %  {elapsed:5.1f} s")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
 def _demo(args) -> int:
-    from ..errors import AmbiguousRegistrationError, RegistrationError
-    from ..geometry import apply, rotation_angle_between, transform_from_rotvec
-    from ..registration import register_markers
-    from ..sample.layout import layout_quality
-    from ..sample.tre import predicted_tre_fw
-    from ..sim.layouts import observe_points, plate_layout
+    from ..experiments.iso_cube import demo_work_units, run_demo
+    from ..report.servo_report import summary_rows, write_demo_figures, write_demo_report
 
     if args.seed < 0:
-        raise InputError(f"--seed must be non-negative, got {args.seed}")
-    rng = np.random.default_rng(args.seed)
-    tol, noise = 5e-5, 1.5e-5
-    trials = 50 if args.quick else 500
-    P, _ = plate_layout(15, rng=rng)
-    rep = layout_quality(P, tol)
-    rows = []
-    for n_spurious in (0, 3, 8):
-        ok = amb = fail = 0
-        errs, preds, angs = [], [], []
-        for _ in range(trials):
-            T = transform_from_rotvec(rng.normal(size=3), rng.uniform(-0.05, 0.05, 3) + [0, 0, 1.0])
-            Q, truth = observe_points(P, T, missing=0.3, n_spurious=n_spurious, noise=noise, rng=rng)
-            try:
-                r = register_markers(P, Q, tol)
-            except AmbiguousRegistrationError:
-                amb += 1
-                continue
-            except RegistrationError:
-                fail += 1
-                continue
-            true = {i: int(k) for i, k in enumerate(truth) if k >= 0}
-            ok += {int(i): int(k) for i, k in r.pairs} == true
-            centre = P.mean(axis=0, keepdims=True)
-            errs.append(float(np.linalg.norm(apply(r.T_ref_meas @ T, centre) - centre)))
-            angs.append(float(np.degrees(rotation_angle_between(r.T_ref_meas @ T, np.eye(4)))))
-            preds.append(float(predicted_tre_fw(P[r.pairs[:, 1]], centre, noise)[0]))
-        rows.append(
-            {
-                "spurious_points": n_spurious,
-                "trials": trials,
-                "correct": ok,
-                "ambiguous": amb,
-                "failed": fail,
-                "rms_error_um": float(np.sqrt(np.mean(np.square(errs))) * 1e6) if errs else None,
-                "predicted_rms_error_um": float(np.sqrt(np.mean(np.square(preds))) * 1e6) if preds else None,
-                "rms_angle_error_deg": float(np.sqrt(np.mean(np.square(angs)))) if angs else None,
-            }
-        )
-    result = {"finepose_version": __version__, "seed": args.seed, "study": "registration",
-              "layout": rep.to_dict(), "rows": rows}
+        raise InputError(f"--seed must be a non-negative integer, got {args.seed}")
+    if args.scene is not None and not Path(args.scene).is_file():
+        raise InputError(f"--scene {args.scene}: no such file")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: exists and is not a folder")
+    progress = _Progress(demo_work_units(args.quick), enabled=not args.json and sys.stderr.isatty())
+    if not args.json:
+        print(f"finepose demo: {args.rig} rig, seed {args.seed}{' (quick)' if args.quick else ''} -> {out}/")
+    try:
+        results = run_demo(rig=args.rig, seed=args.seed, quick=args.quick, scene_path=args.scene, progress=progress)
+    finally:
+        progress.close()
+    out.mkdir(parents=True, exist_ok=True)
+    results["command"] = " ".join(["finepose"] + sys.argv[1:])
+    (out / "results.json").write_text(json.dumps(results, indent=1), encoding="utf-8")
+    if not args.no_report:
+        figs = write_demo_figures(results, out)
+        write_demo_report(results, out, figs)
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(json.dumps(results, indent=1))
         return 0
-    print(f"finepose {__version__} demo (seed {args.seed}): registration of a simulated 100 x 75 x 10 mm plate")
-    print(f"  15 markers, 30 % missing, point noise {noise * 1e6:.0f} um RMS, tolerance {tol * 1e6:.0f} um; "
-          f"layout {'OK' if rep.ok else 'NEEDS ATTENTION'} (largest ambiguous subset: "
-          f"{rep.largest_ambiguous_size} markers)")
-    print(f"  {'spurious':>8} {'trials':>6} {'correct':>8} {'ambig.':>6} {'failed':>6} "
-          f"{'centre err um':>13} {'predicted um':>12} {'angle deg':>10}")
-    for r in rows:
-        print(f"  {r['spurious_points']:>8} {r['trials']:>6} {r['correct']:>8} {r['ambiguous']:>6} {r['failed']:>6} "
-              f"{r['rms_error_um']:>13.2f} {r['predicted_rms_error_um']:>12.2f} {r['rms_angle_error_deg']:>10.5f}")
+    print(f"{'controller':<10} {'cube':>5} {'mean um':>8} {'max um':>8} {'mean deg':>9} {'converged':>9} "
+          f"{'<=1 corr.':>9} {'max steps':>9} {'tracker um':>10}")
+    for r in summary_rows(results):
+        print(f"{r['controller']:<10} {r['edge_mm']:>3.0f}mm {r['mean_error_um']:>8.1f} {r['max_error_um']:>8.1f} "
+              f"{r['mean_angle_error_deg']:>9.4f} {100 * r['converged_fraction']:>8.0f}% "
+              f"{100 * r['within_one_correction']:>8.0f}% {r['max_steps']:>9d} {r['mean_tracker_error_um']:>10.1f}")
+    for k, v in results["iso9283"].items():
+        print(f"ISO 9283 {k:<10} AP_P {v['AP_um']:6.1f} um   RP_l {v['RP_um']:6.1f} um  (worst of P1-P5, "
+              f"{v['cycles']} cycles, {v['edge_mm']:.0f} mm cube)")
+    print(f"done in {results['elapsed_s']:.1f} s; wrote {out / 'results.json'}"
+          + ("" if args.no_report else f", {out / 'report.html'} and the figures"))
     return 0

@@ -23,9 +23,10 @@ import numpy as np
 
 from .. import __version__
 from ..errors import FineposeError, InputError
-from ..geometry import apply
+from ..geometry import apply, invert
 from ..metrics.iso9283 import iso_cube_points, pose_accuracy, pose_repeatability, seed000_cube_points
 from ..servo import ServoConfig, initial_command, servo_to
+from ..servo.error_model import LocalErrorModel
 
 __all__ = ["CONTROLLERS", "run_cube_test", "run_iso9283", "run_demo", "distance_deviation_table"]
 
@@ -58,7 +59,7 @@ def _config(controller: str, tolerance_pos: float, tolerance_ang: float) -> Serv
     return ServoConfig(tolerance_pos=tolerance_pos, tolerance_ang=tolerance_ang)
 
 
-def _reach(scene, controller: str, offset, *, tolerance_pos: float, tolerance_ang: float) -> dict:
+def _reach(scene, controller: str, offset, *, tolerance_pos: float, tolerance_ang: float, error_model=None) -> dict:
     """Bring the target point to ``gauge volume + offset`` with one controller; score it."""
     T_des = scene.desired_from_gauge(offset)
     probe = _Probe(scene, np.asarray(offset, float), [], [], T_des)
@@ -72,7 +73,7 @@ def _reach(scene, controller: str, offset, *, tolerance_pos: float, tolerance_an
     else:
         res = servo_to(scene.robot, probe, T_des, T_base_rig=scene.T_base_rig_est,
                        T_flange_sample=scene.T_flange_sample_est, p_target_sample=scene.p_target_sample,
-                       config=_config(controller, tolerance_pos, tolerance_ang))
+                       config=_config(controller, tolerance_pos, tolerance_ang), error_model=error_model)
         status, steps, restarts = res.status, res.steps, res.restarts
     e, a = scene.true_error(offset)
     lt = scene.laser_tracker_target()
@@ -123,11 +124,13 @@ def run_cube_test(scene, *, edges_mm=CUBE_EDGES_MM, controllers=CONTROLLERS, tol
         if c not in CONTROLLERS:
             raise InputError(f"Unknown controller {c!r}. Choose from: " + ", ".join(repr(x) for x in CONTROLLERS))
         cubes = []
+        model = LocalErrorModel()  # finepose learns the arm's error over the whole test
         for edge in edges_mm:
             offsets = seed000_cube_points(np.zeros(3), edge * 1e-3)
             pts = []
             for i, off in enumerate(offsets):
-                r = _reach(scene, c, off, tolerance_pos=tolerance_pos, tolerance_ang=tolerance_ang)
+                r = _reach(scene, c, off, tolerance_pos=tolerance_pos, tolerance_ang=tolerance_ang,
+                           error_model=model)
                 r["index"] = i
                 pts.append(r)
                 if progress:
@@ -156,11 +159,12 @@ def run_iso9283(scene, *, edge_mm: float = 40.0, cycles: int = 30, controllers=(
     offsets = iso_cube_points(np.zeros(3), edge_mm * 1e-3)
     out = {}
     for c in controllers:
+        model = LocalErrorModel()
         attained = np.zeros((cycles, len(offsets), 3))
         lt = np.zeros_like(attained)
         for k in range(cycles):
             for j, off in enumerate(offsets):
-                _reach(scene, c, off, tolerance_pos=tolerance_pos, tolerance_ang=tolerance_ang)
+                _reach(scene, c, off, tolerance_pos=tolerance_pos, tolerance_ang=tolerance_ang, error_model=model)
                 attained[k, j] = scene.true_target_rig()
                 lt[k, j] = scene.laser_tracker_target()
                 if progress:
@@ -199,6 +203,7 @@ def run_demo(*, rig: str = "two-camera", seed: int = 0, quick: bool = False, sce
 
     return {
         "finepose_version": __version__,
+        "geometry": scene_geometry(scene),
         "scene": scene.config["scene"]["name"],
         "scene_file": scene.config.source,
         "rig": rig,
@@ -214,6 +219,30 @@ def run_demo(*, rig: str = "two-camera", seed: int = 0, quick: bool = False, sce
         "controllers": cubes,
         "iso9283": iso,
         "elapsed_s": time.perf_counter() - t0,
+    }
+
+
+def scene_geometry(scene) -> dict:
+    """Where things are, in the robot base frame (mm), for the 3D picture of the report."""
+    from ..robot.errors_model import _chain
+    from ..robot.kinematics import theta_from_joints
+
+    arm = scene.robot.arm
+    frames = _chain(arm, theta_from_joints(arm, scene.robot.joints()))
+    pts = [np.zeros(3)] + [F[:3, 3] for F in frames[1::2]]
+    T_base_sample = scene.robot.true_pose() @ scene.T_flange_sample_true
+    cams = []
+    for cam in scene.rig_true:
+        T_base_cam = scene.T_base_rig_true @ invert(cam.T_cam_rig)
+        cams.append({"name": cam.name, "centre_mm": (T_base_cam[:3, 3] * 1e3).tolist(),
+                     "axis": T_base_cam[:3, 2].tolist()})
+    T_base_tracker = scene.T_base_rig_true @ invert(scene.T_tracker_rig)
+    return {
+        "robot_points_mm": (np.array(pts) * 1e3).tolist(),
+        "markers_mm": (apply(T_base_sample, scene.P_sample_true) * 1e3).tolist(),
+        "cameras": cams,
+        "laser_tracker_mm": (T_base_tracker[:3, 3] * 1e3).tolist(),
+        "workspace_centre_mm": (scene.T_base_rig_true[:3, 3] * 1e3).tolist(),
     }
 
 

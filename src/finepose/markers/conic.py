@@ -129,6 +129,10 @@ class DualConicFit:
         Weighted RMS of the algebraic residuals.
     n : int
         Number of lines used.
+    sensitivity : (N, 5, 2) float or None
+        First-order derivative of ``params`` with respect to each input normal
+        (the unnormalised gradient), for noise propagation; zero rows for
+        zero-length normals.
     """
 
     dual: np.ndarray
@@ -138,6 +142,7 @@ class DualConicFit:
     params_cov: np.ndarray
     rms: float
     n: int
+    sensitivity: np.ndarray | None = None
 
 
 def dual_from_params(p) -> np.ndarray:
@@ -146,7 +151,7 @@ def dual_from_params(p) -> np.ndarray:
     return np.array([[a, b / 2, d / 2], [b / 2, c, e / 2], [d / 2, e / 2, 1.0]])
 
 
-def fit_dual_conic(points, normals, weights) -> DualConicFit:
+def fit_dual_conic(points, normals, weights, *, sensitivity: bool = False) -> DualConicFit:
     """Fit a dual conic to lines through ``points`` with normals ``normals`` (Ouellet & Hébert 2009, Eq. (9)).
 
     Parameters
@@ -159,6 +164,9 @@ def fit_dual_conic(points, normals, weights) -> DualConicFit:
         Line normals (image gradients); any length, they are normalised.
     weights : (N,) float
         Weights of the squared residuals (``|g|²`` in the paper).
+    sensitivity : bool
+        Also return ``d params / d normals`` assuming ``weights = |normals|²``
+        (differentiating the normal equations ``Σ w m (mᵀp - b) = 0`` row by row).
 
     Returns
     -------
@@ -201,7 +209,33 @@ def fit_dual_conic(points, normals, weights) -> DualConicFit:
     except np.linalg.LinAlgError:
         raise DegenerateError("dual-conic fit: degenerate dual conic") from None
     cov = inv * s2 * float(np.mean(w[ok]))
-    return DualConicFit(F, C, np.array([p[3] / 2, p[4] / 2]), p, cov, float(np.sqrt(s2)), int(m))
+    S = None
+    if sensitivity:
+        # δp = -G⁻¹ [w (m (∂e/∂l) + e ∂m/∂l) ∂l/∂g + m e ∂w/∂g] δg, with e = lᵀ F l, w = |g|².
+        wo, gk, xk = w[ok], g[ok], x[ok]
+        L = np.stack([l1, l2, l3], axis=1)  # (n, 3)
+        e = np.einsum("ni,ij,nj->n", L, F, L)
+        de_dl = 2.0 * L @ F  # (n, 3)
+        dm_dl = np.zeros((L.shape[0], 5, 3))
+        dm_dl[:, 0, 0] = 2 * l1
+        dm_dl[:, 1, 0], dm_dl[:, 1, 1] = l2, l1
+        dm_dl[:, 2, 1] = 2 * l2
+        dm_dl[:, 3, 0], dm_dl[:, 3, 2] = l3, l1
+        dm_dl[:, 4, 1], dm_dl[:, 4, 2] = l3, l2
+        m_rows = M / sw[:, None]
+        nh = np.stack([l1, l2], axis=1)
+        P_perp = (np.eye(2)[None] - nh[:, :, None] * nh[:, None, :]) / gn[ok][:, None, None]  # dĝ/dg
+        dl_dn = np.zeros((L.shape[0], 3, 2))
+        dl_dn[:, 0, 0] = 1.0
+        dl_dn[:, 1, 1] = 1.0
+        dl_dn[:, 2, :] = -xk
+        dl_dg = dl_dn @ P_perp  # (n, 3, 2)
+        inner = m_rows[:, :, None] * de_dl[:, None, :] + e[:, None, None] * dm_dl  # (n, 5, 3)
+        T = wo[:, None, None] * (inner @ dl_dg) + (m_rows * e[:, None])[:, :, None] * (2.0 * gk)[:, None, :]
+        Sk = -np.einsum("ij,njk->nik", inv, T)
+        S = np.zeros((n, 5, 2))
+        S[ok] = Sk
+    return DualConicFit(F, C, np.array([p[3] / 2, p[4] / 2]), p, cov, float(np.sqrt(s2)), int(m), S)
 
 
 def pencil_centre(C1, C2) -> np.ndarray:

@@ -97,7 +97,9 @@ class ErrorMagnitudes:
             if not np.isfinite(v) or v < 0:
                 raise InputError(f"ErrorMagnitudes.{k}: expected a finite non-negative number, got {v}")
         if self.repeatability_m is not None and (not np.isfinite(self.repeatability_m) or self.repeatability_m < 0):
-            raise InputError(f"ErrorMagnitudes.repeatability_m: expected >= 0 metres or None, got {self.repeatability_m}")
+            raise InputError(
+                f"ErrorMagnitudes.repeatability_m: expected >= 0 metres or None, got {self.repeatability_m}"
+            )
         for k in ("repeatability_lever_m", "thermal_tau_s"):
             v = getattr(self, k)
             if not np.isfinite(v) or v <= 0:
@@ -264,7 +266,8 @@ class ErrorModel:
         """
         qt = self.true_joints(q, approach=approach, payload_kg=payload_kg, payload_com=payload_com)
         th = qt * self.arm.signs - self.arm.offsets
-        grow = 1.0 + self.thermal_expansion_per_k * self.thermal_delta_k * (1.0 - np.exp(-float(time_s) / self.thermal_tau_s))
+        warm = 1.0 - np.exp(-float(time_s) / self.thermal_tau_s)
+        grow = 1.0 + self.thermal_expansion_per_k * self.thermal_delta_k * warm
         frames = _chain(self.arm, th, link_errors=self.link_errors, length_scale=grow)
         return frames[-1]
 

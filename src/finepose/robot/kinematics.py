@@ -126,7 +126,8 @@ class OPWArm:
         Centre of mass of each link in metres, in the frame just after joint ``i``
         (see ``docs/robot.md`` for where each frame sits).
     payload_kg : float
-        Rated (nominal) payload in kg; the default load of a simulated arm.
+        Default load in kg of a simulated arm (the datasheet's nominal payload for the Stäubli
+        presets).
     payload_com : (3,) float
         Payload centre of mass in the flange frame, metres.
     max_payload_kg : float
@@ -175,7 +176,8 @@ class OPWArm:
             try:
                 v = float(getattr(self, k))
             except (TypeError, ValueError):
-                raise InputError(f"arm {self.name!r}: OPW length {k} must be a number, got {getattr(self, k)!r}") from None
+                got = getattr(self, k)
+                raise InputError(f"arm {self.name!r}: OPW length {k} must be a number, got {got!r}") from None
             if not np.isfinite(v):
                 raise InputError(f"arm {self.name!r}: OPW length {k} must be finite, got {v}")
             set_(self, k, v)
@@ -365,7 +367,7 @@ def forward_kinematics(arm: OPWArm, q) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- inverse
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class IKSolutions:
     """All eight closed-form IK branches of a stack of poses.
 

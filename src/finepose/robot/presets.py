@@ -237,7 +237,8 @@ def arm_from_dict(d: dict, *, source: str = "robot description") -> OPWArm:
         lim = _get(d, "limits", source)
         dyn = d.get("dynamics", {})
         perf = d.get("performance", {})
-        lengths = {k: float(_get(opw, f"{k}_mm", f"{source} [opw]")) * 1e-3 for k in ("a1", "a2", "b", "c1", "c2", "c3", "c4")}
+        names = ("a1", "a2", "b", "c1", "c2", "c3", "c4")
+        lengths = {k: float(_get(opw, f"{k}_mm", f"{source} [opw]")) * 1e-3 for k in names}
         limits = np.radians(
             np.stack(
                 [
@@ -249,7 +250,9 @@ def arm_from_dict(d: dict, *, source: str = "robot description") -> OPWArm:
         )
         coms = np.array(dyn.get("link_coms_mm", np.zeros((6, 3))), dtype=np.float64) * 1e-3
         if coms.shape != (6, 3):
-            raise FileFormatError(f"{source} [dynamics].link_coms_mm: expected 6 rows of 3 numbers, got shape {coms.shape}")
+            raise FileFormatError(
+                f"{source} [dynamics].link_coms_mm: expected 6 rows of 3 numbers, got shape {coms.shape}"
+            )
         stiff = [float(v) for v in dyn.get("stiffness_nm_per_rad", ["inf"] * 6)]
         return OPWArm(
             name=str(_get(d, "name", source)),

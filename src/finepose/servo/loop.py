@@ -18,16 +18,21 @@ Two controllers share this loop:
 ``"finepose"``
     The paper blames its 7-step cases on new errors introduced while correcting. Here:
 
-    * the correction is made in the rig frame relative to the last command,
-      ``T_cmd_new = T_base_rig · (T_rig_sample_des · T_rig_sample_meas⁻¹) · T_base_rig⁻¹ · T_cmd``:
-      a local model in which the robot's error is constant over the sub-millimetre
-      correction; the hand-eye estimate ``T_flange_sample`` cancels out of it;
+    * commands come from a local model of the robot's error (:class:`LocalErrorModel`),
+      learned from every measurement at this target and at the targets before it: a
+      Gaussian-kernel mean of the observed errors. Correcting each measured error in full
+      also "corrects" the random repeatability noise of the last move, so the next move
+      lands with the difference of two noise draws; averaging keeps the systematic part.
+      The model works in the rig frame relative to the calibrated chain, so the correction
+      depends on ``T_base_rig`` only through its rotation;
     * every move ends with the same short approach (all joints from slightly below their
       target angles), so each joint's backlash is taken up from the same side at every step
       and the correction does not change it;
     * a target is accepted only when the error *plus k standard deviations* of the
-      measurement is inside the tolerance (position and angle); when the error is inside
-      but not certainly, more frames are averaged before anything moves;
+      measurement is inside the tolerance (position and angle) — for the first
+      ``settle_steps`` corrections inside ``goal_fraction`` of it, aiming at the middle of
+      the window; when the error is inside but not certainly, more frames are averaged
+      before anything moves;
     * all cameras are fused by the tracker that produces the measurement.
 
 Safety: a command is sent only if it is finite and its correction from the initial
@@ -54,6 +59,7 @@ from ..geometry import (
     transform_from,
 )
 from ..utils import choose
+from .error_model import LocalErrorModel
 
 __all__ = [
     "CONTROLLERS",
@@ -276,6 +282,7 @@ def servo_to(
     T_flange_sample,
     p_target_sample=(0.0, 0.0, 0.0),
     config: ServoConfig | None = None,
+    error_model: LocalErrorModel | None = None,
 ) -> ServoResult:
     """Drive the sample to ``T_rig_sample_des`` with camera feedback.
 
@@ -294,6 +301,10 @@ def servo_to(
     p_target_sample : (3,) float
         Target point in the sample frame (e.g. the measurement point), metres.
     config : ServoConfig
+    error_model : LocalErrorModel, optional
+        finepose: the robot-error model to use and update; pass the same one to successive
+        calls so that targets learn from the measurements made at earlier ones. A fresh model
+        (this target only) by default. Ignored by the paper controller.
     """
     cfg = config or ServoConfig()
     T_des = as_transform(T_rig_sample_des, "T_rig_sample_des")
@@ -301,14 +312,19 @@ def servo_to(
     T_flange_sample = as_transform(T_flange_sample, "T_flange_sample")
     p_target = np.asarray(p_target_sample, dtype=float).reshape(1, 3)
     p_flange_target = apply(T_flange_sample, p_target)
-    T_rig_base = invert(T_base_rig)
 
     T_init = initial_command(T_base_rig, T_des, T_flange_sample)
     T_flange_des = T_init
+    finepose = cfg.controller == "finepose"
+    model = (error_model if error_model is not None else LocalErrorModel()) if finepose else None
+    T_sample_flange = invert(T_flange_sample)
+
+    def model_command():
+        return T_base_rig @ model.expected_pose_for(T_des, p_target) @ T_sample_flange
     records: list[StepRecord] = []
     steps = restarts = since_restart = 0
     frames = cfg.frames
-    T_cmd = T_init
+    T_cmd = model_command() if finepose else T_init
     kind = "initial"
 
     def finish(status, message=""):
@@ -349,14 +365,21 @@ def servo_to(
             records.append(StepRecord(len(records), kind, T_cmd, np.asarray(q), m.T_rig_sample, m.covariance,
                                       m.n_markers, m.frames, e_pos, e_ang, s_pos, s_ang, decision))
 
+        def learn():
+            if finepose:
+                model.observe(LocalErrorModel.expected_pose(T_base_rig, T_cmd, T_flange_sample),
+                              m.T_rig_sample, p_target)
+
         if inside:
             record("accept")
+            learn()
             return finish("converged")
         if nominal and frames < cfg.max_frames:
             record(f"uncertain: average {min(2 * frames, cfg.max_frames)} frames")
             frames = min(2 * frames, cfg.max_frames)
             kind = "remeasure"
             continue
+        learn()
         if steps >= cfg.max_steps:
             record("stop: step limit")
             return finish("max_steps", f"not within tolerance after {steps} correction steps")
@@ -373,12 +396,14 @@ def servo_to(
                 E = invert(T_flange_des) @ T_flange_act
                 T_new = T_cmd @ invert(E)
             else:
-                # Rig-frame correction relative to the last command (local constant-error model).
-                D = T_des @ invert(m.T_rig_sample)
+                # The local error model, updated with this measurement, gives the command whose
+                # expected pose lands on the target (rig frame, relative to the calibrated chain).
+                T_new = model_command()
                 if cfg.gain < 1.0:
+                    D = T_new @ invert(T_cmd)
                     D = transform_from(matrix_from_rotvec(cfg.gain * rotvec_from_matrix(D[:3, :3])),
                                        cfg.gain * D[:3, 3])
-                T_new = T_base_rig @ D @ T_rig_base @ T_cmd
+                    T_new = D @ T_cmd
             kind = "correction"
             since_restart += 1
         record("correct" if kind == "correction" else "restart")

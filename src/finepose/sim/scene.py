@@ -51,7 +51,7 @@ _DEFAULTS = {
                "target_mm": [0.0, 0.0, 5.0]},
     "tracker": {"tolerance_um": 60.0, "frames": 1},
     "laser_tracker": {"model": "laser-tracker", "distance_m": 2.0},
-    "calibration": {"poses": 20, "rotation_deg": 20.0, "translation_mm": 40.0, "frames": 4,
+    "calibration": {"poses": 20, "rotation_deg": 30.0, "translation_mm": 50.0, "frames": 4,
                     "cad_error_mm": 3.0, "cad_error_deg": 1.0},
 }
 

@@ -14,7 +14,7 @@ the translation additive in the rig frame::
 The weighted fit minimises ``Σ_i e_iᵀ Σ_i⁻¹ e_i`` with ``e_i = q_i - (R p_i + t)``
 and ``Σ_i = Σ_q,i + R Σ_p,i Rᵀ`` (triangulation covariance plus the reference
 scan's). With ``J_i = ∂(R p_i + t)/∂δ = [-[R̂ p_i]×, I]`` Gauss-Newton gives
-``Σ = (Σ_i J_iᵀ Σ_i⁻¹ J_i)⁻¹`` (first-order propagation, e.g. HZ Result 5.12).
+``Σ = (Σ_i J_iᵀ Σ_i⁻¹ J_i)⁻¹`` (first-order propagation, Hartley & Zisserman 2004, section 5.2).
 """
 
 from __future__ import annotations

@@ -1,14 +1,14 @@
-"""Helpers of the robot tests: an independent OPW chain and a batched numeric IK (not a test module)."""
+"""Helpers of the robot tests (fixture ``rh``): an independent OPW chain and a batched numeric IK."""
 
 from __future__ import annotations
 
+import types
+
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from finepose.geometry import rotvec_from_matrix
-from finepose.robot import preset_names
-
-PRESETS = preset_names()
 
 
 def elementary_chain(arm, q, masses_out=None):
@@ -101,3 +101,15 @@ def distinct_in_limits(arm, q, res, *, tol=1e-10):
         if ok and not any(np.max(np.abs(angdiff(x, s))) < 1e-6 for s in sols):
             sols.append(x)
     return sols
+
+
+@pytest.fixture
+def rh():
+    """The helper functions of this file (tests run with --import-mode=importlib)."""
+    return types.SimpleNamespace(
+        elementary_chain=elementary_chain,
+        pose_residual=pose_residual,
+        numeric_ik_all=numeric_ik_all,
+        angdiff=angdiff,
+        distinct_in_limits=distinct_in_limits,
+    )

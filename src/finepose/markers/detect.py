@@ -1,0 +1,613 @@
+"""Find CCC markers in camera images and measure their centres to a few hundredths of a pixel.
+
+Full-frame search (:func:`detect_markers`):
+
+1. *Candidates at reduced resolution.* The frame is area-averaged by
+   ``coarse`` (2 by default); a background level is estimated on 32-pixel blocks
+   (block means, grey-dilated so that big dark rings do not pull it down) and a
+   pixel is *dark* below ``dark_fraction`` of it. In the contour hierarchy of the
+   dark mask a marker is a dark region with exactly one hole (the bright disk):
+   the two must be concentric and their area ratio near ``ring_ratio²`` (area
+   ratios of concentric circles are invariant under affine maps).
+2. *Sub-pixel ellipses in full-resolution windows.* Image gradients (Scharr) in a
+   window around each candidate are split into the inner edge (gradient
+   pointing inwards, near the disk boundary) and the outer edge (pointing
+   outwards, near the ring boundary); each set is fitted with a dual conic
+   (Ouellet & Hébert 2009; :mod:`.conic`). With ``intrinsics`` the edge pixels and
+   their normals are first mapped to undistorted normalised coordinates, where
+   the edges are exact conics.
+3. *Perspective-bias correction.* The image of the true centre is the pole of
+   the vanishing line of the pencil of the two conics
+   (:func:`.conic.pencil_centre`), not the centre of either ellipse. With
+   intrinsics the corrected centre is distorted back to pixels.
+4. *Covariance* of the centre from the two fits' parameter covariances,
+   which are propagated to first order from the pixel noise (its variance
+   estimated in the window itself, linear in the signal as shot noise is),
+   through the Scharr gradients, the weighted least squares, the pole
+   (finite-difference Jacobian) and the lens. Checked by Monte Carlo in
+   tests/markers/test_detect.py.
+5. *Rejections* carry a reason: ``border`` (window cut by the image border),
+   ``merged`` (several holes or a non-elliptic dark region), ``blurred`` (edge
+   spread too wide for the ring), ``no inner disk``, ``ratio``,
+   ``not concentric``, ``fit``.
+
+Tracking mode (:func:`track_markers`) skips step 1: it thresholds small windows
+around predicted positions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..camera.detections import Detections
+from ..camera.model import Intrinsics, distort_jacobian, project_normalized, unproject
+from ..errors import DegenerateError, InputError, ShapeError
+from .conic import ellipse_from_conic, fit_dual_conic, pencil_centre_jacobian
+
+__all__ = [
+    "DetectorConfig",
+    "MarkerDetections",
+    "detect_markers",
+    "detections_from_results",
+    "track_markers",
+]
+
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Options of the CCC detector.
+
+    Attributes
+    ----------
+    ring_ratio : float
+        Expected outer-ring / inner-disk diameter ratio of the markers.
+    coarse : int
+        Downsampling factor of the candidate search (1 = full resolution).
+    dark_fraction : float
+        A pixel is dark below this fraction of the local background level.
+    min_diameter_px, max_diameter_px : float
+        Accepted inner-disk diameters, px.
+    max_blur_fraction : float
+        Reject when the measured edge spread exceeds this fraction of the ring width.
+    max_eccentricity_ratio : float
+        Reject ellipses whose axis ratio exceeds this (viewing angle ≈ 75°).
+    bias_correction : str
+        ``"pole"`` (exact, pencil of the two conics), ``"r2"`` (first-order
+        extrapolation of the two ellipse centres in r²) or ``"none"`` (inner ellipse centre).
+    """
+
+    ring_ratio: float = 2.0
+    coarse: int = 2
+    dark_fraction: float = 0.5
+    min_diameter_px: float = 6.0
+    max_diameter_px: float = 400.0
+    max_blur_fraction: float = 0.6
+    max_eccentricity_ratio: float = 4.0
+    bias_correction: str = "pole"
+
+    def __post_init__(self):
+        if self.bias_correction not in ("pole", "r2", "none"):
+            raise InputError(f"Unknown bias_correction {self.bias_correction!r}. Choose from: 'pole', 'r2', 'none'")
+        if not (self.ring_ratio > 1.05 and self.coarse >= 1 and 0 < self.dark_fraction < 1):
+            raise InputError("DetectorConfig: ring_ratio > 1.05, coarse >= 1 and 0 < dark_fraction < 1 are required")
+
+
+@dataclass(frozen=True)
+class MarkerDetections:
+    """Markers found in one image.
+
+    Attributes
+    ----------
+    uv : (n, 2) float
+        Centres (image of the circle centre, bias-corrected), px.
+    cov : (n, 2, 2) float
+        Centre covariances, px².
+    radius_px : (n,) float
+        Apparent radius of the inner disk (geometric mean of the semi-axes), px.
+    inner_uv, outer_uv : (n, 2) float
+        Centres of the inner and outer ellipses (uncorrected), px.
+    axes_px : (n, 2) float
+        Semi-axes of the inner ellipse (a ≥ b), px.
+    edge_spread_px : (n,) float
+        Measured edge spread of the inner edge (step / peak gradient), px.
+    rejected_uv : (m, 2) float
+        Positions of rejected candidates, px.
+    rejected_reason : tuple of str
+        Why each was rejected.
+    """
+
+    uv: np.ndarray
+    cov: np.ndarray
+    radius_px: np.ndarray
+    inner_uv: np.ndarray
+    outer_uv: np.ndarray
+    axes_px: np.ndarray
+    edge_spread_px: np.ndarray
+    rejected_uv: np.ndarray
+    rejected_reason: tuple = field(default=())
+
+    def __len__(self) -> int:
+        return self.uv.shape[0]
+
+    @property
+    def sigma_px(self) -> np.ndarray:
+        """(n,) isotropic centre σ, ``sqrt(trace(cov)/2)``, px."""
+        return np.sqrt(np.trace(self.cov, axis1=1, axis2=2) / 2.0) if len(self) else np.zeros(0)
+
+    def to_dict(self) -> dict:
+        """The stable JSON of ``finepose detect``: markers (u, v, sigma_px, radius_px) and rejected (u, v, reason)."""
+        return {
+            "markers": [
+                {"u": float(u), "v": float(v), "sigma_px": float(s), "radius_px": float(r)}
+                for (u, v), s, r in zip(self.uv, self.sigma_px, self.radius_px)
+            ],
+            "rejected": [
+                {"u": float(u), "v": float(v), "reason": str(why)} for (u, v), why in zip(self.rejected_uv, self.rejected_reason)
+            ],
+        }
+
+
+class _Reject(Exception):
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
+@dataclass
+class _Found:
+    uv: np.ndarray
+    cov: np.ndarray
+    radius: float
+    inner: np.ndarray
+    outer: np.ndarray
+    axes: np.ndarray
+    spread: float
+
+
+# --------------------------------------------------------------------------- image helpers
+def _as_image(image) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    if img.ndim != 2:
+        raise ShapeError(f"image: expected a (H, W) grey-scale array, got shape {img.shape}")
+    if img.dtype not in (np.uint8, np.uint16, np.float32):
+        if img.dtype == np.float64:
+            img = img.astype(np.float32)
+        else:
+            raise InputError(f"image: expected uint8, uint16 or float32 pixels, got {img.dtype}")
+    if min(img.shape) < 8:
+        raise ShapeError(f"image: too small ({img.shape})")
+    return img
+
+
+def _background(small: np.ndarray, block: int) -> np.ndarray:
+    """Local background level of ``small``: 5×5 median of block means, bilinearly upsampled (float32).
+
+    The median ignores highlights and dark rings that cover fewer than half of
+    the 25 blocks around a pixel.
+    """
+    h, w = small.shape
+    bw, bh = max(1, w // block), max(1, h // block)
+    src = small if small.dtype == np.float32 else small.astype(np.float32)
+    means = cv2.resize(src, (bw, bh), interpolation=cv2.INTER_AREA)
+    if min(bw, bh) >= 5:
+        means = cv2.medianBlur(means, 5)
+    elif min(bw, bh) >= 3:
+        means = cv2.medianBlur(means, 3)
+    return cv2.resize(means, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+# --------------------------------------------------------------------------- candidates
+def _candidates(mask: np.ndarray, scale: float, cfg: DetectorConfig, offset=(0.0, 0.0)):
+    """Ring-with-one-hole regions of a dark mask -> list of (centre_uv, hole ellipse, outer ellipse) or rejections.
+
+    Coordinates returned in full-resolution pixels (``scale`` = coarse factor,
+    ``offset`` = position of the mask's pixel (0, 0) in the image).
+    """
+    contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    out, rej = [], []
+    if hier is None:
+        return out, rej
+    hier = hier[0]
+    ox, oy = offset
+    min_hole_area = np.pi * (0.5 * cfg.min_diameter_px / scale) ** 2 * 0.35
+    max_outer_area = np.pi * (0.5 * cfg.max_diameter_px * cfg.ring_ratio / scale) ** 2 * 2.0
+    k2 = cfg.ring_ratio**2
+
+    def to_full(p):
+        return np.array([(p[0] + 0.5) * scale - 0.5 + ox, (p[1] + 0.5) * scale - 0.5 + oy])
+
+    for i in range(len(contours)):
+        if hier[i][3] != -1:
+            continue  # holes are visited through their parent
+        c_out = contours[i]
+        if len(c_out) < 6:
+            continue
+        a_out = cv2.contourArea(c_out)
+        if a_out < min_hole_area * k2 * 0.5 or a_out > max_outer_area:
+            continue
+        holes = []
+        j = hier[i][2]
+        while j != -1:
+            a = cv2.contourArea(contours[j])
+            if a >= 0.25 * min_hole_area:
+                holes.append((a, j))
+            j = hier[j][0]
+        M = cv2.moments(c_out)
+        if M["m00"] <= 0:
+            continue
+        c_o = np.array([M["m10"] / M["m00"], M["m01"] / M["m00"]])
+        if not holes:
+            # A compact dark blob of marker size without a bright disk: maybe a blurred marker.
+            hull = cv2.convexHull(c_out)
+            solidity = a_out / max(cv2.contourArea(hull), 1e-9)
+            if solidity > 0.9 and a_out >= np.pi * (0.5 * cfg.min_diameter_px * cfg.ring_ratio / scale) ** 2:
+                rej.append((to_full(c_o), "no inner disk"))
+            continue
+        holes.sort(reverse=True)
+        if len(holes) > 1 and holes[1][0] > 0.2 * holes[0][0]:
+            rej.append((to_full(c_o), "merged"))
+            continue
+        a_in, j = holes[0]
+        c_in_pts = contours[j]
+        if len(c_in_pts) < 5:
+            continue
+        Mi = cv2.moments(c_in_pts)
+        if Mi["m00"] <= 0:
+            continue
+        c_i = np.array([Mi["m10"] / Mi["m00"], Mi["m01"] / Mi["m00"]])
+        filled_out = a_out  # contourArea of the outer contour includes the hole
+        ratio2 = filled_out / max(a_in, 1e-9)
+        r_in = np.sqrt(a_in / np.pi)
+        # Ellipse fits for the window geometry and shape checks.
+        (ex, ey), (ea, eb), eang = cv2.fitEllipse(c_out)
+        ell_area = np.pi * ea * eb / 4.0
+        fill = filled_out / max(ell_area, 1e-9)
+        if not (0.8 < fill < 1.2):
+            rej.append((to_full(c_o), "merged"))
+            continue
+        if np.linalg.norm(c_i - c_o) > 0.25 * r_in + 1.0:
+            rej.append((to_full(c_o), "not concentric"))
+            continue
+        if not ((0.45 * cfg.ring_ratio) ** 2 < ratio2 < (1.6 * cfg.ring_ratio) ** 2):
+            rej.append((to_full(c_o), "ratio"))
+            continue
+        (ix, iy), (ia, ib), iang = cv2.fitEllipse(c_in_pts) if len(c_in_pts) >= 5 else ((0, 0), (0, 0), 0)
+        out.append(
+            dict(
+                centre=to_full(c_i),
+                inner_axes=np.array([ia, ib]) * 0.5 * scale,
+                inner_angle=np.deg2rad(iang),
+                outer_axes=np.array([ea, eb]) * 0.5 * scale,
+                outer_angle=np.deg2rad(eang),
+            )
+        )
+    return out, rej
+
+
+# --------------------------------------------------------------------------- refinement
+_SCHARR_X = np.array([[-3.0, 0.0, 3.0], [-10.0, 0.0, 10.0], [-3.0, 0.0, 3.0]], np.float32) / 32.0
+_LAPLACE_N = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]], np.float32)
+
+
+def _noise_variance(win, rho, k, dot, ring) -> np.ndarray:
+    """Per-pixel noise variance of a window, ``a + b I`` through the dot's and the ring's noise.
+
+    Each region's σ is Immerkær's (1996) estimator, the MAD of the 3×3 Laplacian
+    difference filter (Σ N² = 36), which ignores smooth structure. Shot noise
+    makes the variance grow linearly with the signal (EMVA 1288), hence the line.
+    """
+    lap = cv2.filter2D(win, cv2.CV_32F, _LAPLACE_N, borderType=cv2.BORDER_REPLICATE)
+
+    def region_var(m):
+        v = lap[m]
+        if v.size < 8:
+            return np.nan
+        return (1.4826 * np.median(np.abs(v - np.median(v)))) ** 2 / 36.0
+
+    v_dot = region_var(rho < 0.6)
+    v_ring = region_var((rho > 1.0 + 0.3 * (k - 1.0)) & (rho < 1.0 + 0.7 * (k - 1.0)))
+    if not np.isfinite(v_dot):
+        v_dot = v_ring
+    if not np.isfinite(v_ring):
+        v_ring = v_dot
+    if not np.isfinite(v_dot):
+        v_dot = v_ring = 1.0 / 12.0
+    b = max((v_dot - v_ring) / max(dot - ring, 1e-6), 0.0)
+    a = max(v_ring - b * ring, 1.0 / 12.0)
+    return (a + b * np.maximum(win, 0.0)).astype(np.float64)
+
+
+def _param_covariance(S, A, sel, var) -> np.ndarray:
+    """Covariance (5, 5) of dual-conic parameters from pixel noise, to first order.
+
+    ``S`` (n, 5, 2) is d params / d normal for the selected pixels, ``A`` (n, 2, 2)
+    the pixel-to-normalised Jacobian (None in pixel coordinates). The gradient at
+    a pixel is the Scharr correlation of the image, so each pixel's noise reaches
+    the parameters through the 3×3 neighbourhood: the influence image of a
+    parameter is the coefficient image convolved with the Scharr kernel.
+    """
+    Sg = S if A is None else np.einsum("nkj,nij->nki", S, A)  # w.r.t. the pixel gradient
+    h, w = sel.shape
+    infl = np.empty((5, h * w))
+    for kk in range(5):
+        cx = np.zeros((h, w), np.float32)
+        cy = np.zeros((h, w), np.float32)
+        cx[sel] = Sg[:, kk, 0]
+        cy[sel] = Sg[:, kk, 1]
+        # convolution with K = correlation with the flipped kernel, and flip(K_x) = -K_x
+        ix = cv2.filter2D(cx, cv2.CV_32F, -_SCHARR_X, borderType=cv2.BORDER_CONSTANT)
+        iy = cv2.filter2D(cy, cv2.CV_32F, -_SCHARR_X.T, borderType=cv2.BORDER_CONSTANT)
+        infl[kk] = (ix + iy).ravel()
+    return (infl * var.ravel()) @ infl.T
+
+
+def _ellipse_radius_map(X, Y, centre, axes, angle):
+    """Normalised radius (1 on the ellipse) of pixel coordinates."""
+    c, s = np.cos(angle), np.sin(angle)
+    dx, dy = X - centre[0], Y - centre[1]
+    p = (c * dx + s * dy) / max(axes[0], 1e-9)
+    q = (-s * dx + c * dy) / max(axes[1], 1e-9)
+    return np.sqrt(p * p + q * q)
+
+
+def _refine(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics | None) -> _Found:
+    H, W = img.shape
+    c0 = cand["centre"]
+    a_in = cand["inner_axes"]
+    a_out = cand["outer_axes"]
+    r_in_px = float(np.sqrt(a_in[0] * a_in[1]))
+    if 2 * r_in_px < 0.5 * cfg.min_diameter_px or 2 * r_in_px > 1.5 * cfg.max_diameter_px:
+        raise _Reject("size")
+    ring_w = max(float(np.sqrt(a_out[0] * a_out[1])) - r_in_px, 1.0, 0.5 * (cfg.ring_ratio - 1.0) * r_in_px)
+    half = float(max(a_out)) + 0.75 * ring_w + 4.0
+    x0, y0 = int(np.floor(c0[0] - half)), int(np.floor(c0[1] - half))
+    x1, y1 = int(np.ceil(c0[0] + half)) + 1, int(np.ceil(c0[1] + half)) + 1
+    if x0 < 0 or y0 < 0 or x1 > W or y1 > H:
+        raise _Reject("border")
+    win = img[y0:y1, x0:x1].astype(np.float32)
+    gx = cv2.Scharr(win, cv2.CV_32F, 1, 0, scale=1.0 / 32.0)
+    gy = cv2.Scharr(win, cv2.CV_32F, 0, 1, scale=1.0 / 32.0)
+    X, Y = np.meshgrid(np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
+    # Normalised radius w.r.t. the coarse inner ellipse; the outer boundary sits near k.
+    k = float(np.sqrt(a_out[0] * a_out[1])) / max(r_in_px, 1e-9)
+    rho = _ellipse_radius_map(X, Y, c0, a_in, cand["inner_angle"])
+    mid = 0.5 * (1.0 + k)
+    radial = (X - c0[0]) * gx + (Y - c0[1]) * gy  # > 0: gradient points outwards
+    gm2 = gx * gx + gy * gy
+    inner_band = (rho > 0.35) & (rho < mid)
+    outer_band = (rho > mid) & (rho < k + (k - 1.0) * 0.75 + 2.0 / r_in_px)
+    # Levels of the three regions (medians), for the contrast and edge-spread checks.
+    dot = float(np.median(win[rho < 0.5])) if np.any(rho < 0.5) else np.nan
+    ring_zone = (rho > 1.0 + 0.35 * (k - 1.0)) & (rho < 1.0 + 0.65 * (k - 1.0))
+    ring = float(np.median(win[ring_zone])) if np.any(ring_zone) else np.nan
+    bgz = rho > k + 0.5 * (k - 1.0)
+    bg = float(np.median(win[bgz])) if np.any(bgz) else np.nan
+    if not (np.isfinite(dot) and np.isfinite(ring) and dot > ring and bg > ring):
+        raise _Reject("fit")
+    g_in = inner_band & (radial < 0)
+    g_out = outer_band & (radial > 0)
+    gpk_in = float(np.sqrt(np.percentile(gm2[g_in], 99.0))) if np.count_nonzero(g_in) > 10 else 0.0
+    gpk_out = float(np.sqrt(np.percentile(gm2[g_out], 99.0))) if np.count_nonzero(g_out) > 10 else 0.0
+    if gpk_in <= 0 or gpk_out <= 0:
+        raise _Reject("fit")
+    spread = (dot - ring) / gpk_in
+    # Keep gradients above 5 % of the edge peak (drops pure-noise pixels symmetrically about the edge).
+    sel_in = g_in & (gm2 > (0.05 * gpk_in) ** 2)
+    sel_out = g_out & (gm2 > (0.05 * gpk_out) ** 2)
+    fits, jac = [], []
+    for sel in (sel_in, sel_out):
+        pts = np.stack([X[sel], Y[sel]], axis=1)
+        g = np.stack([gx[sel], gy[sel]], axis=1).astype(np.float64)
+        w = gm2[sel].astype(np.float64)
+        fits.append((pts, g, w))
+    if intr is not None:
+        xy_c = unproject(intr, c0[None])[0]
+        s_n = 1.0 / intr.fx  # normalised units per pixel near the axis
+        conv = []
+        for pts, g, w in fits:
+            xy = unproject(intr, pts)
+            A = np.array([[intr.fx, intr.skew], [0.0, intr.fy]]) @ distort_jacobian(intr, xy)  # d uv / d xy
+            n = np.einsum("nji,nj->ni", A, g)  # ∂I/∂xy = Aᵀ ∂I/∂uv
+            conv.append(((xy - xy_c) / (s_n * r_in_px), n, np.einsum("ni,ni->n", n, n)))
+            jac.append(A)
+        fits = conv
+        origin, unit = xy_c, s_n * r_in_px
+    else:
+        fits = [((pts - c0) / r_in_px, g, w) for pts, g, w in fits]
+        jac = [None, None]
+        origin, unit = c0, r_in_px
+    try:
+        f_in = fit_dual_conic(*fits[0], sensitivity=True)
+        f_out = fit_dual_conic(*fits[1], sensitivity=True)
+        ci, ax_i, ang_i = ellipse_from_conic(f_in.conic)
+        co, ax_o, _ = ellipse_from_conic(f_out.conic)
+    except DegenerateError:
+        raise _Reject("fit") from None
+    var = _noise_variance(win, rho, k, dot, ring)
+    cov_i = _param_covariance(f_in.sensitivity, jac[0], sel_in, var)
+    cov_o = _param_covariance(f_out.sensitivity, jac[1], sel_out, var)
+    if ax_i[0] / ax_i[1] > cfg.max_eccentricity_ratio:
+        raise _Reject("fit")
+    k_fit = float(np.sqrt(ax_o[0] * ax_o[1] / (ax_i[0] * ax_i[1])))
+    if not (0.7 * cfg.ring_ratio < k_fit < 1.4 * cfg.ring_ratio):
+        raise _Reject("ratio")
+    ring_w_fit = (np.sqrt(ax_o[0] * ax_o[1]) - np.sqrt(ax_i[0] * ax_i[1])) * r_in_px
+    if spread > cfg.max_blur_fraction * ring_w_fit:
+        raise _Reject("blurred")
+    if np.linalg.norm(ci - co) > 0.05 + 0.02 * k_fit:
+        raise _Reject("not concentric")
+    if cfg.bias_correction == "pole":
+        try:
+            c_n, J = pencil_centre_jacobian(f_in.params, f_out.params)
+        except DegenerateError:
+            raise _Reject("fit") from None
+        cov_n = J[:, :5] @ cov_i @ J[:, :5].T + J[:, 5:] @ cov_o @ J[:, 5:].T
+    elif cfg.bias_correction == "r2":
+        a2, b2 = float(ax_i[0] * ax_i[1]), float(ax_o[0] * ax_o[1])
+        wi, wo = b2 / (b2 - a2), -a2 / (b2 - a2)
+        c_n = wi * ci + wo * co
+        cov_n = wi**2 * cov_i[3:, 3:] / 4 + wo**2 * cov_o[3:, 3:] / 4
+    else:
+        c_n, cov_n = ci, cov_i[3:, 3:] / 4
+    # Back to pixels.
+    def to_px(c):
+        p = origin + unit * np.asarray(c)
+        return project_normalized(intr, p[None])[0] if intr is not None else p
+
+    uv = to_px(c_n)
+    if intr is not None:
+        Jp = np.array([[intr.fx, intr.skew], [0.0, intr.fy]]) @ distort_jacobian(intr, (origin + unit * c_n)[None])[0]
+        cov = (unit**2) * Jp @ cov_n @ Jp.T
+        scale_px = unit * np.sqrt(abs(np.linalg.det(Jp)))
+    else:
+        cov = (unit**2) * cov_n
+        scale_px = unit
+    if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(cov))):
+        raise _Reject("fit")
+    return _Found(uv, cov, float(np.sqrt(ax_i[0] * ax_i[1]) * scale_px), to_px(ci), to_px(co), ax_i * scale_px, spread)
+
+
+def _collect(img, cands, rej, cfg, intr) -> MarkerDetections:
+    found, rej_uv, rej_why = [], [r[0] for r in rej], [r[1] for r in rej]
+    for cand in cands:
+        try:
+            found.append(_refine(img, cand, cfg, intr))
+        except _Reject as r:
+            rej_uv.append(cand["centre"])
+            rej_why.append(r.reason)
+    # Two detections of one marker (from two thresholds or windows) -> keep one.
+    keep = []
+    for f in found:
+        if any(np.linalg.norm(f.uv - g.uv) < 0.5 * min(f.radius, g.radius) for g in keep):
+            continue
+        keep.append(f)
+    n = len(keep)
+    return MarkerDetections(
+        uv=np.array([f.uv for f in keep]).reshape(n, 2),
+        cov=np.array([f.cov for f in keep]).reshape(n, 2, 2),
+        radius_px=np.array([f.radius for f in keep]).reshape(n),
+        inner_uv=np.array([f.inner for f in keep]).reshape(n, 2),
+        outer_uv=np.array([f.outer for f in keep]).reshape(n, 2),
+        axes_px=np.array([f.axes for f in keep]).reshape(n, 2),
+        edge_spread_px=np.array([f.spread for f in keep]).reshape(n),
+        rejected_uv=np.array(rej_uv, dtype=np.float64).reshape(-1, 2),
+        rejected_reason=tuple(rej_why),
+    )
+
+
+# --------------------------------------------------------------------------- public API
+def detect_markers(image, *, intrinsics: Intrinsics | None = None, config: DetectorConfig = DetectorConfig()) -> MarkerDetections:
+    """Find CCC markers in a full frame and measure their bias-corrected centres.
+
+    Parameters
+    ----------
+    image : (H, W) uint8, uint16 or float32
+        Grey-scale image (bright disk inside a dark ring on a brighter background).
+    intrinsics : Intrinsics, optional
+        Lens model of the camera; with it the ellipses are fitted in undistorted
+        normalised coordinates (exact conics) and the centre is mapped back to pixels.
+    config : DetectorConfig
+
+    Returns
+    -------
+    MarkerDetections
+    """
+    img = _as_image(image)
+    if intrinsics is not None and (intrinsics.width, intrinsics.height) != (img.shape[1], img.shape[0]):
+        raise ShapeError(
+            f"image is {img.shape[1]}×{img.shape[0]} px but the intrinsics are for {intrinsics.width}×{intrinsics.height}"
+        )
+    s = int(config.coarse)
+    H, W = img.shape
+    if s > 1:
+        small = cv2.resize(img, (W // s, H // s), interpolation=cv2.INTER_AREA)
+    else:
+        small = img
+    bg = _background(small, 32)
+    thr = bg * np.float32(config.dark_fraction)
+    mask = (small.astype(np.float32) < thr) if small.dtype != np.float32 else (small < thr)
+    mask = mask.astype(np.uint8)
+    cands, rej = _candidates(mask, float(s), config)
+    return _collect(img, cands, rej, config, intrinsics)
+
+
+def track_markers(image, predicted_uv, *, search_px: float = 20.0, diameter_px=None,
+                  intrinsics: Intrinsics | None = None, config: DetectorConfig = DetectorConfig()) -> MarkerDetections:
+    """Tracking mode: look for one marker near each predicted position only.
+
+    Parameters
+    ----------
+    image : (H, W) uint8, uint16 or float32
+    predicted_uv : (n, 2) float
+        Predicted centres, px.
+    search_px : float
+        How far a marker may be from its prediction, px.
+    diameter_px : float or (n,) float, optional
+        Expected inner-disk diameters, px (sets the window; default ``config.max_diameter_px / 4``).
+    intrinsics : Intrinsics, optional
+
+    Returns
+    -------
+    MarkerDetections
+        At most one marker per prediction, in prediction order among those found;
+        predictions with no acceptable marker appear in ``rejected``.
+    """
+    img = _as_image(image)
+    pred = np.asarray(predicted_uv, dtype=np.float64).reshape(-1, 2)
+    if not np.all(np.isfinite(pred)):
+        raise ShapeError("predicted_uv: contains NaN or infinite values")
+    d = np.broadcast_to(np.asarray(config.max_diameter_px / 4 if diameter_px is None else diameter_px, float), (pred.shape[0],))
+    H, W = img.shape
+    cands, rej = [], []
+    for (u, v), dd in zip(pred, d):
+        half = int(np.ceil(0.5 * dd * config.ring_ratio * 1.3 + search_px + 3))
+        x0, y0 = max(0, int(u) - half), max(0, int(v) - half)
+        x1, y1 = min(W, int(u) + half + 1), min(H, int(v) + half + 1)
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            rej.append((np.array([u, v]), "border"))
+            continue
+        win = img[y0:y1, x0:x1]
+        border = np.concatenate([win[0], win[-1], win[:, 0], win[:, -1]]).astype(np.float32)
+        thr = np.float32(config.dark_fraction) * np.float32(np.median(border))
+        mask = (win.astype(np.float32) < thr).astype(np.uint8)
+        cs, rs = _candidates(mask, 1.0, config, offset=(x0, y0))
+        if not cs:
+            rej.append((np.array([u, v]), rs[0][1] if rs else "not found"))
+            continue
+        best = min(cs, key=lambda c: np.linalg.norm(c["centre"] - (u, v)))
+        if np.linalg.norm(best["centre"] - (u, v)) > search_px + 2:
+            rej.append((np.array([u, v]), "not found"))
+            continue
+        cands.append(best)
+    return _collect(img, cands, rej, config, intrinsics)
+
+
+def detections_from_results(camera_names, results) -> Detections:
+    """Per-camera :class:`MarkerDetections` -> the tracker's :class:`~finepose.camera.Detections`.
+
+    Parameters
+    ----------
+    camera_names : sequence of str, length C
+    results : sequence of MarkerDetections, length C
+
+    Returns
+    -------
+    Detections
+        Centres, covariances and apparent diameters (``2 × radius_px``), unlabelled.
+    """
+    names = list(camera_names)
+    res = list(results)
+    if len(names) != len(res):
+        raise ShapeError(f"camera_names and results: expected equal lengths, got {len(names)} and {len(res)}")
+    for r in res:
+        if not isinstance(r, MarkerDetections):
+            raise InputError(f"results: expected MarkerDetections, got {type(r).__name__}")
+    return Detections.from_arrays(
+        names, [r.uv for r in res], cov=[r.cov for r in res], diameter_px=[2.0 * r.radius_px for r in res]
+    )
