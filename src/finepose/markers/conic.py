@@ -238,6 +238,20 @@ def fit_dual_conic(points, normals, weights, *, sensitivity: bool = False) -> Du
     return DualConicFit(F, C, np.array([p[3] / 2, p[4] / 2]), p, cov, float(np.sqrt(s2)), int(m), S)
 
 
+def _pencil_centres(C1: np.ndarray, C2: np.ndarray) -> np.ndarray:
+    """Batched core of :func:`pencil_centre`: ``(..., 3, 3)`` conics -> ``(..., 3)`` homogeneous centres (NaN if none)."""
+    w, V = np.linalg.eig(np.linalg.solve(C2, C1))
+    d = np.abs(w[..., :, None] - w[..., None, :])  # (..., 3, 3)
+    sep = np.sort(d, axis=-1)[..., 1]  # distance of each eigenvalue to its nearer neighbour
+    k = np.argmax(sep, axis=-1)
+    wk = np.take_along_axis(w, k[..., None], -1)[..., 0]
+    v = np.take_along_axis(V, k[..., None, None], -1)[..., 0]  # (..., 3)
+    big = np.take_along_axis(v, np.argmax(np.abs(v), axis=-1)[..., None], -1)
+    v = np.real(v * np.exp(-1j * np.angle(big)))
+    bad = (np.abs(wk.imag) > 1e-9 * np.maximum(np.abs(wk), 1e-300)) | (np.abs(v[..., 2]) < 1e-12 * np.linalg.norm(v, axis=-1))
+    return np.where(bad[..., None], np.nan, v)
+
+
 def pencil_centre(C1, C2) -> np.ndarray:
     """Image of the common centre of two concentric circles from their image conics.
 
@@ -261,39 +275,40 @@ def pencil_centre(C1, C2) -> np.ndarray:
     """
     C1 = np.asarray(C1, dtype=np.float64)
     C2 = np.asarray(C2, dtype=np.float64)
+    if C1.shape != (3, 3) or C2.shape != (3, 3):
+        raise ShapeError(f"C1, C2: expected (3, 3), got {C1.shape} and {C2.shape}")
     try:
-        w, V = np.linalg.eig(np.linalg.solve(C2, C1))
+        v = _pencil_centres(C1, C2)
     except np.linalg.LinAlgError:
         raise DegenerateError("pencil_centre: singular conic") from None
-    # The simple eigenvalue is the one farthest from the other two.
-    d = np.abs(w[:, None] - w[None, :])
-    k = int(np.argmax(np.sort(d, axis=1)[:, 1]))
-    v = V[:, k]
-    if abs(w[k].imag) > 1e-9 * max(abs(w[k]), 1e-300):
-        raise DegenerateError("pencil_centre: the simple eigenvalue is complex (conics not concentric circles)")
-    v = np.real(v * np.exp(-1j * np.angle(v[np.argmax(np.abs(v))])))
-    if abs(v[2]) < 1e-12 * np.linalg.norm(v):
-        raise DegenerateError("pencil_centre: centre at infinity")
+    if not np.all(np.isfinite(v)):
+        raise DegenerateError("pencil_centre: no real finite simple eigenvector (conics not images of concentric circles)")
     return v[:2] / v[2]
 
 
 def pencil_centre_jacobian(p1, p2, *, step: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:
     """:func:`pencil_centre` of two dual-conic parameter vectors and its Jacobian ``(2, 10)`` (central differences)."""
-    p1 = np.asarray(p1, dtype=np.float64)
-    p2 = np.asarray(p2, dtype=np.float64)
-
-    def f(q):
-        return pencil_centre(np.linalg.inv(dual_from_params(q[:5])), np.linalg.inv(dual_from_params(q[5:])))
-
-    q0 = np.concatenate([p1, p2])
-    c0 = f(q0)
-    J = np.empty((2, 10))
-    for i in range(10):
-        h = step * max(1.0, abs(q0[i]))
-        dq = np.zeros(10)
-        dq[i] = h
-        J[:, i] = (f(q0 + dq) - f(q0 - dq)) / (2 * h)
-    return c0, J
+    q0 = np.concatenate([np.asarray(p1, dtype=np.float64), np.asarray(p2, dtype=np.float64)])
+    h = step * np.maximum(1.0, np.abs(q0))
+    Q = np.repeat(q0[None], 21, axis=0)
+    Q[1:11][np.arange(10), np.arange(10)] += h
+    Q[11:][np.arange(10), np.arange(10)] -= h
+    F1 = np.zeros((21, 3, 3))
+    F2 = np.zeros((21, 3, 3))
+    for F, q in ((F1, Q[:, :5]), (F2, Q[:, 5:])):
+        F[:, 0, 0], F[:, 1, 1], F[:, 2, 2] = q[:, 0], q[:, 2], 1.0
+        F[:, 0, 1] = F[:, 1, 0] = q[:, 1] / 2
+        F[:, 0, 2] = F[:, 2, 0] = q[:, 3] / 2
+        F[:, 1, 2] = F[:, 2, 1] = q[:, 4] / 2
+    try:
+        v = _pencil_centres(np.linalg.inv(F1), np.linalg.inv(F2))
+    except np.linalg.LinAlgError:
+        raise DegenerateError("pencil_centre: singular conic") from None
+    if not np.all(np.isfinite(v)):
+        raise DegenerateError("pencil_centre: no real finite simple eigenvector (conics not images of concentric circles)")
+    c = v[:, :2] / v[:, 2:3]
+    J = ((c[1:11] - c[11:]) / (2 * h[:, None])).T
+    return c[0], J
 
 
 def r2_extrapolated_centre(c1, c2, r1, r2) -> np.ndarray:

@@ -334,17 +334,18 @@ def _param_covariance(S, A, sel, var) -> np.ndarray:
     """
     Sg = S if A is None else np.einsum("nkj,nij->nki", S, A)  # w.r.t. the pixel gradient
     h, w = sel.shape
-    infl = np.empty((5, h * w))
-    for kk in range(5):
-        cx = np.zeros((h, w), np.float32)
-        cy = np.zeros((h, w), np.float32)
-        cx[sel] = Sg[:, kk, 0]
-        cy[sel] = Sg[:, kk, 1]
-        # convolution with K = correlation with the flipped kernel, and flip(K_x) = -K_x
-        ix = cv2.filter2D(cx, cv2.CV_32F, -_SCHARR_X, borderType=cv2.BORDER_CONSTANT)
-        iy = cv2.filter2D(cy, cv2.CV_32F, -_SCHARR_X.T, borderType=cv2.BORDER_CONSTANT)
-        infl[kk] = (ix + iy).ravel()
-    return (infl * var.ravel()) @ infl.T
+    cx = np.zeros((h, w, 5), np.float32)
+    cy = np.zeros((h, w, 5), np.float32)
+    cx[sel] = Sg[:, :, 0]
+    cy[sel] = Sg[:, :, 1]
+    # convolution with K = correlation with the flipped kernel, and flip(K_x) = -K_x
+    infl = cv2.filter2D(cx, cv2.CV_32F, -_SCHARR_X, borderType=cv2.BORDER_CONSTANT)
+    infl += cv2.filter2D(cy, cv2.CV_32F, -_SCHARR_X.T, borderType=cv2.BORDER_CONSTANT)
+    infl = infl.reshape(-1, 5)
+    # Only pixels next to the selection carry influence.
+    near = cv2.dilate(sel.astype(np.uint8), np.ones((3, 3), np.uint8)).ravel().astype(bool)
+    infl = infl[near].astype(np.float64)
+    return (infl.T * var.ravel()[near]) @ infl
 
 
 def _ellipse_radius_map(X, Y, centre, axes, angle):

@@ -309,8 +309,14 @@ def _plane_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 # --------------------------------------------------------------------------- background
 def background_frame(width: int, height: int, *, scene: SceneModel = SceneModel(), sensor: SensorModel = SensorModel(),
-                     rng=None) -> np.ndarray:
+                     rng=None, avoid=None) -> np.ndarray:
     """Expected signal (electrons) of the textured metal background with specular highlights.
+
+    Parameters
+    ----------
+    avoid : ((n, 2) float, (n,) float), optional
+        Circles (centre px, radius px) that highlights must not touch (the markers,
+        so that the benchmark's truth is not corrupted by a reflection on a marker).
 
     Returns
     -------
@@ -332,11 +338,11 @@ def background_frame(width: int, height: int, *, scene: SceneModel = SceneModel(
     refl += 1.0
     refl *= scene.background_reflectance * white
     np.maximum(refl, 0.0, out=refl)
-    _add_highlights(refl, scene=scene, white=white, rng=rng)
+    _add_highlights(refl, scene=scene, white=white, rng=rng, avoid=avoid)
     return refl
 
 
-def _add_highlights(frame: np.ndarray, *, scene: SceneModel, white: float, rng) -> None:
+def _add_highlights(frame: np.ndarray, *, scene: SceneModel, white: float, rng, avoid=None) -> None:
     H, W = frame.shape
     n = int(rng.poisson(scene.highlights)) if scene.highlights > 0 else 0
     lo, hi = np.log(scene.highlight_size_px[0]), np.log(scene.highlight_size_px[1])
@@ -346,8 +352,13 @@ def _add_highlights(frame: np.ndarray, *, scene: SceneModel, white: float, rng) 
         th = float(rng.uniform(0, np.pi))
         peak = float(rng.uniform(*scene.highlight_peak)) * white
         flat = rng.random() < 0.4  # flat-topped (saturating disk-like) or Gaussian
-        u, v = rng.uniform(0, W - 1), rng.uniform(0, H - 1)
         a, b = s * elong, s
+        for _try in range(20):
+            u, v = rng.uniform(0, W - 1), rng.uniform(0, H - 1)
+            if avoid is None or not np.any(np.hypot(avoid[0][:, 0] - u, avoid[0][:, 1] - v) < avoid[1] + 3.5 * a):
+                break
+        else:
+            continue
         half = int(np.ceil(3.5 * a)) + 2
         x0, x1 = max(0, int(u) - half), min(W, int(u) + half + 1)
         y0, y1 = max(0, int(v) - half), min(H, int(v) + half + 1)
@@ -543,7 +554,15 @@ def render_frame(camera, P_cam, normals_cam, diameters, *, rng=None, optics: Opt
     """
     rng = as_rng(rng)
     intr, optics = _camera_parts(camera, optics)
-    sig = background_frame(intr.width, intr.height, scene=scene, sensor=sensor, rng=rng)
+    P = as_points(P_cam, "P_cam")
+    D = np.asarray(diameters, dtype=np.float64).reshape(-1)
+    avoid = None
+    if P.shape[0] and np.all(P[:, 2] > 0) and D.shape == (P.shape[0],):
+        r_px = 0.5 * marker.ring_ratio * D * intr.fx / P[:, 2] * 1.2 + 10.0
+        if optics is not None:
+            r_px = r_px + blur_diameter_px(optics, np.linalg.norm(P, axis=1))
+        avoid = (_project_unchecked(intr, P), r_px)
+    sig = background_frame(intr.width, intr.height, scene=scene, sensor=sensor, rng=rng, avoid=avoid)
     truth = render_markers(sig, intr, P_cam, normals_cam, diameters, optics=optics, marker=marker, scene=scene,
                            sensor=sensor, supersample=supersample)
     img = expose(sig, sensor=sensor, rng=rng, noise=noise, dtype=dtype)

@@ -47,7 +47,7 @@ def _fig9(plt, results, path):
             first = [p["step_errors_um"][1] for p in cube["points"] if len(p["step_errors_um"]) > 1]
             later = [v for p in cube["points"] for v in p["step_errors_um"][2:]]
             ax.hist([np.clip(initial, 0, 149), np.clip(first, 0, 149), np.clip(later, 0, 149)], bins=bins,
-                    color=["#e41a1c", "#4daf4a", "#ffbf00"], label=["initial move", "1st correction", "later steps"],
+                    color=["#e41a1c", "#4daf4a", "#ffbf00"], label=["initial move", "1st correction", "later steps or re-measurements"],
                     stacked=True)
             ax.axvline(50, color="k", lw=0.8, ls="--")
             ax.set_title(f"{_LABELS[ctrl]}, {edge:.0f} mm cube", fontsize=9)

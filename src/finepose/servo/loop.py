@@ -384,9 +384,8 @@ def servo_to(
             record("stop: step limit")
             return finish("max_steps", f"not within tolerance after {steps} correction steps")
         if since_restart >= cfg.restart_after:
-            record("restart from the initial move")
+            decision, next_kind = "restart from the initial move", "restart"
             T_new = T_init
-            kind = "restart"
             restarts += 1
             since_restart = 0
         else:
@@ -404,9 +403,10 @@ def servo_to(
                     D = transform_from(matrix_from_rotvec(cfg.gain * rotvec_from_matrix(D[:3, :3])),
                                        cfg.gain * D[:3, 3])
                     T_new = D @ T_cmd
-            kind = "correction"
+            decision, next_kind = "correct", "correction"
             since_restart += 1
-        record("correct" if kind == "correction" else "restart")
+        record(decision)
+        kind = next_kind
         try:
             _check_command(T_new, T_init, p_flange_target, cfg)
             T_cmd = T_new

@@ -251,7 +251,9 @@ class Scene:
         lt = cfg["laser_tracker"]
         self.laser_tracker = sensor_model(lt["model"])
         d = float(lt["distance_m"])
-        self.T_tracker_rig = transform_from(np.eye(3), np.array([0.0, -0.3, d]))
+        # Beside the camera pair, `distance_m` from the sample, looking at it.
+        c = np.array([0.45, 0.2, 0.87]) * d / np.linalg.norm([0.45, 0.2, 0.87])
+        self.T_tracker_rig = transform_from(np.eye(3), -c)
 
         # --- the instrument: its gauge-volume centre is the rig origin (where the cameras look)
         self.gauge_volume_rig = np.zeros(3)

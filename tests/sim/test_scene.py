@@ -1,0 +1,70 @@
+"""The digital-twin scene: validation of the TOML file, calibration in the twin, truth vs servo side."""
+
+import numpy as np
+import pytest
+
+from finepose.errors import FileFormatError, InputError
+from finepose.geometry import apply, rotation_angle_between
+from finepose.sim.scene import Scene, default_scene_path, load_scene_config
+
+
+def test_default_scene_ships_and_loads():
+    assert default_scene_path().is_file()
+    cfg = load_scene_config()
+    assert cfg["robot"]["preset"] == "tx2-60l" and cfg["sample"]["size_mm"] == [100.0, 75.0, 10.0]
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[robot]\npreset = 3\n", "robot.preset must be a str"),
+        ("[robot]\nspeed = 3\n", "unknown key robot.speed"),
+        ("[camera]\n", "unknown section \\[camera\\]"),
+        ("[sample]\nmarkers = 2\n", "sample.markers"),
+        ("[sample]\nsize_mm = [1, 2]\n", "sample.size_mm must be a list of 3 numbers"),
+        ("[rig]\npreset = \"four-camera\"\n", "rig.preset must be one of"),
+        ("[robot\n", "not valid TOML"),
+    ],
+)
+def test_bad_scene_files_name_the_key(tmp_path, text, message):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    with pytest.raises(FileFormatError, match=message):
+        load_scene_config(f)
+
+
+def test_unknown_rig_override():
+    with pytest.raises(InputError, match="Choose from"):
+        Scene(rig="three-camera")
+
+
+def test_calibration_in_the_twin_recovers_the_true_transforms():
+    s = Scene(seed=3)
+    X, Y, info = s.calibrate()
+    # The robot's own absolute error (~0.2-0.6 mm) limits the hand-eye result; it must still be
+    # far better than the CAD-nominal guess the poses were planned with (3 mm, 1 deg).
+    assert np.linalg.norm(X[:3, 3] - s.T_flange_sample_true[:3, 3]) < 1e-3
+    assert np.linalg.norm(Y[:3, 3] - s.T_base_rig_true[:3, 3]) < 1e-3
+    assert np.degrees(rotation_angle_between(X, s.T_flange_sample_true)) < 0.2
+    assert np.degrees(rotation_angle_between(Y, s.T_base_rig_true)) < 0.2
+
+
+def test_servo_side_never_sees_truth():
+    s = Scene(seed=1)
+    # the tracker works on the estimated rig and the scanned markers, not the true ones
+    assert s.tracker.rig is s.rig_est and s.rig_est is not s.rig_true
+    assert not np.allclose(s.tracker.P_sample, s.P_sample_true)
+    scan = np.linalg.norm(s.P_sample_ref - s.P_sample_true, axis=1)
+    assert 2e-6 < np.sqrt(np.mean(scan**2)) < 20e-6  # 8 um RMS scan error by default
+    # the controller believes the nominal model; the truth differs by the arm's error (0.1-1 mm)
+    d = np.linalg.norm(s.robot.pose()[:3, 3] - s.robot.true_pose()[:3, 3])
+    assert 5e-5 < d < 1.5e-3
+
+
+def test_measurement_matches_truth_within_the_tracker_budget():
+    s = Scene(seed=2)
+    m = s.measure(2)
+    T = s.true_T_rig_sample()
+    e = np.linalg.norm(apply(m.T_rig_sample, s.p_target_sample[None]) - apply(T, s.p_target_sample[None]))
+    assert e < 100e-6  # calibration error dominates (docs/tracking.md: ~20-30 um RMS)
+    assert m.n_markers >= 10 and m.frames == 2
