@@ -213,25 +213,19 @@ def fit_dual_conic(points, normals, weights, *, sensitivity: bool = False) -> Du
     if sensitivity:
         # δp = -G⁻¹ [w (m (∂e/∂l) + e ∂m/∂l) ∂l/∂g + m e ∂w/∂g] δg, with e = lᵀ F l, w = |g|².
         wo, gk, xk = w[ok], g[ok], x[ok]
-        L = np.stack([l1, l2, l3], axis=1)  # (n, 3)
-        e = np.einsum("ni,ij,nj->n", L, F, L)
-        de_dl = 2.0 * L @ F  # (n, 3)
-        dm_dl = np.zeros((L.shape[0], 5, 3))
-        dm_dl[:, 0, 0] = 2 * l1
-        dm_dl[:, 1, 0], dm_dl[:, 1, 1] = l2, l1
-        dm_dl[:, 2, 1] = 2 * l2
-        dm_dl[:, 3, 0], dm_dl[:, 3, 2] = l3, l1
-        dm_dl[:, 4, 1], dm_dl[:, 4, 2] = l3, l2
+        gno = gn[ok]
+        Fl = np.stack([l1, l2, l3], axis=1) @ F  # (n, 3), F symmetric
+        e = Fl[:, 0] * l1 + Fl[:, 1] * l2 + Fl[:, 2] * l3
+        # dl/dg (rows of the 3×2 Jacobian): dĝ/dg = (I - ĝĝᵀ)/|g|, l3 = -ĝ·x.
+        d1 = np.stack([1 - l1 * l1, -l1 * l2], axis=1) / gno[:, None]
+        d2 = np.stack([-l1 * l2, 1 - l2 * l2], axis=1) / gno[:, None]
+        d3 = -(xk[:, :1] * d1 + xk[:, 1:] * d2)
+        de = 2.0 * (Fl[:, :1] * d1 + Fl[:, 1:2] * d2 + Fl[:, 2:3] * d3)  # (n, 2)
+        dm = np.stack([2 * l1[:, None] * d1, l2[:, None] * d1 + l1[:, None] * d2, 2 * l2[:, None] * d2,
+                       l3[:, None] * d1 + l1[:, None] * d3, l3[:, None] * d2 + l2[:, None] * d3], axis=1)  # (n, 5, 2)
         m_rows = M / sw[:, None]
-        nh = np.stack([l1, l2], axis=1)
-        P_perp = (np.eye(2)[None] - nh[:, :, None] * nh[:, None, :]) / gn[ok][:, None, None]  # dĝ/dg
-        dl_dn = np.zeros((L.shape[0], 3, 2))
-        dl_dn[:, 0, 0] = 1.0
-        dl_dn[:, 1, 1] = 1.0
-        dl_dn[:, 2, :] = -xk
-        dl_dg = dl_dn @ P_perp  # (n, 3, 2)
-        inner = m_rows[:, :, None] * de_dl[:, None, :] + e[:, None, None] * dm_dl  # (n, 5, 3)
-        T = wo[:, None, None] * (inner @ dl_dg) + (m_rows * e[:, None])[:, :, None] * (2.0 * gk)[:, None, :]
+        T = wo[:, None, None] * (m_rows[:, :, None] * de[:, None, :] + e[:, None, None] * dm)
+        T += (m_rows * e[:, None])[:, :, None] * (2.0 * gk)[:, None, :]
         Sk = -np.einsum("ij,njk->nik", inv, T)
         S = np.zeros((n, 5, 2))
         S[ok] = Sk

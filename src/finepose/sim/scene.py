@@ -43,7 +43,8 @@ RIGS = {"two-camera": "seed000-pair", "six-camera": "six-camera"}
 _DEFAULTS = {
     "scene": {"name": "stress-spec", "seed": 0},
     "robot": {"preset": "tx2-60l", "errors": "default", "error_scale": 1.0, "payload_kg": 1.5,
-              "payload_com_mm": [0.0, 0.0, 60.0], "max_translation_step_mm": 200.0},
+              "payload_com_mm": [0.0, 0.0, 60.0], "max_translation_step_mm": 200.0,
+              "repeatability_scale": 1.0},
     "rig": {"preset": "two-camera", "calibration_error": "default", "workspace_centre_base_mm": [550.0, 0.0, 450.0]},
     "sample": {"size_mm": [100.0, 75.0, 10.0], "markers": 20, "side_fraction": 0.15,
                "diameter_range_mm": [0.5, 4.0], "min_separation_mm": 6.0, "scan_error_um": 8.0,
@@ -134,6 +135,7 @@ def _check_ranges(d: dict, where: str) -> None:
     need(d["robot"]["errors"] in ("default", "ideal"), "robot.errors", "must be 'default' or 'ideal'")
     need(d["robot"]["error_scale"] >= 0, "robot.error_scale", "must be >= 0")
     need(d["robot"]["payload_kg"] >= 0, "robot.payload_kg", "must be >= 0")
+    need(d["robot"]["repeatability_scale"] >= 0, "robot.repeatability_scale", "must be >= 0")
     need(3 <= int(d["sample"]["markers"]) <= 200, "sample.markers", "must be between 3 and 200")
     lo, hi = d["sample"]["diameter_range_mm"]
     need(0 < lo <= hi, "sample.diameter_range_mm", "must be 0 < min <= max")
@@ -231,6 +233,8 @@ class Scene:
         arm = preset(r["preset"])
         errors = ErrorModel.ideal(arm) if r["errors"] == "ideal" else ErrorModel.sample(
             arm, rng=world, scale=float(r["error_scale"]))
+        k = float(r["repeatability_scale"])
+        errors = errors.replace(noise_position_m=errors.noise_position_m * k, noise_rotation_rad=errors.noise_rotation_rad * k)
         T0 = self.T_base_rig_true @ self.desired_pose(np.zeros(3)) @ invert(self.T_flange_sample_true)
         q0 = arm.inverse_nearest(T0, arm.home)
         if not np.all(np.isfinite(q0)):

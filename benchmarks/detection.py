@@ -1,0 +1,171 @@
+"""CCC marker detection on rendered 20 MP frames: finepose.markers against cv2.SimpleBlobDetector.
+
+Run ``python benchmarks/detection.py [--quick] [--seed N]``. Every scene is a rendered
+5472×3648 frame (seed-000 camera of ``two_camera_rig``: 50 mm lens, 2.4 µm pixels,
+f/5.6, mild barrel distortion) with 20 markers of one apparent size on a textured
+metal background with ~25 specular highlights, EMVA 1288 sensor noise at the
+nominal IMX183-class parameters. Markers are flat (facing the camera) or tilted
+45°; sharp (at the focus distance) or defocused (40 mm behind it: a 5.3 px blur
+circle, seed 000's 40 mm cube). Errors are against the exact projected centre.
+
+Both detectors run in this process on one core (``cv2.setNumThreads(1)``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import cv2
+import numpy as np
+
+from finepose.camera import two_camera_rig, unproject
+from finepose.geometry import matrix_from_rotvec
+from finepose.markers.detect import DetectorConfig, detect_markers, track_markers
+from finepose.markers.render import CCCMarker, SceneModel, render_frame
+
+SIZES_PX = (10, 20, 40, 80)
+
+
+def scene(cam, size_px, tilt_deg, dz_m, rng, n=20):
+    intr = cam.intrinsics
+    gu, gv = np.meshgrid(np.linspace(500, intr.width - 500, 5), np.linspace(450, intr.height - 450, 4))
+    uv = np.c_[gu.ravel(), gv.ravel()][:n] + rng.uniform(-200, 200, (n, 2))
+    xy = unproject(intr, uv)
+    d = np.c_[xy, np.ones(n)]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    R = cam.optics.focus_distance_m + dz_m
+    P = d * R
+    nrm = -d.copy()
+    for i in range(n):
+        ax = np.cross(nrm[i], rng.normal(size=3))
+        ax /= np.linalg.norm(ax)
+        nrm[i] = matrix_from_rotvec(ax * np.deg2rad(tilt_deg)) @ nrm[i]
+    D = np.full(n, size_px * cam.optics.pixel_size_m * R / cam.optics.focal_length_m)
+    return P, nrm, D
+
+
+def blob_detector(size_px):
+    p = cv2.SimpleBlobDetector_Params()
+    p.blobColor = 255  # the bright disk
+    p.minThreshold, p.maxThreshold, p.thresholdStep = 20, 240, 10
+    p.minRepeatability = 2
+    p.minDistBetweenBlobs = max(3.0, 0.5 * size_px)
+    p.filterByArea = True
+    p.minArea = float(np.pi * (0.3 * size_px) ** 2)
+    p.maxArea = float(np.pi * (0.8 * size_px) ** 2)
+    p.filterByCircularity, p.minCircularity = True, 0.6
+    p.filterByInertia, p.minInertiaRatio = True, 0.4
+    p.filterByConvexity, p.minConvexity = True, 0.9
+    return cv2.SimpleBlobDetector_create(p)
+
+
+def match(found_uv, truth_uv, radius):
+    """Nearest found point to each truth within radius -> (errors (k, 2), matched truth mask, false count)."""
+    if len(found_uv) == 0:
+        return np.zeros((0, 2)), np.zeros(len(truth_uv), bool), 0
+    d = np.linalg.norm(found_uv[:, None] - truth_uv[None], axis=2)
+    j = d.argmin(axis=0)
+    ok = d[j, np.arange(len(truth_uv))] < radius
+    used = np.zeros(len(found_uv), bool)
+    used[j[ok]] = True
+    near_any = d.min(axis=1) < radius
+    return found_uv[j[ok]] - truth_uv[ok], ok, int(np.count_nonzero(~near_any))
+
+
+def rms(e):
+    return float(np.sqrt(np.mean(np.sum(e**2, axis=1)) / 2)) if len(e) else float("nan")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="one frame per scene, fewer bias markers")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    cv2.setNumThreads(1)
+    rng = np.random.default_rng(args.seed)
+    cam = two_camera_rig()[0]
+    intr = cam.intrinsics
+    frames = 1 if args.quick else 3
+    print(f"# detection benchmark: {intr.width}x{intr.height} px, 20 markers per frame, {frames} frame(s) per scene, one core")
+    print("# RMS = per-axis centre error RMS vs exact projected centre (px); det = detected/visible; false = detections on no marker")
+    hdr = (f"{'size':>5} {'tilt':>4} {'focus':>8} | {'ours rms':>9} {'det':>6} {'false':>5} {'t_full ms':>9} {'t_track ms':>10} "
+           f"| {'blob rms':>9} {'det':>6} {'false':>5} {'t ms':>7} | {'blob/ours':>9} | rejected")
+    print(hdr)
+    print("-" * len(hdr))
+    summary = []
+    for size in SIZES_PX:
+        for tilt in (0, 45):
+            for focus, dz in (("sharp", 0.0), ("defocus", 0.04)):
+                e_o, e_b, e_t = [], [], []
+                det_o = det_b = vis = false_o = false_b = 0
+                t_o = t_b = t_t = 0.0
+                reasons = {}
+                blur = 0.0
+                for _ in range(frames):
+                    P, nrm, D = scene(cam, size, tilt, dz, rng)
+                    fr = render_frame(cam, P, nrm, D, rng=rng)
+                    tr = fr.truth.uv
+                    blur = float(np.median(fr.truth.blur_px))
+                    vis += len(tr)
+                    t0 = time.perf_counter()
+                    res = detect_markers(fr.image, intrinsics=intr)
+                    t_o += time.perf_counter() - t0
+                    e, ok, fa = match(res.uv, tr, 0.5 * size)
+                    e_o.append(e)
+                    for r in res.rejected_reason:
+                        reasons[r] = reasons.get(r, 0) + 1
+                    det_o += int(ok.sum())
+                    false_o += fa
+                    pred = tr + rng.normal(0, 2.0, tr.shape)
+                    t0 = time.perf_counter()
+                    rt = track_markers(fr.image, pred, search_px=8.0, diameter_px=fr.truth.diameter_px, intrinsics=intr)
+                    t_t += time.perf_counter() - t0
+                    e_t.append(match(rt.uv, tr, 0.5 * size)[0])
+                    img8 = (fr.image >> 4).astype(np.uint8)
+                    bd = blob_detector(size)
+                    t0 = time.perf_counter()
+                    kps = bd.detect(img8)
+                    t_b += time.perf_counter() - t0
+                    buv = np.array([k.pt for k in kps]).reshape(-1, 2)
+                    e, ok, fa = match(buv, tr, 0.5 * size)
+                    e_b.append(e)
+                    det_b += int(ok.sum())
+                    false_b += fa
+                ro, rb = rms(np.concatenate(e_o)), rms(np.concatenate(e_b))
+                rs = ", ".join(f"{k}:{v}" for k, v in sorted(reasons.items()))
+                print(f"{size:>5} {tilt:>4} {focus:>8} | {ro:9.4f} {det_o:>3}/{vis:<2} {false_o:>5} {1e3 * t_o / frames:9.1f} "
+                      f"{1e3 * t_t / frames:10.1f} | {rb:9.4f} {det_b:>3}/{vis:<2} {false_b:>5} {1e3 * t_b / frames:7.0f} | "
+                      f"{rb / ro if ro > 0 else float('nan'):9.1f} | {rs}")
+                summary.append((size, tilt, focus, ro, rb, det_o, det_b, vis, false_o, false_b, t_o / frames, t_t / frames, blur))
+    # Perspective bias: noise-free, plain background, 45° tilt, with and without the pencil-pole correction.
+    print()
+    print("# perspective bias at 45 deg tilt: noise-free frames, plain background (no texture, no highlights), sharp")
+    print(f"{'size':>5} | {'uncorrected rms':>15} {'max':>7} | {'pole rms':>9} {'max':>7} | {'r2 rms':>9} | {'exact bias rms':>14}")
+    plain = SceneModel(texture_contrast=0.0, highlights=0.0)
+    for size in SIZES_PX:
+        P, nrm, D = scene(cam, size, 45, 0.0, rng)
+        fr = render_frame(cam, P, nrm, D, rng=rng, noise=False, scene=plain)
+        tr = fr.truth.uv
+        out = []
+        for mode in ("none", "pole", "r2"):
+            res = detect_markers(fr.image, intrinsics=intr, config=DetectorConfig(bias_correction=mode))
+            e, ok, _ = match(res.uv, tr, 0.5 * size)
+            out.append((rms(e), float(np.max(np.linalg.norm(e, axis=1))) if len(e) else float("nan")))
+        eb = fr.truth.ellipse_uv - tr
+        print(f"{size:>5} | {out[0][0]:15.4f} {out[0][1]:7.4f} | {out[1][0]:9.4f} {out[1][1]:7.4f} | {out[2][0]:9.4f} | {rms(eb):14.4f}")
+    print()
+    print("# summary (markers >= 20 px)")
+    big = [s for s in summary if s[0] >= 20]
+    worst = max(s[3] for s in big)
+    ratios = [s[4] / s[3] for s in summary if np.isfinite(s[3]) and np.isfinite(s[4]) and s[3] > 0]
+    print(f"worst ours rms (>= 20 px): {worst:.4f} px (goal <= 0.02)")
+    print(f"blob/ours rms ratio: min {min(ratios):.1f}, median {np.median(ratios):.1f} (goal >= 3)")
+    print(f"full-frame time: max {1e3 * max(s[10] for s in summary):.0f} ms, median {1e3 * np.median([s[10] for s in summary]):.0f} ms (goal <= 200)")
+    print(f"tracking time (20 markers): max {1e3 * max(s[11] for s in summary):.1f} ms, median {1e3 * np.median([s[11] for s in summary]):.1f} ms (goal <= 10)")
+    print(f"false detections: ours {sum(s[8] for s in summary)}, blob {sum(s[9] for s in summary)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
