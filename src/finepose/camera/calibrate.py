@@ -1,0 +1,624 @@
+"""Camera calibration from ChArUco board images: intrinsics per camera, and a whole rig in one bundle adjustment.
+
+* :class:`CharucoBoardSpec` describes a board (TOML file, millimetres) and builds
+  OpenCV's ``cv2.aruco.CharucoBoard``; :func:`render_board` renders it through a
+  true camera with the image model of :mod:`finepose.markers.render` (lens
+  distortion, defocus and diffraction PSF, EMVA 1288 noise).
+* :func:`detect_board` finds the chessboard corners (OpenCV ``CharucoDetector``).
+* :func:`calibrate_intrinsics` runs ``cv2.calibrateCameraExtended`` (Zhang 2000;
+  Levenberg-Marquardt on the reprojection error) and returns the intrinsics, the
+  per-parameter standard deviations and per-view RMS errors.
+* :func:`calibrate_rig` solves one bundle adjustment over every board view of
+  every camera (``scipy.optimize.least_squares``): the intrinsics of all cameras
+  (fx, fy, cx, cy, k1, k2, p1, p2, k3), each camera's ``T_cam_rig`` (the rig
+  frame is the reference camera's frame) and each board pose ``T_rig_board``.
+  Its covariance is ``σ̂² (JᵀJ)⁻¹`` at the solution with ``σ̂² = 2 cost / (m - n)``.
+
+Board file (TOML)::
+
+    format = "finepose-board"
+    version = 1
+    type = "charuco"
+    squares_x = 12            # squares along the board's x (image columns of the printed board)
+    squares_y = 9
+    square_mm = 15.0
+    marker_mm = 11.0
+    dictionary = "DICT_5X5_100"
+    legacy_pattern = false    # OpenCV < 4.6 layout
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import CalibrationError, FileFormatError, InputError, ShapeError
+from ..geometry import (
+    as_transform,
+    chordal_mean,
+    invert,
+    matrix_from_rotvec,
+    skew,
+    transform_from,
+)
+from ..utils import as_rng
+from .model import Intrinsics, project
+from .rig import Camera, CameraRig, Optics
+
+__all__ = [
+    "BOARD_FORMAT",
+    "BoardView",
+    "CharucoBoardSpec",
+    "IntrinsicCalibration",
+    "RigCalibration",
+    "calibrate_intrinsics",
+    "calibrate_rig",
+    "detect_board",
+    "render_board",
+]
+
+BOARD_FORMAT = "finepose-board"
+_MODEL = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+
+
+# --------------------------------------------------------------------------- board
+@dataclass(frozen=True)
+class CharucoBoardSpec:
+    """A ChArUco calibration board.
+
+    Attributes
+    ----------
+    squares_x, squares_y : int
+        Chessboard squares along the board's x and y.
+    square_length_m, marker_length_m : float
+        Square side and ArUco marker side, metres.
+    dictionary : str
+        OpenCV predefined dictionary name, e.g. ``"DICT_5X5_100"``.
+    legacy_pattern : bool
+        OpenCV's pre-4.6 layout (for even ``squares_y``).
+
+    The board frame has its origin at the outer corner of the top-left square,
+    x along the rows, y down the columns, z into the board (OpenCV's convention).
+    """
+
+    squares_x: int = 12
+    squares_y: int = 9
+    square_length_m: float = 0.015
+    marker_length_m: float = 0.011
+    dictionary: str = "DICT_5X5_100"
+    legacy_pattern: bool = False
+
+    def __post_init__(self):
+        if self.squares_x < 3 or self.squares_y < 3:
+            raise InputError(f"board: needs at least 3×3 squares, got {self.squares_x}×{self.squares_y}")
+        if not (0 < self.marker_length_m < self.square_length_m):
+            raise InputError("board: the marker must be smaller than the square (0 < marker_mm < square_mm)")
+        if not self.dictionary.startswith("DICT_") or not hasattr(cv2.aruco, self.dictionary):
+            names = [n for n in dir(cv2.aruco) if n.startswith("DICT_")]
+            raise InputError(f"Unknown ArUco dictionary {self.dictionary!r}. Choose from: " + ", ".join(names))
+
+    def cv_board(self):
+        """The ``cv2.aruco.CharucoBoard``."""
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        b = cv2.aruco.CharucoBoard((self.squares_x, self.squares_y), self.square_length_m, self.marker_length_m, d)
+        b.setLegacyPattern(bool(self.legacy_pattern))
+        return b
+
+    @property
+    def corners_board(self) -> np.ndarray:
+        """(N, 3) chessboard inner corners in the board frame, metres (index = ChArUco corner id)."""
+        return np.asarray(self.cv_board().getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
+
+    @property
+    def size_m(self) -> tuple[float, float]:
+        return (self.squares_x * self.square_length_m, self.squares_y * self.square_length_m)
+
+    @classmethod
+    def from_dict(cls, data: dict, *, source: str = "<dict>") -> "CharucoBoardSpec":
+        def fail(msg):
+            raise FileFormatError(f"{source}: {msg}")
+
+        if data.get("format") != BOARD_FORMAT:
+            fail(f'not a board file (expected format = "{BOARD_FORMAT}")')
+        if data.get("version", 1) != 1:
+            fail(f"unsupported version {data.get('version')!r} (this finepose reads version 1)")
+        if data.get("type", "charuco") != "charuco":
+            fail(f"unsupported board type {data.get('type')!r}. Choose from: 'charuco'")
+        try:
+            return cls(
+                squares_x=int(data["squares_x"]),
+                squares_y=int(data["squares_y"]),
+                square_length_m=float(data["square_mm"]) * 1e-3,
+                marker_length_m=float(data["marker_mm"]) * 1e-3,
+                dictionary=str(data.get("dictionary", "DICT_5X5_100")),
+                legacy_pattern=bool(data.get("legacy_pattern", False)),
+            )
+        except KeyError as exc:
+            fail(f"missing key {exc.args[0]!r}")
+        except (TypeError, ValueError) as exc:
+            fail(str(exc))
+
+    @classmethod
+    def load(cls, path) -> "CharucoBoardSpec":
+        path = Path(path)
+        if not path.exists():
+            raise FileFormatError(f"board file {path}: does not exist")
+        try:
+            data = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise FileFormatError(f"board file {path}: not valid TOML: {exc}") from None
+        return cls.from_dict(data, source=f"board file {path}")
+
+
+# --------------------------------------------------------------------------- rendering
+@dataclass(frozen=True)
+class RenderedBoard:
+    """A rendered board image: ``image`` (H, W) uint16, true corner pixels ``corners_uv`` (N, 2), ``visible`` (N,) bool."""
+
+    image: np.ndarray
+    corners_uv: np.ndarray
+    visible: np.ndarray
+
+
+def render_board(camera, T_cam_board, board: CharucoBoardSpec, *, rng=None, optics: Optics | None = None,
+                 sensor=None, noise: bool = True, white_level: float = 0.75, surround_reflectance: float = 0.3,
+                 texels_per_px: float = 2.0) -> RenderedBoard:
+    """Render a ChArUco board seen by a camera.
+
+    The board image (``generateImage``) is the texture; every pixel centre's
+    ray (exact inverse lens model on a node grid, :func:`finepose.markers.render.normalised_grid`)
+    is intersected with the board plane and the texture, pre-blurred by a box
+    of one image pixel (pixel integration), is sampled bilinearly. The frame is
+    then blurred with the PSF at the board centre's distance (defocus disk and
+    diffraction, as the markers) and exposed with the EMVA 1288 model.
+
+    Parameters
+    ----------
+    camera : Camera or Intrinsics
+        The *true* camera.
+    T_cam_board : (4, 4) float
+        Board pose, metres. The printed side faces the camera when the board's z
+        axis points away from it (OpenCV's convention; ``R ≈ I`` fronto-parallel).
+    board : CharucoBoardSpec
+    rng : Generator, int or None
+    sensor : SensorModel, optional
+    noise : bool
+    white_level : float
+        Signal of the white squares' paper (reflectance 1) as a fraction of full well.
+
+    Returns
+    -------
+    RenderedBoard
+    """
+    from ..markers.render import SceneModel, SensorModel, _diffraction_sigma_px, expose, normalised_grid, psf_kernel
+    from .simulate import blur_diameter_px
+
+    rng = as_rng(rng)
+    if isinstance(camera, Camera):
+        intr, optics = camera.intrinsics, optics if optics is not None else camera.optics
+    elif isinstance(camera, Intrinsics):
+        intr = camera
+    else:
+        raise InputError(f"camera: expected a Camera or Intrinsics, got {type(camera).__name__}")
+    sensor = sensor if sensor is not None else SensorModel()
+    T = as_transform(T_cam_board, "T_cam_board")
+    W, H = intr.width, intr.height
+    full = white_level * sensor.full_well_e
+    obj = board.corners_board
+    Pc = obj @ T[:3, :3].T + T[:3, 3]
+    if np.any(Pc[:, 2] <= 0):
+        raise InputError("render_board: the board must be in front of the camera")
+    uv = project(intr, Pc)
+    # Board outline in the image -> region to render.
+    bw, bh = board.size_m
+    outline = np.array([[x, y, 0.0] for x in np.linspace(0, bw, 9) for y in np.linspace(0, bh, 9)])
+    Po = outline @ T[:3, :3].T + T[:3, 3]
+    sig = np.full((H, W), surround_reflectance * full, np.float32)
+    if np.all(Po[:, 2] > 0):
+        uo = project(intr, Po)
+        x0, y0 = np.clip(np.floor(uo.min(axis=0)).astype(int) - 2, 0, [W, H])
+        x1, y1 = np.clip(np.ceil(uo.max(axis=0)).astype(int) + 3, 0, [W, H])
+        if x1 > x0 and y1 > y0:
+            # Texture resolution: texels_per_px texels per image pixel at the finest sampling.
+            px_per_m = float(np.max(np.linalg.norm(np.diff(uo.reshape(9, 9, 2), axis=0), axis=-1))) / (bw / 8)
+            pps = max(16, int(np.ceil(texels_per_px * px_per_m * board.square_length_m)))  # texels per square
+            tw, th = board.squares_x * pps, board.squares_y * pps  # exact multiples: no letterboxing by OpenCV
+            if tw * th > 1.5e8:
+                raise InputError("render_board: board texture too large; move the board away or lower texels_per_px")
+            tex = board.cv_board().generateImage((tw, th), marginSize=0, borderBits=1).astype(np.float32) / 255.0
+            k = max(1, int(round(texels_per_px)))
+            # One image pixel of box integration: a centred box of k texels (k + 1 taps, half-weight ends).
+            box = np.ones(k + 1, np.float32)
+            box[0] = box[-1] = 0.5
+            box /= box.sum()
+            tex = cv2.sepFilter2D(tex, -1, box, box, borderType=cv2.BORDER_REPLICATE)
+            gx, gy = normalised_grid(intr, np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
+            Hm = np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3]])  # board plane -> camera rays, [r1 r2 t]
+            Hi = np.linalg.inv(Hm)
+            Xb = Hi[0, 0] * gx + Hi[0, 1] * gy + Hi[0, 2]
+            Yb = Hi[1, 0] * gx + Hi[1, 1] * gy + Hi[1, 2]
+            Wb = Hi[2, 0] * gx + Hi[2, 1] * gy + Hi[2, 2]
+            mx = (Xb / Wb * (tw / bw) - 0.5).astype(np.float32)
+            my = (Yb / Wb * (th / bh) - 0.5).astype(np.float32)
+            val = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+            inside = val >= 0
+            refl = 0.05 + 0.83 * np.clip(val, 0, 1)  # printed black ~5 %, paper white ~88 %
+            if T[:3, 2] @ T[:3, 3] <= 0:  # board z points at the camera: its blank back is seen
+                refl[:] = 0.6
+            region = sig[y0:y1, x0:x1]
+            region[inside] = (refl[inside] * full).astype(np.float32)
+    if optics is not None:
+        b = float(blur_diameter_px(optics, np.linalg.norm(T[:3, 3] + T[:3, :3] @ np.array([bw / 2, bh / 2, 0]))))
+    else:
+        b = 0.0
+    K = psf_kernel(b, _diffraction_sigma_px(optics, SceneModel()), supersample=1)
+    sig = cv2.filter2D(sig, -1, K, borderType=cv2.BORDER_REPLICATE)
+    img = expose(sig, sensor=sensor, rng=rng, noise=noise)
+    vis = (uv[:, 0] > 2) & (uv[:, 1] > 2) & (uv[:, 0] < W - 3) & (uv[:, 1] < H - 3)
+    return RenderedBoard(img, uv, vis)
+
+
+# --------------------------------------------------------------------------- detection
+@dataclass(frozen=True)
+class BoardView:
+    """ChArUco corners found in one image: ``ids`` (n,) int and ``uv`` (n, 2) float px."""
+
+    ids: np.ndarray
+    uv: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+
+def _to8(image) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    if img.ndim != 2:
+        raise ShapeError(f"image: expected a (H, W) grey-scale array, got shape {img.shape}")
+    if img.dtype == np.uint8:
+        return img
+    if img.dtype == np.uint16:
+        top = max(int(img.max()), 1)
+        shift = max(0, int(np.ceil(np.log2(top + 1))) - 8)
+        return (img >> shift).astype(np.uint8)
+    if np.issubdtype(img.dtype, np.floating):
+        m = float(np.nanmax(img)) or 1.0
+        return np.clip(img / m * 255.0, 0, 255).astype(np.uint8)
+    raise InputError(f"image: unsupported pixel type {img.dtype}")
+
+
+def detect_board(image, board: CharucoBoardSpec, *, refine: bool = True) -> BoardView:
+    """ChArUco corners of ``board`` in a grey-scale image (OpenCV ``CharucoDetector``).
+
+    With ``refine`` the corners are re-refined with ``cv2.cornerSubPix`` on the
+    full-depth image (float32), not the 8-bit copy the ArUco search needs.
+    """
+    img8 = _to8(image)
+    det = cv2.aruco.CharucoDetector(board.cv_board())
+    cc, ci, _, _ = det.detectBoard(img8)
+    if ci is None or len(ci) == 0:
+        return BoardView(np.zeros(0, int), np.zeros((0, 2)))
+    uv = cc.reshape(-1, 2).astype(np.float32)
+    if refine and len(uv):
+        f = np.asarray(image, dtype=np.float32)
+        if f.ndim == 2:
+            # Search window: a quarter of the smallest corner spacing, at least 2 px.
+            crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
+            d = np.linalg.norm(uv[:, None] - uv[None], axis=2) + np.eye(len(uv)) * 1e9 if len(uv) > 1 else np.array([[40.0]])
+            win = int(np.clip(0.25 * np.min(d), 2, 15))
+            uv = cv2.cornerSubPix(f, uv.reshape(-1, 1, 2), (win, win), (-1, -1), crit).reshape(-1, 2)
+    return BoardView(ci.reshape(-1).astype(int), uv.astype(np.float64))
+
+
+# --------------------------------------------------------------------------- intrinsics
+@dataclass(frozen=True)
+class IntrinsicCalibration:
+    """Result of :func:`calibrate_intrinsics`.
+
+    Attributes
+    ----------
+    intrinsics : Intrinsics
+    std : dict
+        One-sigma standard deviation of each estimated parameter (``fx, fy, cx, cy`` px; ``k1 ... k3``).
+    rms_px : float
+        Overall reprojection RMS (OpenCV's definition, per point), px.
+    per_view_rms_px : (V,) float
+    T_cam_board : (V, 4, 4) float
+        Board pose of every view, metres.
+    n_points : (V,) int
+    views : tuple of BoardView
+    """
+
+    intrinsics: Intrinsics
+    std: dict
+    rms_px: float
+    per_view_rms_px: np.ndarray
+    T_cam_board: np.ndarray
+    n_points: np.ndarray
+    views: tuple
+
+
+def _views_from(images_or_views, board):
+    views = []
+    for x in images_or_views:
+        views.append(x if isinstance(x, BoardView) else detect_board(x, board))
+    return views
+
+
+def calibrate_intrinsics(images_or_views, board: CharucoBoardSpec, image_size, *, min_corners: int = 8,
+                         fix_k3: bool = False) -> IntrinsicCalibration:
+    """Calibrate one camera from ChArUco views (``cv2.calibrateCameraExtended``, model k1 k2 p1 p2 k3).
+
+    Parameters
+    ----------
+    images_or_views : sequence of (H, W) arrays or BoardView
+    board : CharucoBoardSpec
+    image_size : (width, height)
+    min_corners : int
+        Views with fewer corners are skipped.
+    fix_k3 : bool
+        Estimate only k1, k2, p1, p2.
+
+    Raises
+    ------
+    CalibrationError
+        Fewer than 3 usable views.
+    """
+    views = [v for v in _views_from(images_or_views, board) if len(v) >= min_corners]
+    if len(views) < 3:
+        raise CalibrationError(f"calibrate_intrinsics: need at least 3 views with >= {min_corners} corners, got {len(views)}")
+    obj_all = board.corners_board.astype(np.float32)
+    obj = [obj_all[v.ids] for v in views]
+    img = [v.uv.astype(np.float32).reshape(-1, 1, 2) for v in views]
+    W, H = int(image_size[0]), int(image_size[1])
+    flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    rms, K, dist, rvecs, tvecs, std_i, _std_e, per_view = cv2.calibrateCameraExtended(
+        obj, img, (W, H), None, None, flags=flags, criteria=crit
+    )
+    d = np.asarray(dist).ravel()[:5]
+    intr = Intrinsics(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=W, height=H, dist=tuple(d))
+    s = np.asarray(std_i).ravel()
+    std = {"fx": s[0], "fy": s[1], "cx": s[2], "cy": s[3], "k1": s[4], "k2": s[5], "p1": s[6], "p2": s[7], "k3": s[8]}
+    Ts = np.stack([transform_from(matrix_from_rotvec(np.ravel(r)), np.ravel(t)) for r, t in zip(rvecs, tvecs)])
+    return IntrinsicCalibration(intr, {k: float(v) for k, v in std.items()}, float(rms), np.asarray(per_view).ravel(),
+                                Ts, np.array([len(v) for v in views]), tuple(views))
+
+
+# --------------------------------------------------------------------------- rig bundle adjustment
+@dataclass(frozen=True)
+class RigCalibration:
+    """Result of :func:`calibrate_rig`.
+
+    Attributes
+    ----------
+    rig : CameraRig
+        Estimated cameras; the rig frame is the reference camera's frame.
+    T_cam_rig_cov : (C, 6, 6) float
+        Covariance of each ``T_cam_rig`` as ``(δθ, δt)``: ``R = exp([δθ]) R̂``,
+        ``t = t̂ + δt`` (rad, m); zero for the reference camera.
+    intrinsics_std : (C, 9) float
+        σ of ``(fx, fy, cx, cy, k1, k2, p1, p2, k3)`` per camera.
+    centre_cov : (C, 3, 3) float
+        Covariance of each camera centre in the rig frame, m².
+    T_rig_board : (V, 4, 4) float
+        Board poses of the views, metres.
+    rms_px : float
+        Reprojection RMS per coordinate, px.
+    per_camera_rms_px : (C,) float
+    n_observations : (C,) int
+        Corners used per camera.
+    sigma0 : float
+        A-posteriori σ of a corner coordinate, px (``sqrt(2 cost / (m - n))``).
+    """
+
+    rig: CameraRig
+    T_cam_rig_cov: np.ndarray
+    intrinsics_std: np.ndarray
+    centre_cov: np.ndarray
+    T_rig_board: np.ndarray
+    rms_px: float
+    per_camera_rms_px: np.ndarray
+    n_observations: np.ndarray
+    sigma0: float
+
+
+def _intr_from(p, W, H):
+    return Intrinsics(fx=p[0], fy=p[1], cx=p[2], cy=p[3], width=W, height=H, dist=(p[4], p[5], p[6], p[7], p[8]))
+
+
+def calibrate_rig(observations, image_sizes, board: CharucoBoardSpec, *, camera_names=None, reference: int = 0,
+                  initial=None, optics=None, min_corners: int = 8) -> RigCalibration:
+    """Calibrate intrinsics and extrinsics of a camera rig in one bundle adjustment.
+
+    Parameters
+    ----------
+    observations : sequence (C) of sequence (V) of BoardView or None
+        ``observations[c][v]`` is camera ``c``'s view of board pose ``v`` (None or
+        too few corners: not seen). The same ``v`` means the same board pose in
+        every camera (images taken at the same time).
+    image_sizes : sequence (C) of (width, height)
+    board : CharucoBoardSpec
+    camera_names : sequence of str, optional
+    reference : int
+        Camera whose frame is the rig frame.
+    initial : sequence (C) of IntrinsicCalibration, optional
+        Per-camera starting values (computed from the same views when absent).
+    optics : sequence (C) of Optics or None, optional
+        Copied into the returned cameras.
+
+    Returns
+    -------
+    RigCalibration
+
+    Raises
+    ------
+    CalibrationError
+        A camera shares no view with the others, or a camera has too few views.
+    """
+    from scipy.optimize import least_squares
+    from scipy.sparse import lil_matrix
+
+    C = len(observations)
+    if C < 1 or len(image_sizes) != C:
+        raise ShapeError(f"observations and image_sizes: expected one entry per camera, got {C} and {len(image_sizes)}")
+    V = max(len(o) for o in observations)
+    names = list(camera_names) if camera_names is not None else [f"cam{i}" for i in range(C)]
+    if not 0 <= reference < C:
+        raise InputError(f"reference: expected a camera index in [0, {C}), got {reference}")
+    obs = [[(o[v] if v < len(o) and o[v] is not None and len(o[v]) >= min_corners else None) for v in range(V)] for o in observations]
+    init = list(initial) if initial is not None else [None] * C
+    for c in range(C):
+        if init[c] is None:
+            vs = [x for x in obs[c] if x is not None]
+            init[c] = calibrate_intrinsics(vs, board, image_sizes[c], min_corners=min_corners)
+    # Per-camera board poses from PnP with the initial intrinsics.
+    T_cb = [[None] * V for _ in range(C)]
+    obj_all = board.corners_board
+    for c in range(C):
+        k = init[c].intrinsics
+        for v in range(V):
+            if obs[c][v] is None:
+                continue
+            ok, rv, tv = cv2.solvePnP(obj_all[obs[c][v].ids], obs[c][v].uv, k.K, k.dist_coeffs[:5])
+            if ok:
+                T_cb[c][v] = transform_from(matrix_from_rotvec(rv.ravel()), tv.ravel())
+    # Camera poses relative to the reference by breadth-first search over shared views.
+    T_cr = [None] * C
+    T_cr[reference] = np.eye(4)
+    changed = True
+    while changed:
+        changed = False
+        for c in range(C):
+            if T_cr[c] is not None:
+                continue
+            cands = []
+            for d in range(C):
+                if T_cr[d] is None:
+                    continue
+                for v in range(V):
+                    if T_cb[c][v] is not None and T_cb[d][v] is not None:
+                        # T_c_rig = T_c_board T_board_d T_d_rig
+                        cands.append(T_cb[c][v] @ invert(T_cb[d][v]) @ T_cr[d])
+            if cands:
+                Rs = np.stack([t[:3, :3] for t in cands])
+                ts = np.stack([t[:3, 3] for t in cands])
+                T_cr[c] = transform_from(chordal_mean(Rs), np.median(ts, axis=0))
+                changed = True
+    missing = [names[c] for c in range(C) if T_cr[c] is None]
+    if missing:
+        raise CalibrationError(f"calibrate_rig: camera(s) {missing} share no board view with the reference camera {names[reference]!r}")
+    T_rb = [None] * V
+    for v in range(V):
+        for c in range(C):
+            if T_cb[c][v] is not None:
+                T_rb[v] = invert(T_cr[c]) @ T_cb[c][v]
+                break
+    used_views = [v for v in range(V) if T_rb[v] is not None]
+    vidx = {v: i for i, v in enumerate(used_views)}
+    others = [c for c in range(C) if c != reference]
+    # Parameter layout: [intrinsics 9 C][camera deltas 6 (C-1)][board deltas 6 Vu]
+    ni, no, nv = 9 * C, 6 * len(others), 6 * len(used_views)
+    cpos = {c: ni + 6 * i for i, c in enumerate(others)}
+    p0 = np.zeros(ni + no + nv)
+    for c in range(C):
+        k = init[c].intrinsics
+        p0[9 * c : 9 * c + 9] = [k.fx, k.fy, k.cx, k.cy, *k.dist[:5]]
+    rows = []  # (camera, view, ids, uv)
+    for c in range(C):
+        for v in used_views:
+            if obs[c][v] is not None:
+                rows.append((c, v, obs[c][v].ids, obs[c][v].uv))
+    m = 2 * sum(len(r[2]) for r in rows)
+    R0c = [T_cr[c][:3, :3] for c in range(C)]
+    t0c = [T_cr[c][:3, 3] for c in range(C)]
+    R0v = {v: T_rb[v][:3, :3] for v in used_views}
+    t0v = {v: T_rb[v][:3, 3] for v in used_views}
+
+    def poses(p):
+        Rc, tc = list(R0c), list(t0c)
+        for c in others:
+            d = p[cpos[c] : cpos[c] + 6]
+            Rc[c] = matrix_from_rotvec(d[:3]) @ R0c[c]
+            tc[c] = t0c[c] + d[3:]
+        Rv, tv = {}, {}
+        for v in used_views:
+            o = ni + no + 6 * vidx[v]
+            d = p[o : o + 6]
+            Rv[v] = matrix_from_rotvec(d[:3]) @ R0v[v]
+            tv[v] = t0v[v] + d[3:]
+        return Rc, tc, Rv, tv
+
+    W_H = [(int(s[0]), int(s[1])) for s in image_sizes]
+
+    def resid(p):
+        Rc, tc, Rv, tv = poses(p)
+        intrs = [_intr_from(p[9 * c : 9 * c + 9], *W_H[c]) for c in range(C)]
+        out = []
+        for c, v, ids, uv in rows:
+            X = obj_all[ids] @ Rv[v].T + tv[v]
+            Pc = X @ Rc[c].T + tc[c]
+            if np.any(Pc[:, 2] <= 0):
+                out.append(np.full(2 * len(ids), 1e3))
+                continue
+            out.append((project(intrs[c], Pc) - uv).ravel())
+        return np.concatenate(out)
+
+    S = lil_matrix((m, p0.size), dtype=int)
+    r0 = 0
+    for c, v, ids, uv in rows:
+        r1 = r0 + 2 * len(ids)
+        S[r0:r1, 9 * c : 9 * c + 9] = 1
+        if c in cpos:
+            S[r0:r1, cpos[c] : cpos[c] + 6] = 1
+        o = ni + no + 6 * vidx[v]
+        S[r0:r1, o : o + 6] = 1
+        r0 = r1
+    sol = least_squares(resid, p0, jac_sparsity=S, method="trf", x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
+                        max_nfev=200)
+    if not sol.success and sol.status <= 0:
+        raise CalibrationError(f"calibrate_rig: the bundle adjustment did not converge ({sol.message})")
+    r = sol.fun
+    dof = m - p0.size
+    if dof <= 0:
+        raise CalibrationError(f"calibrate_rig: {m} residuals do not determine {p0.size} parameters")
+    sigma0 = float(np.sqrt(r @ r / dof))
+    J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
+    try:
+        cov = np.linalg.inv(J.T @ J) * sigma0**2
+    except np.linalg.LinAlgError:
+        raise CalibrationError("calibrate_rig: singular normal matrix (the views do not determine every parameter)") from None
+    Rc, tc, Rv, tv = poses(sol.x)
+    cams, covs, istd, ccov, per_cam, nobs = [], [], [], [], [], []
+    r0 = 0
+    res_by_cam = [[] for _ in range(C)]
+    for c, v, ids, uv in rows:
+        res_by_cam[c].append(r[r0 : r0 + 2 * len(ids)])
+        r0 += 2 * len(ids)
+    for c in range(C):
+        k = _intr_from(sol.x[9 * c : 9 * c + 9], *W_H[c])
+        T = transform_from(Rc[c], tc[c])
+        o = optics[c] if optics is not None else None
+        cams.append(Camera(names[c], k, T, o))
+        istd.append(np.sqrt(np.diag(cov)[9 * c : 9 * c + 9]))
+        if c in cpos:
+            Sc = cov[cpos[c] : cpos[c] + 6, cpos[c] : cpos[c] + 6]
+            # centre = -Rᵀ t = -R̂ᵀ exp(-[δθ]) (t̂ + δt) ≈ centrê - R̂ᵀ [t̂]× δθ - R̂ᵀ δt
+            Jc = np.hstack([-Rc[c].T @ skew(tc[c]), -Rc[c].T])
+            ccov.append(Jc @ Sc @ Jc.T)
+        else:
+            Sc = np.zeros((6, 6))
+            ccov.append(np.zeros((3, 3)))
+        covs.append(Sc)
+        rr = np.concatenate(res_by_cam[c]) if res_by_cam[c] else np.zeros(0)
+        per_cam.append(float(np.sqrt(np.mean(rr**2))) if rr.size else float("nan"))
+        nobs.append(rr.size // 2)
+    T_rb_out = np.stack([transform_from(Rv[v], tv[v]) for v in used_views])
+    return RigCalibration(CameraRig(cams, name="calibrated"), np.stack(covs), np.stack(istd), np.stack(ccov), T_rb_out,
+                          float(np.sqrt(np.mean(r**2))), np.array(per_cam), np.array(nobs), sigma0)
+
