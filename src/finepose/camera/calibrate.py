@@ -225,11 +225,21 @@ def render_board(camera, T_cam_board, board: CharucoBoardSpec, *, rng=None, opti
         if x1 > x0 and y1 > y0:
             # Texture resolution: texels_per_px texels per image pixel at the finest sampling.
             px_per_m = float(np.max(np.linalg.norm(np.diff(uo.reshape(9, 9, 2), axis=0), axis=-1))) / (bw / 8)
-            pps = max(16, int(np.ceil(texels_per_px * px_per_m * board.square_length_m)))  # texels per square
+            pps = int(np.clip(np.ceil(texels_per_px * px_per_m * board.square_length_m), 16, 600))  # texels per square
             tw, th = board.squares_x * pps, board.squares_y * pps  # exact multiples: no letterboxing by OpenCV
             if tw * th > 1.5e8:
                 raise InputError("render_board: board texture too large; move the board away or lower texels_per_px")
-            tex = board.cv_board().generateImage((tw, th), marginSize=0, borderBits=1).astype(np.float32) / 255.0
+            tex = None
+            for _ in range(16):  # OpenCV 5.1 rejects a few sizes (marker rounding); the next size works
+                try:
+                    tex = board.cv_board().generateImage((tw, th), marginSize=0, borderBits=1)
+                    break
+                except cv2.error:
+                    pps += 1
+                    tw, th = board.squares_x * pps, board.squares_y * pps
+            if tex is None:
+                raise InputError(f"render_board: OpenCV cannot draw the board at {pps} px per square")
+            tex = tex.astype(np.float32) / 255.0
             k = max(1, int(round(texels_per_px)))
             # One image pixel of box integration: a centred box of k texels (k + 1 taps, half-weight ends).
             box = np.ones(k + 1, np.float32)
@@ -309,8 +319,10 @@ def detect_board(image, board: CharucoBoardSpec, *, refine: bool = True) -> Boar
         if f.ndim == 2:
             # Search window: a quarter of the smallest corner spacing, at least 2 px.
             crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
+            # Half-window inside the white margin between a square's edge and its ArUco marker.
             d = np.linalg.norm(uv[:, None] - uv[None], axis=2) + np.eye(len(uv)) * 1e9 if len(uv) > 1 else np.array([[40.0]])
-            win = int(np.clip(0.25 * np.min(d), 2, 15))
+            margin = 0.5 * (board.square_length_m - board.marker_length_m) / board.square_length_m
+            win = int(np.clip(0.8 * margin * np.min(d), 2, 15))
             uv = cv2.cornerSubPix(f, uv.reshape(-1, 1, 2), (win, win), (-1, -1), crit).reshape(-1, 2)
     return BoardView(ci.reshape(-1).astype(int), uv.astype(np.float64))
 
@@ -351,7 +363,7 @@ def _views_from(images_or_views, board):
 
 
 def calibrate_intrinsics(images_or_views, board: CharucoBoardSpec, image_size, *, min_corners: int = 8,
-                         fix_k3: bool = False) -> IntrinsicCalibration:
+                         fix_k3: bool = True) -> IntrinsicCalibration:
     """Calibrate one camera from ChArUco views (``cv2.calibrateCameraExtended``, model k1 k2 p1 p2 k3).
 
     Parameters
@@ -362,7 +374,9 @@ def calibrate_intrinsics(images_or_views, board: CharucoBoardSpec, image_size, *
     min_corners : int
         Views with fewer corners are skipped.
     fix_k3 : bool
-        Estimate only k1, k2, p1, p2.
+        Keep k3 = 0 and estimate k1, k2, p1, p2 (default: with the narrow field of
+        a 50 mm lens on a 1" sensor, r⁶ reaches only ~1.5e-5 and k3 is not
+        identifiable; OpenCV then also reports a meaningless σ for it).
 
     Raises
     ------
@@ -384,7 +398,9 @@ def calibrate_intrinsics(images_or_views, board: CharucoBoardSpec, image_size, *
     d = np.asarray(dist).ravel()[:5]
     intr = Intrinsics(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=W, height=H, dist=tuple(d))
     s = np.asarray(std_i).ravel()
-    std = {"fx": s[0], "fy": s[1], "cx": s[2], "cy": s[3], "k1": s[4], "k2": s[5], "p1": s[6], "p2": s[7], "k3": s[8]}
+    std = {"fx": s[0], "fy": s[1], "cx": s[2], "cy": s[3], "k1": s[4], "k2": s[5], "p1": s[6], "p2": s[7]}
+    if not fix_k3:
+        std["k3"] = s[8]
     Ts = np.stack([transform_from(matrix_from_rotvec(np.ravel(r)), np.ravel(t)) for r, t in zip(rvecs, tvecs)])
     return IntrinsicCalibration(intr, {k: float(v) for k, v in std.items()}, float(rms), np.asarray(per_view).ravel(),
                                 Ts, np.array([len(v) for v in views]), tuple(views))
@@ -403,7 +419,7 @@ class RigCalibration:
         Covariance of each ``T_cam_rig`` as ``(δθ, δt)``: ``R = exp([δθ]) R̂``,
         ``t = t̂ + δt`` (rad, m); zero for the reference camera.
     intrinsics_std : (C, 9) float
-        σ of ``(fx, fy, cx, cy, k1, k2, p1, p2, k3)`` per camera.
+        σ of ``(fx, fy, cx, cy, k1, k2, p1, p2, k3)`` per camera (0 for a fixed k3).
     centre_cov : (C, 3, 3) float
         Covariance of each camera centre in the rig frame, m².
     T_rig_board : (V, 4, 4) float
@@ -429,11 +445,12 @@ class RigCalibration:
 
 
 def _intr_from(p, W, H):
-    return Intrinsics(fx=p[0], fy=p[1], cx=p[2], cy=p[3], width=W, height=H, dist=(p[4], p[5], p[6], p[7], p[8]))
+    d = tuple(p[4:9]) + (0.0,) * (9 - len(p))
+    return Intrinsics(fx=p[0], fy=p[1], cx=p[2], cy=p[3], width=W, height=H, dist=d)
 
 
 def calibrate_rig(observations, image_sizes, board: CharucoBoardSpec, *, camera_names=None, reference: int = 0,
-                  initial=None, optics=None, min_corners: int = 8) -> RigCalibration:
+                  initial=None, optics=None, min_corners: int = 8, fix_k3: bool = True) -> RigCalibration:
     """Calibrate intrinsics and extrinsics of a camera rig in one bundle adjustment.
 
     Parameters
@@ -451,6 +468,8 @@ def calibrate_rig(observations, image_sizes, board: CharucoBoardSpec, *, camera_
         Per-camera starting values (computed from the same views when absent).
     optics : sequence (C) of Optics or None, optional
         Copied into the returned cameras.
+    fix_k3 : bool
+        Keep k3 = 0 (see :func:`calibrate_intrinsics`).
 
     Returns
     -------
@@ -476,7 +495,7 @@ def calibrate_rig(observations, image_sizes, board: CharucoBoardSpec, *, camera_
     for c in range(C):
         if init[c] is None:
             vs = [x for x in obs[c] if x is not None]
-            init[c] = calibrate_intrinsics(vs, board, image_sizes[c], min_corners=min_corners)
+            init[c] = calibrate_intrinsics(vs, board, image_sizes[c], min_corners=min_corners, fix_k3=fix_k3)
     # Per-camera board poses from PnP with the initial intrinsics.
     T_cb = [[None] * V for _ in range(C)]
     obj_all = board.corners_board
@@ -522,13 +541,14 @@ def calibrate_rig(observations, image_sizes, board: CharucoBoardSpec, *, camera_
     used_views = [v for v in range(V) if T_rb[v] is not None]
     vidx = {v: i for i, v in enumerate(used_views)}
     others = [c for c in range(C) if c != reference]
-    # Parameter layout: [intrinsics 9 C][camera deltas 6 (C-1)][board deltas 6 Vu]
-    ni, no, nv = 9 * C, 6 * len(others), 6 * len(used_views)
+    # Parameter layout: [intrinsics q C][camera deltas 6 (C-1)][board deltas 6 Vu], q = 8 (k3 fixed) or 9
+    q = 8 if fix_k3 else 9
+    ni, no, nv = q * C, 6 * len(others), 6 * len(used_views)
     cpos = {c: ni + 6 * i for i, c in enumerate(others)}
     p0 = np.zeros(ni + no + nv)
     for c in range(C):
         k = init[c].intrinsics
-        p0[9 * c : 9 * c + 9] = [k.fx, k.fy, k.cx, k.cy, *k.dist[:5]]
+        p0[q * c : q * c + q] = [k.fx, k.fy, k.cx, k.cy, *k.dist[:q - 4]]
     rows = []  # (camera, view, ids, uv)
     for c in range(C):
         for v in used_views:
@@ -558,7 +578,7 @@ def calibrate_rig(observations, image_sizes, board: CharucoBoardSpec, *, camera_
 
     def resid(p):
         Rc, tc, Rv, tv = poses(p)
-        intrs = [_intr_from(p[9 * c : 9 * c + 9], *W_H[c]) for c in range(C)]
+        intrs = [_intr_from(p[q * c : q * c + q], *W_H[c]) for c in range(C)]
         out = []
         for c, v, ids, uv in rows:
             X = obj_all[ids] @ Rv[v].T + tv[v]
@@ -573,15 +593,16 @@ def calibrate_rig(observations, image_sizes, board: CharucoBoardSpec, *, camera_
     r0 = 0
     for c, v, ids, uv in rows:
         r1 = r0 + 2 * len(ids)
-        S[r0:r1, 9 * c : 9 * c + 9] = 1
+        S[r0:r1, q * c : q * c + q] = 1
         if c in cpos:
             S[r0:r1, cpos[c] : cpos[c] + 6] = 1
         o = ni + no + 6 * vidx[v]
         S[r0:r1, o : o + 6] = 1
         r0 = r1
-    sol = least_squares(resid, p0, jac_sparsity=S, method="trf", x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
-                        max_nfev=200)
-    if not sol.success and sol.status <= 0:
+    sol = least_squares(resid, p0, jac=_sparse_jac(resid, S), method="trf", tr_solver="exact", x_scale="jac",
+                        xtol=1e-10, ftol=1e-10, gtol=1e-10,
+                        max_nfev=500, verbose=int(__import__("os").environ.get("BA_VERBOSE", "0")))
+    if sol.status <= 0:
         raise CalibrationError(f"calibrate_rig: the bundle adjustment did not converge ({sol.message})")
     r = sol.fun
     dof = m - p0.size
@@ -601,11 +622,13 @@ def calibrate_rig(observations, image_sizes, board: CharucoBoardSpec, *, camera_
         res_by_cam[c].append(r[r0 : r0 + 2 * len(ids)])
         r0 += 2 * len(ids)
     for c in range(C):
-        k = _intr_from(sol.x[9 * c : 9 * c + 9], *W_H[c])
+        k = _intr_from(sol.x[q * c : q * c + q], *W_H[c])
         T = transform_from(Rc[c], tc[c])
         o = optics[c] if optics is not None else None
         cams.append(Camera(names[c], k, T, o))
-        istd.append(np.sqrt(np.diag(cov)[9 * c : 9 * c + 9]))
+        sd = np.zeros(9)
+        sd[:q] = np.sqrt(np.diag(cov)[q * c : q * c + q])
+        istd.append(sd)
         if c in cpos:
             Sc = cov[cpos[c] : cpos[c] + 6, cpos[c] : cpos[c] + 6]
             # centre = -Rᵀ t = -R̂ᵀ exp(-[δθ]) (t̂ + δt) ≈ centrê - R̂ᵀ [t̂]× δθ - R̂ᵀ δt
@@ -622,3 +645,35 @@ def calibrate_rig(observations, image_sizes, board: CharucoBoardSpec, *, camera_
     return RigCalibration(CameraRig(cams, name="calibrated"), np.stack(covs), np.stack(istd), np.stack(ccov), T_rb_out,
                           float(np.sqrt(np.mean(r**2))), np.array(per_cam), np.array(nobs), sigma0)
 
+
+def _sparse_jac(fun, S):
+    """Forward-difference Jacobian (dense array) using a 0/1 sparsity pattern to group columns (Curtis-Powell-Reid)."""
+    S = S.tocsc()
+    n = S.shape[1]
+    # Greedy column grouping: columns whose row sets do not overlap share one evaluation.
+    groups, rows_of = [], [set(S.indices[S.indptr[j]:S.indptr[j + 1]]) for j in range(n)]
+    used = []
+    for j in range(n):
+        for g, occ in zip(groups, used):
+            if not (rows_of[j] & occ):
+                g.append(j)
+                occ |= rows_of[j]
+                break
+        else:
+            groups.append([j])
+            used.append(set(rows_of[j]))
+
+    def jac(x, *args):
+        f0 = fun(x)
+        J = np.zeros((f0.size, n))
+        for g in groups:
+            h = 1e-6 * np.maximum(1.0, np.abs(x[g]))
+            x1 = x.copy()
+            x1[g] += h
+            df = fun(x1) - f0
+            for j, hj in zip(g, h):
+                r = list(rows_of[j])
+                J[r, j] = df[r] / hj
+        return J
+
+    return jac
