@@ -22,7 +22,7 @@ import numpy as np
 from finepose.camera import two_camera_rig, unproject
 from finepose.geometry import matrix_from_rotvec
 from finepose.markers.detect import DetectorConfig, detect_markers, track_markers
-from finepose.markers.render import CCCMarker, SceneModel, render_frame
+from finepose.markers.render import SceneModel, render_frame
 
 SIZES_PX = (10, 20, 40, 80)
 

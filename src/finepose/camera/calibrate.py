@@ -663,6 +663,8 @@ def _sparse_jac(fun, S):
             groups.append([j])
             used.append(set(rows_of[j]))
 
+    rows_arr = [np.fromiter(sorted(r), dtype=int, count=len(r)) for r in rows_of]
+
     def jac(x, *args):
         f0 = fun(x)
         J = np.zeros((f0.size, n))
@@ -672,7 +674,7 @@ def _sparse_jac(fun, S):
             x1[g] += h
             df = fun(x1) - f0
             for j, hj in zip(g, h):
-                r = list(rows_of[j])
+                r = rows_arr[j]
                 J[r, j] = df[r] / hj
         return J
 

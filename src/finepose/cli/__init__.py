@@ -23,6 +23,7 @@ _COMMAND_MODULES = [
     "finepose.cli.metrics_cmd",
     "finepose.cli.robot_cmd",
     "finepose.cli.camera_cmd",
+    "finepose.cli.images_cmd",
 ]
 
 

@@ -203,11 +203,13 @@ def _background(small: np.ndarray, block: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- candidates
-def _candidates(mask: np.ndarray, scale: float, cfg: DetectorConfig, offset=(0.0, 0.0)):
+def _candidates(mask: np.ndarray, scale: float, cfg: DetectorConfig, offset=(0.0, 0.0), at_edge_ok: bool = False):
     """Ring-with-one-hole regions of a dark mask -> list of (centre_uv, hole ellipse, outer ellipse) or rejections.
 
     Coordinates returned in full-resolution pixels (``scale`` = coarse factor,
-    ``offset`` = position of the mask's pixel (0, 0) in the image).
+    ``offset`` = position of the mask's pixel (0, 0) in the image). A ring with a
+    hole that touches the mask border is rejected as ``border`` unless
+    ``at_edge_ok`` (tracking windows, where the window edge is not the image's).
     """
     contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     out, rej = [], []
@@ -242,6 +244,12 @@ def _candidates(mask: np.ndarray, scale: float, cfg: DetectorConfig, offset=(0.0
         if M["m00"] <= 0:
             continue
         c_o = np.array([M["m10"] / M["m00"], M["m01"] / M["m00"]])
+        bx, by, bw, bh = cv2.boundingRect(c_out)
+        if not at_edge_ok and (bx <= 0 or by <= 0 or bx + bw >= mask.shape[1] or by + bh >= mask.shape[0]):
+            # Cut by the border (the disk too, if there is no hole): never measured.
+            if holes or a_out >= np.pi * (0.25 * cfg.min_diameter_px * cfg.ring_ratio / scale) ** 2:
+                rej.append((to_full(c_o), "border"))
+            continue
         if not holes:
             # A compact dark blob of marker size without a bright disk: maybe a blurred marker.
             hull = cv2.convexHull(c_out)

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..camera.model import Intrinsics, _project_unchecked, unproject
+from ..camera.model import Intrinsics, project, project_normalized, unproject
 from ..camera.rig import Camera, Optics
 from ..camera.simulate import blur_diameter_px, ellipse_centres
 from ..errors import InputError, ShapeError
@@ -418,10 +418,8 @@ def render_markers(frame_e: np.ndarray, camera, P_cam, normals_cam, diameters, *
     L_dot, L_ring = marker.dot_reflectance * white, marker.ring_reflectance * white
     sig_d = _diffraction_sigma_px(optics, scene)
     H, W = frame_e.shape
-    uv_true = _project_unchecked(intr, P)
+    uv_true = project(intr, P)
     xe, _ = ellipse_centres(P, Nrm, 0.5 * D)
-    from ..camera.model import project_normalized
-
     uv_ell = project_normalized(intr, xe)
     blur = blur_diameter_px(optics, np.linalg.norm(P, axis=1)) if optics is not None else np.zeros(n)
     diam = np.zeros(n)
@@ -438,8 +436,8 @@ def render_markers(frame_e: np.ndarray, camera, P_cam, normals_cam, diameters, *
         ring = c + r2 * (np.cos(t)[:, None] * e1 + np.sin(t)[:, None] * e2)
         if np.any(ring[:, 2] <= 0):
             continue
-        uv_ring = _project_unchecked(intr, ring)
-        dot_uv = _project_unchecked(intr, c + r1 * (np.cos(t)[:, None] * e1 + np.sin(t)[:, None] * e2))
+        uv_ring = project(intr, ring)
+        dot_uv = project(intr, c + r1 * (np.cos(t)[:, None] * e1 + np.sin(t)[:, None] * e2))
         area = 0.5 * abs(np.sum(dot_uv[:, 0] * np.roll(dot_uv[:, 1], -1) - np.roll(dot_uv[:, 0], -1) * dot_uv[:, 1]))
         diam[i] = 2.0 * np.sqrt(area / np.pi)
         key = round(float(blur[i]), 2)
@@ -561,7 +559,7 @@ def render_frame(camera, P_cam, normals_cam, diameters, *, rng=None, optics: Opt
         r_px = 0.5 * marker.ring_ratio * D * intr.fx / P[:, 2] * 1.2 + 10.0
         if optics is not None:
             r_px = r_px + blur_diameter_px(optics, np.linalg.norm(P, axis=1))
-        avoid = (_project_unchecked(intr, P), r_px)
+        avoid = (project(intr, P), r_px)
     sig = background_frame(intr.width, intr.height, scene=scene, sensor=sensor, rng=rng, avoid=avoid)
     truth = render_markers(sig, intr, P_cam, normals_cam, diameters, optics=optics, marker=marker, scene=scene,
                            sensor=sensor, supersample=supersample)

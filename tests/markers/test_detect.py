@@ -1,0 +1,120 @@
+"""Detector: bias-corrected centres against the exact projected centre, covariance by Monte Carlo, rejections."""
+
+import numpy as np
+import pytest
+
+from finepose.camera import Detections
+from finepose.camera.model import project_normalized
+from finepose.camera.simulate import ellipse_centres
+from finepose.errors import InputError, ShapeError
+from finepose.markers.detect import DetectorConfig, detect_markers, detections_from_results, track_markers
+from finepose.markers.render import SceneModel, expose, render_frame
+
+from ._scenes import OPTICS, crop_camera, markers_at
+
+PLAIN = SceneModel(texture_contrast=0.0, highlights=0.0)
+
+
+def _nearest(res, uv):
+    d = np.linalg.norm(res.uv[:, None] - np.asarray(uv)[None], axis=2)
+    return d.argmin(axis=0), d.min(axis=0)
+
+
+@pytest.mark.parametrize("distorted", [False, True])
+def test_perspective_bias_is_removed_at_45_degrees(distorted):
+    """Noise-free 70 px markers tilted 45°: the inner ellipse centre carries the exact bias, the pole removes it."""
+    intr = crop_camera(2000.0 if distorted else 0.0, distorted=distorted, size=700)
+    uv = [[200.3, 210.6], [480.2, 470.9]]
+    P, n, D = markers_at(intr, uv, 70.0, 45.0, rng=3)
+    fr = render_frame(intr, P, n, D, rng=0, noise=False, scene=PLAIN, optics=OPTICS)
+    res = detect_markers(fr.image, intrinsics=intr)
+    assert len(res) == 2
+    j, _ = _nearest(res, fr.truth.uv)
+    e_ell, _ = ellipse_centres(P, n, D / 2)
+    bias = project_normalized(intr, e_ell) - fr.truth.uv
+    assert np.all(np.linalg.norm(bias, axis=1) > 0.015)  # the effect is real at this size
+    # Uncorrected (inner ellipse) centre = projected centre + bias, to rendering accuracy.
+    assert np.abs(res.inner_uv[j] - fr.truth.uv - bias).max() < 0.002
+    # Corrected centre = projected centre.
+    assert np.abs(res.uv[j] - fr.truth.uv).max() < 0.002
+
+
+def test_centre_noise_matches_the_reported_covariance():
+    """Monte Carlo over sensor noise on one rendered signal: empirical σ vs reported σ, and no bias."""
+    intr = crop_camera(size=200)
+    P, n, D = markers_at(intr, [[100.3, 99.6]], 20.0, 30.0, rng=4)
+    fr = render_frame(intr, P, n, D, rng=0, noise=False, scene=PLAIN, optics=OPTICS, keep_signal=True)
+    est, sig = [], []
+    for s in range(60):
+        r = detect_markers(expose(fr.signal_e, rng=100 + s))
+        assert len(r) == 1
+        est.append(r.uv[0]), sig.append(np.sqrt(np.diag(r.cov[0])))
+    est, sig = np.array(est), np.array(sig)
+    emp = est.std(axis=0, ddof=1)
+    ratio = emp / sig.mean(axis=0)
+    assert np.all((ratio > 0.65) & (ratio < 1.5)), ratio  # 60 samples: σ known to ±18 % (2σ)
+    assert np.all(np.abs(est.mean(axis=0) - fr.truth.uv[0]) < 3 * emp / np.sqrt(60) + 0.002)
+    assert sig.mean() < 0.01  # 20 px marker at nominal noise: a few thousandths of a pixel
+
+
+def test_no_false_detections_on_texture_and_highlights():
+    intr = crop_camera(size=800)
+    scene = SceneModel(highlights=60.0, highlight_size_px=(2.0, 30.0))
+    fr = render_frame(intr, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), rng=7, scene=scene, optics=OPTICS)
+    res = detect_markers(fr.image)
+    assert len(res) == 0
+
+
+def test_border_merged_and_blurred_markers_are_rejected_with_a_reason():
+    intr = crop_camera(size=600)
+    # A marker cut by the left border and two touching markers.
+    uv = [[12.0, 300.0], [300.0, 150.0], [338.0, 150.0], [300.0, 450.0]]
+    P, n, D = markers_at(intr, uv, 20.0, 0.0, rng=5)
+    fr = render_frame(intr, P, n, D, rng=1, optics=OPTICS)
+    res = detect_markers(fr.image)
+    assert len(res) == 1 and np.linalg.norm(res.uv[0] - fr.truth.uv[3]) < 0.05
+    why = dict()
+    for p, r in zip(res.rejected_uv, res.rejected_reason):
+        k = int(np.argmin(np.linalg.norm(fr.truth.uv - p, axis=1)))
+        why.setdefault(k, set()).add(r)
+    assert "border" in why.get(0, set())
+    assert "merged" in why.get(1, set()) | why.get(2, set())
+    # 14 px disks 120 mm behind the focus: a 16 px blur circle, wider than the 7 px ring.
+    P, n, D = markers_at(intr, [[300.0, 300.0]], 14.0, 0.0, dz=0.12, rng=6)
+    fr = render_frame(intr, P, n, D, rng=2, optics=OPTICS)
+    assert fr.truth.blur_px[0] > 10
+    res = detect_markers(fr.image)
+    assert len(res) == 0
+
+
+def test_tracking_mode_agrees_with_full_frame_and_feeds_detections():
+    intr = crop_camera(size=600)
+    uv = np.array([[150.0, 160.0], [420.0, 200.0], [300.0, 430.0]])
+    P, n, D = markers_at(intr, uv, 25.0, 30.0, rng=8)
+    fr = render_frame(intr, P, n, D, rng=3, optics=OPTICS)
+    full = detect_markers(fr.image, intrinsics=intr)
+    tr = track_markers(fr.image, fr.truth.uv + [[2.0, -1.5]], search_px=6.0, diameter_px=25.0, intrinsics=intr)
+    assert len(full) == 3 and len(tr) == 3
+    j, _ = _nearest(full, tr.uv)
+    # Same refinement; only the coarse candidate ellipse (band limits) differs: far below the noise σ.
+    np.testing.assert_allclose(full.uv[j], tr.uv, atol=0.25 * tr.sigma_px.max())
+    assert np.abs(tr.uv - fr.truth.uv).max() < 0.03
+    lost = track_markers(fr.image, [[50.0, 50.0]], search_px=5.0, diameter_px=25.0)
+    assert len(lost) == 0 and len(lost.rejected_reason) == 1
+    det = detections_from_results(["cam0", "cam1"], [full, tr])
+    assert isinstance(det, Detections) and det.counts == [3, 3]
+    np.testing.assert_allclose(det.cov[1], tr.cov)
+    np.testing.assert_allclose(det.diameter_px[0], 2 * full.radius_px)
+    d = full.to_dict()
+    assert set(d) == {"markers", "rejected"} and set(d["markers"][0]) == {"u", "v", "sigma_px", "radius_px"}
+
+
+def test_input_errors():
+    with pytest.raises(InputError, match="Choose from"):
+        DetectorConfig(bias_correction="median")
+    with pytest.raises(ShapeError, match="grey-scale"):
+        detect_markers(np.zeros((4, 4, 4, 4), np.uint8))
+    with pytest.raises(ShapeError, match="intrinsics are for"):
+        detect_markers(np.zeros((100, 100), np.uint16), intrinsics=crop_camera(size=200))
+    with pytest.raises(ShapeError, match="equal lengths"):
+        detections_from_results(["a"], [])
