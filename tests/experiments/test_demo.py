@@ -43,3 +43,13 @@ def test_demo_bad_input_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "not a folder" in err and len(err.strip().splitlines()) == 1
     assert main(["demo", "--seed", "-3"]) == 2
+
+
+def test_quick_image_demo_runs_the_detector_in_the_loop(tmp_path):
+    """`finepose demo --images --quick`: rendered frames, the real detector, the servo loop."""
+    out = tmp_path / "img"
+    assert main(["demo", "--images", "--quick", "--out", str(out), "--no-report"]) == 0
+    r = json.loads((out / "results.json").read_text())
+    assert r["images"] is True
+    fp = r["controllers"]["finepose"]["cubes"]
+    assert all(p["converged"] and p["error_um"] < 50 and p["angle_error_deg"] < 0.05 for c in fp for p in c["points"])

@@ -23,7 +23,10 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--out", default="finepose-demo", metavar="DIR", help="output folder (default finepose-demo)")
     p.add_argument("--rig", choices=("two-camera", "six-camera"), default="two-camera", help="camera rig")
-    p.add_argument("--quick", action="store_true", help="10 and 40 mm cubes and 3 ISO cycles only")
+    p.add_argument("--quick", action="store_true", help="10 and 40 mm cubes and 3 ISO cycles only "
+                   "(with --images: the 10 mm cube, 2 ISO cycles)")
+    p.add_argument("--images", action="store_true",
+                   help="measure from rendered camera images with the real marker detector in the loop")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated world (default 0)")
     p.add_argument("--scene", default=None, metavar="TOML", help="scene file (default: the shipped stress-spec.toml)")
     p.add_argument("--json", action="store_true", help="print results.json to stdout instead of the table")
@@ -64,11 +67,13 @@ def _demo(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: exists and is not a folder")
-    progress = _Progress(demo_work_units(args.quick), enabled=not args.json and sys.stderr.isatty())
+    progress = _Progress(demo_work_units(args.quick, args.images), enabled=not args.json and sys.stderr.isatty())
     if not args.json:
-        print(f"finepose demo: {args.rig} rig, seed {args.seed}{' (quick)' if args.quick else ''} -> {out}/")
+        mode = ", rendered images" if args.images else ""
+        print(f"finepose demo: {args.rig} rig{mode}, seed {args.seed}{' (quick)' if args.quick else ''} -> {out}/")
     try:
-        results = run_demo(rig=args.rig, seed=args.seed, quick=args.quick, scene_path=args.scene, progress=progress)
+        results = run_demo(rig=args.rig, seed=args.seed, quick=args.quick, scene_path=args.scene, progress=progress,
+                           images=args.images)
     finally:
         progress.close()
     out.mkdir(parents=True, exist_ok=True)

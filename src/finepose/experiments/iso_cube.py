@@ -184,19 +184,34 @@ def run_iso9283(scene, *, edge_mm: float = 40.0, cycles: int = 30, controllers=(
     return out
 
 
-def run_demo(*, rig: str = "two-camera", seed: int = 0, quick: bool = False, scene_path=None, progress=None) -> dict:
+def demo_plan(quick: bool, images: bool) -> dict:
+    """What :func:`run_demo` runs: cube edges, ISO cycles and calibration overrides.
+
+    With ``images`` every measurement renders and detects camera images (~0.6 s for two
+    cameras), so the image demo calibrates from fewer single-frame poses and runs fewer ISO
+    cycles; ``quick`` keeps it to the 10 mm cube.
+    """
+    if images:
+        return {"edges": (10.0,) if quick else CUBE_EDGES_MM, "cycles": 2 if quick else 10,
+                "calibration": {"poses": 8 if quick else 15, "frames": 1}}
+    return {"edges": (10.0, 40.0) if quick else CUBE_EDGES_MM, "cycles": 3 if quick else 30, "calibration": {}}
+
+
+def run_demo(*, rig: str = "two-camera", seed: int = 0, quick: bool = False, scene_path=None, progress=None,
+             images: bool = False) -> dict:
     """The whole sequence behind ``finepose demo``: build the twin, calibrate, cube test, ISO 9283.
 
     Returns the ``results.json`` dictionary (stable keys, see docs/servo.md).
     """
-    from ..sim.scene import Scene
+    from ..sim.scene import Scene, load_scene_config
 
     t0 = time.perf_counter()
-    scene = Scene(scene_path, rig=rig, seed=seed)
+    plan = demo_plan(quick, images)
+    cfg = load_scene_config(scene_path, overrides={"calibration": plan["calibration"]} if plan["calibration"] else None)
+    scene = Scene(cfg, rig=rig, seed=seed, images=images)
     X, Y, info = scene.calibrate()
-    scene.calibrate_gauge_volume()
-    edges = (10.0, 40.0) if quick else CUBE_EDGES_MM
-    cycles = 3 if quick else 30
+    scene.calibrate_gauge_volume(frames=2 if images else 8)
+    edges, cycles = plan["edges"], plan["cycles"]
     cubes = run_cube_test(scene, edges_mm=edges, progress=progress)
     iso = run_iso9283(scene, cycles=cycles, progress=progress)
     from ..geometry import rotation_angle_between
@@ -209,6 +224,7 @@ def run_demo(*, rig: str = "two-camera", seed: int = 0, quick: bool = False, sce
         "rig": rig,
         "seed": int(seed),
         "quick": bool(quick),
+        "images": bool(images),
         "calibration": {
             "poses": int(len(info.residuals_position)) if hasattr(info, "residuals_position") else None,
             "T_base_rig_error_um": float(np.linalg.norm(Y[:3, 3] - scene.T_base_rig_true[:3, 3]) * 1e6),
@@ -246,11 +262,10 @@ def scene_geometry(scene) -> dict:
     }
 
 
-def demo_work_units(quick: bool) -> int:
+def demo_work_units(quick: bool, images: bool = False) -> int:
     """Number of progress ticks :func:`run_demo` makes (for a progress bar)."""
-    edges = 2 if quick else 4
-    cycles = 3 if quick else 30
-    return len(CONTROLLERS) * edges * 9 + 2 * cycles * 5
+    plan = demo_plan(quick, images)
+    return len(CONTROLLERS) * len(plan["edges"]) * 9 + 2 * plan["cycles"] * 5
 
 
 

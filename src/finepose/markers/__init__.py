@@ -17,6 +17,7 @@ from .render import (
     expose,
     render_frame,
     render_markers,
+    render_windows,
 )
 
 __all__ = [
@@ -35,5 +36,6 @@ __all__ = [
     "r2_extrapolated_centre",
     "render_frame",
     "render_markers",
+    "render_windows",
     "track_markers",
 ]

@@ -32,7 +32,7 @@ Image formation, in the order it is applied (docs/images.md gives the sources):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -55,6 +55,7 @@ __all__ = [
     "psf_kernel",
     "render_frame",
     "render_markers",
+    "render_windows",
 ]
 
 AIRY_SIGMA_PER_LAMBDA_N = 0.42  # Gaussian fit to the Airy disk: σ = 0.42 λ N (Zhang et al. 2007)
@@ -565,3 +566,50 @@ def render_frame(camera, P_cam, normals_cam, diameters, *, rng=None, optics: Opt
                            sensor=sensor, supersample=supersample)
     img = expose(sig, sensor=sensor, rng=rng, noise=noise, dtype=dtype)
     return RenderedFrame(img, truth, sig if keep_signal else None)
+
+
+def render_windows(camera, P_cam, normals_cam, diameters, windows, *, rng=None, optics: Optics | None = None,
+                   marker: CCCMarker = CCCMarker(), scene: SceneModel = SceneModel(),
+                   sensor: SensorModel = SensorModel(), noise: bool = True, supersample: int = 4,
+                   dtype=np.uint16) -> RenderedFrame:
+    """Render only rectangular windows of a frame (the servo loop's tracking mode); the rest is 0.
+
+    Each window gets its own textured background (same statistics as :func:`background_frame`,
+    highlights kept off the markers) and the markers inside it, then the sensor model. A detector
+    in tracking mode (:func:`finepose.markers.track_markers`) looks only inside these windows, so
+    the result is what it would see in a full frame, for a fraction of the cost.
+
+    Parameters
+    ----------
+    windows : (k, 4) int
+        ``(x0, y0, x1, y1)`` pixel bounds (x1, y1 exclusive); clipped to the image.
+    Other parameters as :func:`render_frame`.
+    """
+    rng = as_rng(rng)
+    intr, optics = _camera_parts(camera, optics)
+    H, W = intr.height, intr.width
+    P = as_points(P_cam, "P_cam")
+    D = np.asarray(diameters, dtype=np.float64).reshape(-1)
+    win = np.asarray(windows, dtype=np.int64).reshape(-1, 4)
+    win[:, [0, 2]] = np.clip(win[:, [0, 2]], 0, W)
+    win[:, [1, 3]] = np.clip(win[:, [1, 3]], 0, H)
+    win = win[(win[:, 2] > win[:, 0]) & (win[:, 3] > win[:, 1])]
+    avoid = None
+    if P.shape[0] and np.all(P[:, 2] > 0) and D.shape == (P.shape[0],):
+        r_px = 0.5 * marker.ring_ratio * D * intr.fx / P[:, 2] * 1.2 + 10.0
+        if optics is not None:
+            r_px = r_px + blur_diameter_px(optics, np.linalg.norm(P, axis=1))
+        avoid = (project(intr, P), r_px)
+    sig = np.zeros((H, W), np.float32)
+    for x0, y0, x1, y1 in win:
+        local = None if avoid is None else (avoid[0] - [x0, y0], avoid[1])
+        # the frame's expected number of highlights, shared out by area
+        sc = replace(scene, highlights=scene.highlights * (x1 - x0) * (y1 - y0) / (W * H))
+        sig[y0:y1, x0:x1] = background_frame(x1 - x0, y1 - y0, scene=sc, sensor=sensor, rng=rng, avoid=local)
+    front = P[:, 2] > 0
+    truth = render_markers(sig, intr, P[front], as_points(normals_cam, "normals_cam")[front], D[front],
+                           optics=optics, marker=marker, scene=scene, sensor=sensor, supersample=supersample)
+    img = np.zeros((H, W), dtype=dtype)
+    for x0, y0, x1, y1 in win:
+        img[y0:y1, x0:x1] = expose(sig[y0:y1, x0:x1], sensor=sensor, rng=rng, noise=noise, dtype=dtype)
+    return RenderedFrame(img, truth, None)

@@ -174,9 +174,13 @@ class Scene:
         Overrides ``rig.preset``.
     seed : int, optional
         Overrides ``scene.seed``: draws the world (arm errors, calibration error, layout, scan error).
+    images : bool
+        Measure from rendered camera images with the real detector (``finepose.markers``) instead
+        of simulated detections: every measurement renders the windows around the markers'
+        predicted positions and runs the detector's tracking mode on them (docs/images.md).
     """
 
-    def __init__(self, config=None, *, rig: str | None = None, seed: int | None = None):
+    def __init__(self, config=None, *, rig: str | None = None, seed: int | None = None, images: bool = False):
         from ..camera.rig import CameraRig
         from ..camera.simulate import CalibrationError, DetectionNoise, perturb_rig
         from ..robot import ErrorModel, SimulatedRobot, preset
@@ -250,6 +254,10 @@ class Scene:
         self.tracker = Tracker(self.rig_est, self.P_sample_ref, normals=self.normals_sample,
                                tolerance=self.tolerance, reference_sigma_m=scan / np.sqrt(3.0))
         self.occluders = ()
+        self.images = bool(images)
+        self.search_px = 80.0  # tracking-mode search radius around a predicted marker, px
+        self._T_rig_sample_plan: np.ndarray | None = None  # servo-side prediction before calibration
+        self._plan_error: np.ndarray | None = None
 
         # --- laser tracker (ground truth instrument, seed 000 §3.1)
         lt = cfg["laser_tracker"]
@@ -300,6 +308,57 @@ class Scene:
         return simulate_detections(self.rig_true, P_rig, N_rig, self.diameters, rng=self._rng,
                                    noise=self.detection_noise, occluders=self.occluders)
 
+    def predicted_pose(self) -> np.ndarray:
+        """Servo-side prediction of ``T_rig_sample`` (for tracking mode): the controller's belief
+        through the calibrated transforms, or the planning (CAD) ones before calibration."""
+        if self.T_base_rig_est is not None and self.T_flange_sample_est is not None:
+            return invert(self.T_base_rig_est) @ self.robot.pose() @ self.T_flange_sample_est
+        if self._T_rig_sample_plan is not None:
+            # the planning transforms are off by a few mm; correct by the last plan-vs-measured error
+            E = self._plan_error if self._plan_error is not None else np.eye(4)
+            return E @ self._T_rig_sample_plan
+        return invert(self.T_base_rig_true) @ self.robot.pose() @ self.T_flange_sample_true
+
+    def detect_images(self):
+        """Render the cameras' views of the sample (windows around the predicted markers) and detect.
+
+        Returns the tracker's :class:`~finepose.camera.Detections`. The prediction uses only the
+        servo side (estimated rig, scanned markers, :meth:`predicted_pose`); the rendering uses the
+        truth (true rig, true markers, true pose).
+        """
+        from ..camera.model import project
+        from ..markers import detect_markers, render_frame, render_windows, track_markers
+        from ..markers.detect import detections_from_results
+
+        T_true = self.true_T_rig_sample()
+        P_rig = apply(T_true, self.P_sample_true)
+        N_rig = self.normals_sample @ T_true[:3, :3].T
+        T_pred = self.predicted_pose()
+        P_pred = apply(T_pred, self.P_sample_ref)
+        N_pred = self.normals_sample @ T_pred[:3, :3].T
+        results = []
+        for cam_true, cam_est in zip(self.rig_true, self.rig_est):
+            # prediction (servo side): markers facing the camera and in front of it
+            Pc = apply(cam_est.T_cam_rig, P_pred)
+            Nc = N_pred @ cam_est.T_cam_rig[:3, :3].T
+            facing = (np.sum(Nc * Pc, axis=1) < 0) & (Pc[:, 2] > 0)
+            uv = project(cam_est.intrinsics, Pc[facing]) if facing.any() else np.zeros((0, 2))
+            d_px = self.diameters[facing] * cam_est.intrinsics.fx / np.maximum(Pc[facing, 2], 1e-3)
+            half = np.ceil(0.5 * d_px * 2.0 * 1.3 + self.search_px + 3).astype(int)
+            windows = np.column_stack([uv[:, 0] - half, uv[:, 1] - half, uv[:, 0] + half + 1, uv[:, 1] + half + 1])
+            # rendering (truth)
+            Pt = apply(cam_true.T_cam_rig, P_rig)
+            Nt = N_rig @ cam_true.T_cam_rig[:3, :3].T
+            frame = render_windows(cam_true, Pt, Nt, self.diameters, windows.astype(int), rng=self._rng)
+            res = track_markers(frame.image, uv, search_px=self.search_px, diameter_px=d_px,
+                                intrinsics=cam_est.intrinsics)
+            if len(res) < self.tracker.min_markers:
+                # lost in tracking mode: search the whole frame, as a real system would
+                full = render_frame(cam_true, Pt, Nt, self.diameters, rng=self._rng)
+                res = detect_markers(full.image, intrinsics=cam_est.intrinsics)
+            results.append(res)
+        return detections_from_results(self.rig_est.names, results)
+
     def measure(self, frames: int = 1):
         """Measure the sample pose with the tracker, averaging ``frames`` camera frames.
 
@@ -312,7 +371,8 @@ class Scene:
         last_error = None
         for _ in range(max(1, int(frames))):
             try:
-                m = self.tracker.measure(self.detect().detections)
+                det = self.detect_images() if self.images else self.detect().detections
+                m = self.tracker.measure(det)
             except TrackingError as exc:
                 last_error = exc
                 continue
@@ -356,10 +416,12 @@ class Scene:
             Tj = self.desired_pose(g.uniform(-tr, tr, 3))
             Tj = transform_from(Rj @ Tj[:3, :3], Tj[:3, 3])
             self.robot.move_pose(T_base_rig_cad @ Tj @ invert(T_flange_sample_cad))
+            self._T_rig_sample_plan = Tj  # what the planner expects to see (tracking-mode prediction)
             try:
                 m = self.measure(int(c["frames"]))
             except TrackingError:
                 continue
+            self._plan_error = m.T_rig_sample @ invert(Tj)
             A.append(self.robot.pose())
             B.append(m.T_rig_sample)
         if len(A) < 3:
