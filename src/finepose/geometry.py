@@ -32,6 +32,7 @@ __all__ = [
     "quaternion_from_matrix",
     "rotation_angle",
     "rotation_angle_between",
+    "rotation_between_vectors",
     "rotvec_from_matrix",
     "skew",
     "transform_from",
@@ -210,6 +211,30 @@ def rotation_angle_between(R_a, R_b) -> np.ndarray:
     if R_b.shape[-2:] == (4, 4):
         R_b = R_b[..., :3, :3]
     return rotation_angle(np.swapaxes(R_a, -1, -2) @ R_b)
+
+
+def rotation_between_vectors(a, b) -> np.ndarray:
+    """Smallest rotation ``(3, 3)`` taking the direction of ``a`` (3,) to that of ``b`` (3,).
+
+    For opposite directions (no unique smallest rotation) it turns by pi about an axis
+    perpendicular to ``a``.
+    """
+    a = _as_float_array(a, "a").reshape(3)
+    b = _as_float_array(b, "b").reshape(3)
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    if na == 0 or nb == 0:
+        raise InputError("rotation_between_vectors: zero-length vector")
+    a, b = a / na, b / nb
+    v = np.cross(a, b)
+    s, c = float(np.linalg.norm(v)), float(np.clip(a @ b, -1.0, 1.0))
+    if s < 1e-15:
+        if c > 0:
+            return np.eye(3)
+        axis = np.cross(a, [1.0, 0.0, 0.0])
+        if np.linalg.norm(axis) < 1e-6:
+            axis = np.cross(a, [0.0, 1.0, 0.0])
+        return matrix_from_rotvec(axis / np.linalg.norm(axis) * np.pi)
+    return matrix_from_rotvec(v / s * np.arctan2(s, c))
 
 
 def project_to_so3(M) -> np.ndarray:

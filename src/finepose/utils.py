@@ -22,3 +22,10 @@ def choose(name: str, value: str, options) -> str:
     if value not in opts:
         raise InputError(f"Unknown {name} {value!r}. Choose from: " + ", ".join(repr(o) for o in opts))
     return value
+
+
+def readonly(a, dtype=None) -> np.ndarray:
+    """A read-only copy of ``a`` (for arrays held by frozen value objects)."""
+    out = np.array(a, dtype=dtype, copy=True)
+    out.setflags(write=False)
+    return out

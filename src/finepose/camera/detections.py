@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FileFormatError, InputError, ShapeError
+from ..utils import readonly
 
 __all__ = ["Detections", "FORMAT"]
 
@@ -41,9 +42,7 @@ FORMAT = "finepose-detections"
 
 
 def _ro(a):
-    a = np.array(a)
-    a.setflags(write=False)
-    return a
+    return readonly(a)
 
 
 @dataclass(frozen=True)

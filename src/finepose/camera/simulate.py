@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError, ShapeError
-from ..geometry import apply, as_points, as_transform, invert, matrix_from_rotvec, transform_from
+from ..geometry import apply, as_points, as_transform, invert, matrix_from_rotvec, rotation_between_vectors, transform_from
 from ..utils import as_rng
 from .detections import Detections
 from .model import Intrinsics, _project_unchecked, _to_pixels, distort, rays_from_pixels
@@ -103,16 +103,6 @@ class CalibrationError:
         return CalibrationError(0.0, 0.0, 0.0, self.rotation_rad, self.translation_m, self.compensate_boresight)
 
 
-def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Smallest rotation taking unit vector a to unit vector b."""
-    v = np.cross(a, b)
-    s = np.linalg.norm(v)
-    cth = float(np.clip(a @ b, -1.0, 1.0))
-    if s < 1e-15:
-        return np.eye(3)
-    return matrix_from_rotvec(v / s * np.arctan2(s, cth))
-
-
 def perturb_rig(rig: CameraRig, error: CalibrationError, *, rng=None, target_rig=(0.0, 0.0, 0.0)) -> CameraRig:
     """An *estimated* rig: the true ``rig`` with calibration errors drawn from ``error``.
 
@@ -150,7 +140,7 @@ def perturb_rig(rig: CameraRig, error: CalibrationError, *, rng=None, target_rig
             if p[2] > 0:
                 uv0 = _project_unchecked(k, p[None])
                 d_est = rays_from_pixels(k_est, uv0)[0]
-                Q = _rotation_between(p / np.linalg.norm(p), d_est)
+                Q = rotation_between_vectors(p / np.linalg.norm(p), d_est)
                 T = transform_from(Q @ T[:3, :3], Q @ T[:3, 3])
         dR = matrix_from_rotvec(rng.normal(0.0, error.rotation_rad, size=3))
         centre = invert(T)[:3, 3] + rng.normal(0.0, error.translation_m, size=3)

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import InputError, ShapeError
 from ..geometry import matrix_from_rotvec, transform_from, transform_from_rotvec
-from ..utils import as_rng
+from ..utils import as_rng, readonly
 from .kinematics import OPWArm, _as_joints
 
 __all__ = ["ErrorMagnitudes", "ErrorModel", "gravity_torques", "iso9283_rp_sigma_factor"]
@@ -107,9 +107,7 @@ class ErrorMagnitudes:
 
 
 def _frozen(a) -> np.ndarray:
-    a = np.array(a, dtype=np.float64)
-    a.setflags(write=False)
-    return a
+    return readonly(a, np.float64)
 
 
 @dataclass(frozen=True, eq=False)

@@ -30,6 +30,7 @@ import numpy as np
 
 from ..errors import InputError, JointLimitError, ShapeError
 from ..geometry import as_transform, invert
+from ..utils import readonly
 
 __all__ = [
     "BRANCH_LABELS",
@@ -94,9 +95,7 @@ def _vec(x, n: int, name: str) -> np.ndarray:
 
 
 def _frozen(a) -> np.ndarray:
-    a = np.array(a, dtype=np.float64)
-    a.setflags(write=False)
-    return a
+    return readonly(a, np.float64)
 
 
 # --------------------------------------------------------------------------- the arm

@@ -21,6 +21,7 @@ import numpy as np
 
 from ..errors import InputError, ShapeError
 from ..geometry import apply, as_points, as_transform
+from ..utils import readonly
 
 __all__ = ["MarkerSet", "MeasurementPoints"]
 
@@ -31,9 +32,7 @@ _UNIT_TOL = 1e-6  # |‖v‖ - 1| below which a direction counts as unit (SScanS
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, dtype=a.dtype, copy=True)
-    a.setflags(write=False)
-    return a
+    return readonly(a, a.dtype)
 
 
 def _as_vector(x, name: str, n: int) -> np.ndarray:

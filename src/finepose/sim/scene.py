@@ -31,6 +31,7 @@ from ..geometry import (
     chordal_mean,
     invert,
     matrix_from_rotvec,
+    rotation_between_vectors,
     transform_from,
     transform_from_rotvec,
 )
@@ -229,7 +230,7 @@ class Scene:
         R0 = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # rig z -> base x
         z_rig = np.array([0.0, 0.0, 1.0])
         f = self.R_rig_sample_facing[:, 2]
-        Q = _rotation_taking(f, z_rig)
+        Q = rotation_between_vectors(f, z_rig)
         self.T_base_rig_true = transform_from(R0 @ Q, np.array(cfg["rig"]["workspace_centre_base_mm"]) * 1e-3)
 
         # --- robot
@@ -479,18 +480,3 @@ class Scene:
         X = self.T_flange_sample_est if self.T_flange_sample_est is not None else self.T_flange_sample_true
         self.robot.move_pose(T_base_rig @ self.desired_pose(np.zeros(3)) @ invert(X))
 
-
-def _rotation_taking(a, b) -> np.ndarray:
-    """Smallest rotation taking unit vector ``a`` to unit vector ``b``."""
-    a = np.asarray(a, float) / np.linalg.norm(a)
-    b = np.asarray(b, float) / np.linalg.norm(b)
-    v = np.cross(a, b)
-    s, c = np.linalg.norm(v), float(a @ b)
-    if s < 1e-12:
-        if c > 0:
-            return np.eye(3)
-        axis = np.cross(a, [1.0, 0.0, 0.0])
-        if np.linalg.norm(axis) < 1e-6:
-            axis = np.cross(a, [0.0, 1.0, 0.0])
-        return matrix_from_rotvec(axis / np.linalg.norm(axis) * np.pi)
-    return matrix_from_rotvec(v / s * np.arctan2(s, c))
