@@ -41,6 +41,7 @@ __all__ = [
     "conic_from_ellipse",
     "ellipse_from_conic",
     "fit_dual_conic",
+    "solve_dual_conic",
     "pencil_centre",
     "pencil_centre_jacobian",
     "r2_extrapolated_centre",
@@ -183,53 +184,133 @@ def fit_dual_conic(points, normals, weights, *, sensitivity: bool = False) -> Du
     if x.ndim != 2 or x.shape[1] != 2 or g.shape != x.shape or w.shape != (x.shape[0],):
         raise ShapeError(f"points, normals, weights: expected (N, 2), (N, 2), (N,); got {x.shape}, {g.shape}, {w.shape}")
     n = x.shape[0]
-    if n < 6:
-        raise DegenerateError(f"dual-conic fit needs at least 6 edge pixels, got {n}")
-    gn = np.linalg.norm(g, axis=1)
+    sol = solve_dual_conic(x[:, 0], x[:, 1], g[:, 0], g[:, 1], w, sensitivity=sensitivity)
+    S = None
+    if sensitivity:
+        # S = -G⁻¹ T, one (5, 5) @ (5, 2N) product.
+        Tk = np.stack([sol.tx, sol.ty], axis=-1)  # (5, n_ok, 2)
+        Sk = -(sol.inv @ Tk.reshape(5, -1)).reshape(Tk.shape)
+        S = np.zeros((n, 5, 2))
+        S[sol.ok] = np.transpose(Sk, (1, 0, 2))
+    cov = sol.inv * sol.s2 * sol.mean_w
+    return DualConicFit(sol.dual, sol.conic, np.array([sol.params[3] / 2, sol.params[4] / 2]), sol.params, cov,
+                        float(np.sqrt(sol.s2)), sol.n, S)
+
+
+@dataclass(frozen=True)
+class DualConicSolution:
+    """Normal-equation solution of :func:`solve_dual_conic` (the core of :func:`fit_dual_conic`).
+
+    Attributes
+    ----------
+    params : (5,) float
+        ``(C*_11, 2 C*_12, C*_22, 2 C*_13, 2 C*_23)``.
+    inv : (5, 5) float
+        Inverse of the normal matrix ``G = Σ w m mᵀ``.
+    dual, conic : (3, 3) float
+        ``C*`` (``C*_33 = 1``) and ``C = C*⁻¹``.
+    s2 : float
+        Residual variance factor (weighted residual sum / (n - 5) / mean weight).
+    mean_w : float
+        Mean weight of the lines used.
+    n : int
+        Number of lines used (non-zero normals).
+    ok : (N,) bool
+        Which input lines were used.
+    tx, ty : (5, n) float or None
+        ``T = G d params/d normal`` per used line, for the normal's first and
+        second component (``d params / d normal = -G⁻¹ T``).
+    """
+
+    params: np.ndarray
+    inv: np.ndarray
+    dual: np.ndarray
+    conic: np.ndarray
+    s2: float
+    mean_w: float
+    n: int
+    ok: np.ndarray
+    tx: np.ndarray | None
+    ty: np.ndarray | None
+
+
+def solve_dual_conic(x, y, nx, ny, w, *, sensitivity: bool = False) -> DualConicSolution:
+    """Weighted least squares of :func:`fit_dual_conic` on flat float64 arrays, without validation.
+
+    Parameters
+    ----------
+    x, y : (N,) float
+        Points the lines pass through.
+    nx, ny : (N,) float
+        Line normals (any length).
+    w : (N,) float
+        Weights (``|n|²`` when ``sensitivity`` is wanted).
+    sensitivity : bool
+        Also return ``T`` (see :class:`DualConicSolution`).
+
+    Returns
+    -------
+    DualConicSolution
+
+    Raises
+    ------
+    DegenerateError
+        Fewer than 6 lines or a singular system.
+    """
+    if x.shape[0] < 6:
+        raise DegenerateError(f"dual-conic fit needs at least 6 edge pixels, got {x.shape[0]}")
+    gn = np.sqrt(nx * nx + ny * ny)
     ok = gn > 0
-    l1, l2 = g[ok, 0] / gn[ok], g[ok, 1] / gn[ok]
-    l3 = -(l1 * x[ok, 0] + l2 * x[ok, 1])
-    sw = np.sqrt(w[ok])
-    M = np.stack([l1 * l1, l1 * l2, l2 * l2, l1 * l3, l2 * l3], axis=1) * sw[:, None]
-    rhs = -(l3 * l3) * sw
-    MtM = M.T @ M
+    if not ok.all():
+        x, y, nx, ny, w, gn = x[ok], y[ok], nx[ok], ny[ok], w[ok], gn[ok]
+    l1, l2 = nx / gn, ny / gn
+    l3 = -(l1 * x + l2 * y)
+    m = np.empty((5, x.shape[0]))
+    np.multiply(l1, l1, out=m[0])
+    np.multiply(l1, l2, out=m[1])
+    np.multiply(l2, l2, out=m[2])
+    np.multiply(l1, l3, out=m[3])
+    np.multiply(l2, l3, out=m[4])
+    b = -(l3 * l3)  # Eq. (9): m·p = b for a line tangent to the conic
+    mw = m * w
+    G = mw @ m.T
     try:
-        p = np.linalg.solve(MtM, M.T @ rhs)
-        inv = np.linalg.inv(MtM)
+        p = np.linalg.solve(G, mw @ b)
+        inv = np.linalg.inv(G)
     except np.linalg.LinAlgError:
         raise DegenerateError("dual-conic fit: singular normal equations (edge lines do not surround an ellipse)") from None
     if not np.all(np.isfinite(p)):
         raise DegenerateError("dual-conic fit: no finite solution")
-    r = M @ p - rhs
-    m = M.shape[0]
-    s2 = float(r @ r) / max(m - 5, 1) / max(float(np.mean(w[ok])), 1e-300)
+    e = p @ m - b  # algebraic residual lᵀ C* l
+    k = x.shape[0]
+    mean_w = max(float(np.mean(w)), 1e-300)
+    s2 = float(w @ (e * e)) / max(k - 5, 1) / mean_w
     F = dual_from_params(p)
     try:
         C = np.linalg.inv(F)
     except np.linalg.LinAlgError:
         raise DegenerateError("dual-conic fit: degenerate dual conic") from None
-    cov = inv * s2 * float(np.mean(w[ok]))
-    S = None
+    tx = ty = None
     if sensitivity:
-        # δp = -G⁻¹ [w (m (∂e/∂l) + e ∂m/∂l) ∂l/∂g + m e ∂w/∂g] δg, with e = lᵀ F l, w = |g|².
-        wo, gk, xk = w[ok], g[ok], x[ok]
-        gno = gn[ok]
-        Fl = np.stack([l1, l2, l3], axis=1) @ F  # (n, 3), F symmetric
-        e = Fl[:, 0] * l1 + Fl[:, 1] * l2 + Fl[:, 2] * l3
-        # dl/dg (rows of the 3×2 Jacobian): dĝ/dg = (I - ĝĝᵀ)/|g|, l3 = -ĝ·x.
-        d1 = np.stack([1 - l1 * l1, -l1 * l2], axis=1) / gno[:, None]
-        d2 = np.stack([-l1 * l2, 1 - l2 * l2], axis=1) / gno[:, None]
-        d3 = -(xk[:, :1] * d1 + xk[:, 1:] * d2)
-        de = 2.0 * (Fl[:, :1] * d1 + Fl[:, 1:2] * d2 + Fl[:, 2:3] * d3)  # (n, 2)
-        dm = np.stack([2 * l1[:, None] * d1, l2[:, None] * d1 + l1[:, None] * d2, 2 * l2[:, None] * d2,
-                       l3[:, None] * d1 + l1[:, None] * d3, l3[:, None] * d2 + l2[:, None] * d3], axis=1)  # (n, 5, 2)
-        m_rows = M / sw[:, None]
-        T = wo[:, None, None] * (m_rows[:, :, None] * de[:, None, :] + e[:, None, None] * dm)
-        T += (m_rows * e[:, None])[:, :, None] * (2.0 * gk)[:, None, :]
-        Sk = -np.einsum("ij,njk->nik", inv, T)
-        S = np.zeros((n, 5, 2))
-        S[ok] = Sk
-    return DualConicFit(F, C, np.array([p[3] / 2, p[4] / 2]), p, cov, float(np.sqrt(s2)), int(m), S)
+        # δp = -G⁻¹ [w (m ∂e/∂n + e ∂m/∂n) + m e ∂w/∂n] δn with e = lᵀ C* l, w = |n|².
+        # The unit line normal only turns: δl̂ = t (tᵀ δn)/|n| with the tangent t = (-l2, l1),
+        # so δl = (-l2, l1, x l2 - y l1) δτ with δτ = tᵀ δn / |n| (l3 = -l̂·x).
+        d1, d2, d3 = -l2, l1, x * l2 - y * l1
+        f1 = p[0] * l1 + 0.5 * (p[1] * l2 + p[3] * l3)  # (C* l)_1
+        f2 = 0.5 * p[1] * l1 + p[2] * l2 + 0.5 * p[4] * l3
+        f3 = 0.5 * (p[3] * l1 + p[4] * l2) + l3
+        de = 2.0 * (f1 * d1 + f2 * d2 + f3 * d3)
+        dm = np.empty_like(m)
+        np.multiply(2.0 * l1, d1, out=dm[0])
+        dm[1] = l1 * d2 + l2 * d1
+        np.multiply(2.0 * l2, d2, out=dm[2])
+        dm[3] = l1 * d3 + l3 * d1
+        dm[4] = l2 * d3 + l3 * d2
+        R = (m * de + dm * e) * (w / gn)  # w × (rotation part per δτ) / |n|
+        me2 = m * (2.0 * e)
+        tx = R * (-l2) + me2 * nx
+        ty = R * l1 + me2 * ny
+    return DualConicSolution(p, inv, F, C, s2, mean_w, k, ok, tx, ty)
 
 
 def _pencil_centres(C1: np.ndarray, C2: np.ndarray) -> np.ndarray:

@@ -45,7 +45,7 @@ import numpy as np
 from ..camera.detections import Detections
 from ..camera.model import Intrinsics, distort_jacobian, project_normalized, unproject
 from ..errors import DegenerateError, InputError, ShapeError
-from .conic import ellipse_from_conic, fit_dual_conic, pencil_centre_jacobian
+from .conic import ellipse_from_conic, pencil_centre_jacobian, solve_dual_conic
 
 __all__ = [
     "DetectorConfig",
@@ -303,12 +303,13 @@ _SCHARR_X = np.array([[-3.0, 0.0, 3.0], [-10.0, 0.0, 10.0], [-3.0, 0.0, 3.0]], n
 _LAPLACE_N = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]], np.float32)
 
 
-def _noise_variance(win, rho, k, dot, ring) -> np.ndarray:
-    """Per-pixel noise variance of a window, ``a + b I`` through the dot's and the ring's noise.
+def _noise_variance(win, rho2, k, dot, ring) -> np.ndarray:
+    """Per-pixel noise variance (float32, window shape), ``a + b I`` through the dot's and the ring's noise.
 
     Each region's σ is Immerkær's (1996) estimator, the MAD of the 3×3 Laplacian
     difference filter (Σ N² = 36), which ignores smooth structure. Shot noise
     makes the variance grow linearly with the signal (EMVA 1288), hence the line.
+    ``rho2`` is the squared normalised radius of the pixels.
     """
     lap = cv2.filter2D(win, cv2.CV_32F, _LAPLACE_N, borderType=cv2.BORDER_REPLICATE)
 
@@ -318,8 +319,8 @@ def _noise_variance(win, rho, k, dot, ring) -> np.ndarray:
             return np.nan
         return (1.4826 * np.median(np.abs(v - np.median(v)))) ** 2 / 36.0
 
-    v_dot = region_var(rho < 0.6)
-    v_ring = region_var((rho > 1.0 + 0.3 * (k - 1.0)) & (rho < 1.0 + 0.7 * (k - 1.0)))
+    v_dot = region_var(rho2 < 0.36)
+    v_ring = region_var((rho2 > (1.0 + 0.3 * (k - 1.0)) ** 2) & (rho2 < (1.0 + 0.7 * (k - 1.0)) ** 2))
     if not np.isfinite(v_dot):
         v_dot = v_ring
     if not np.isfinite(v_ring):
@@ -328,41 +329,86 @@ def _noise_variance(win, rho, k, dot, ring) -> np.ndarray:
         v_dot = v_ring = 1.0 / 12.0
     b = max((v_dot - v_ring) / max(dot - ring, 1e-6), 0.0)
     a = max(v_ring - b * ring, 1.0 / 12.0)
-    return (a + b * np.maximum(win, 0.0)).astype(np.float64)
+    return np.float32(a) + np.float32(b) * np.maximum(win, np.float32(0.0))
 
 
-def _param_covariance(S, A, sel, var) -> np.ndarray:
-    """Covariance (5, 5) of dual-conic parameters from pixel noise, to first order.
+def _param_covariance(edges, shape, var) -> np.ndarray:
+    """Joint covariance ``(5E, 5E)`` of the dual-conic parameters of E edge fits from pixel noise, to first order.
 
-    ``S`` (n, 5, 2) is d params / d normal for the selected pixels, ``A`` (n, 2, 2)
-    the pixel-to-normalised Jacobian (None in pixel coordinates). The gradient at
-    a pixel is the Scharr correlation of the image, so each pixel's noise reaches
-    the parameters through the 3×3 neighbourhood: the influence image of a
-    parameter is the coefficient image convolved with the Scharr kernel.
+    ``edges`` holds, per fit, the pixel rows and columns ``(n,)`` of its lines,
+    ``inv`` ``(5, 5)`` (the inverse normal matrix) and ``tx, ty`` ``(5, n)``, the
+    normal-equation sensitivities ``T`` to the pixel's Scharr gradient
+    (``d params / d g = -inv @ T``). The gradient at a pixel is the Scharr
+    correlation of the image, so each pixel's noise reaches the parameters
+    through its 3×3 neighbourhood: the influence image of a parameter is the
+    coefficient image convolved with the Scharr kernel. ``var`` is the per-pixel
+    noise variance (window shape ``shape``).
     """
-    Sg = S if A is None else np.einsum("nkj,nij->nki", S, A)  # w.r.t. the pixel gradient
-    h, w = sel.shape
-    cx = np.zeros((h, w, 5), np.float32)
-    cy = np.zeros((h, w, 5), np.float32)
-    cx[sel] = Sg[:, :, 0]
-    cy[sel] = Sg[:, :, 1]
+    h, w = shape
+    nc = 5 * len(edges)
+    cx = np.zeros((h, w, nc), np.float32)
+    cy = np.zeros((h, w, nc), np.float32)
+    for i, (rows, cols, _, tx, ty) in enumerate(edges):
+        cx[rows, cols, 5 * i:5 * i + 5] = tx.T
+        cy[rows, cols, 5 * i:5 * i + 5] = ty.T
     # convolution with K = correlation with the flipped kernel, and flip(K_x) = -K_x
     infl = cv2.filter2D(cx, cv2.CV_32F, -_SCHARR_X, borderType=cv2.BORDER_CONSTANT)
     infl += cv2.filter2D(cy, cv2.CV_32F, -_SCHARR_X.T, borderType=cv2.BORDER_CONSTANT)
-    infl = infl.reshape(-1, 5)
-    # Only pixels next to the selection carry influence.
-    near = cv2.dilate(sel.astype(np.uint8), np.ones((3, 3), np.uint8)).ravel().astype(bool)
-    infl = infl[near].astype(np.float64)
-    return (infl.T * var.ravel()[near]) @ infl
+    infl = infl.reshape(-1, nc).astype(np.float64)
+    cov_t = (infl.T * var.reshape(-1)) @ infl
+    inv = np.zeros((nc, nc))
+    for i, (_, _, inv_i, _, _) in enumerate(edges):
+        inv[5 * i:5 * i + 5, 5 * i:5 * i + 5] = inv_i
+    return inv @ cov_t @ inv.T
 
 
-def _ellipse_radius_map(X, Y, centre, axes, angle):
-    """Normalised radius (1 on the ellipse) of pixel coordinates."""
-    c, s = np.cos(angle), np.sin(angle)
-    dx, dy = X - centre[0], Y - centre[1]
-    p = (c * dx + s * dy) / max(axes[0], 1e-9)
-    q = (-s * dx + c * dy) / max(axes[1], 1e-9)
-    return np.sqrt(p * p + q * q)
+def _percentile99(v: np.ndarray) -> float:
+    """``np.percentile(v, 99)`` (linear interpolation) by partial sorting."""
+    pos = 0.99 * (v.size - 1)
+    lo = int(np.floor(pos))
+    hi = min(lo + 1, v.size - 1)
+    part = np.partition(v, (lo, hi))
+    return float(part[lo] + (part[hi] - part[lo]) * (pos - lo))
+
+
+class _LensPatch:
+    """Pixel offsets around a window centre -> fit coordinates in undistorted normalised space.
+
+    ``xy(c0 + d) ≈ xy_c + J d + ½ dᵀ H d`` (per coordinate), the derivatives taken
+    by central differences of the exact :func:`unproject` on a 3×3 grid of nodes
+    ``h`` apart. The neglected third-order term is ``~ |k1| |d|³ f`` px for a lens
+    with radial coefficient ``k1`` (``|d|`` in normalised units): ≤ 1e-4 px at the
+    edges of a 160 px ring with the seed-000 lens, far below the centre noise.
+    Fit coordinates are ``q = (xy - xy_c) / unit``.
+    """
+
+    def __init__(self, intr: Intrinsics, c0: np.ndarray, h: float, unit: float):
+        g = np.array([-h, 0.0, h])
+        nodes = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2) + c0  # rows v, columns u
+        f = unproject(intr, nodes).reshape(3, 3, 2)  # [iv, iu, xy]
+        self.xy_c = f[1, 1].copy()
+        s = 1.0 / unit
+        self.au = (f[1, 2] - f[1, 0]) / (2 * h) * s
+        self.av = (f[2, 1] - f[0, 1]) / (2 * h) * s
+        self.auu = (f[1, 2] - 2 * f[1, 1] + f[1, 0]) / (2 * h * h) * s
+        self.avv = (f[2, 1] - 2 * f[1, 1] + f[0, 1]) / (2 * h * h) * s
+        self.auv = (f[2, 2] - f[2, 0] - f[0, 2] + f[0, 0]) / (4 * h * h) * s
+
+    def map(self, du, dv, gu, gv):
+        """Fit coordinates, line normals ``B⁻ᵀ g`` and ``A = B⁻¹`` entries (``B = dq/d(u, v)``) for pixels."""
+        au, av, auu, avv, auv = self.au, self.av, self.auu, self.avv, self.auv
+        uu, vv, uv = du * du, dv * dv, du * dv
+        qx = au[0] * du + av[0] * dv + auu[0] * uu + auv[0] * uv + avv[0] * vv
+        qy = au[1] * du + av[1] * dv + auu[1] * uu + auv[1] * uv + avv[1] * vv
+        bxu = au[0] + 2 * auu[0] * du + auv[0] * dv
+        bxv = av[0] + 2 * avv[0] * dv + auv[0] * du
+        byu = au[1] + 2 * auu[1] * du + auv[1] * dv
+        byv = av[1] + 2 * avv[1] * dv + auv[1] * du
+        det = bxu * byv - bxv * byu
+        a00, a01, a10, a11 = byv / det, -bxv / det, -byu / det, bxu / det
+        nx = a00 * gu + a10 * gv  # n = Aᵀ g: ∂I/∂q = (∂uv/∂q)ᵀ ∂I/∂uv
+        ny = a01 * gu + a11 * gv
+        return qx, qy, nx, ny, (a00, a01, a10, a11)
 
 
 def _refine(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics | None) -> _Found:
@@ -382,65 +428,67 @@ def _refine(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics |
     win = img[y0:y1, x0:x1].astype(np.float32)
     gx = cv2.Scharr(win, cv2.CV_32F, 1, 0, scale=1.0 / 32.0)
     gy = cv2.Scharr(win, cv2.CV_32F, 0, 1, scale=1.0 / 32.0)
-    X, Y = np.meshgrid(np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
-    # Normalised radius w.r.t. the coarse inner ellipse; the outer boundary sits near k.
+    du_cols = np.arange(x0, x1, dtype=np.float64) - c0[0]  # pixel offsets from the coarse centre
+    dv_rows = np.arange(y0, y1, dtype=np.float64) - c0[1]
+    dx = du_cols.astype(np.float32)[None, :]
+    dy = dv_rows.astype(np.float32)[:, None]
+    # Squared normalised radius w.r.t. the coarse inner ellipse (1 on it); the outer boundary sits near k.
+    co, si = np.cos(cand["inner_angle"]), np.sin(cand["inner_angle"])
+    ia, ib = 1.0 / max(a_in[0], 1e-9), 1.0 / max(a_in[1], 1e-9)
+    pp = dx * np.float32(co * ia) + dy * np.float32(si * ia)
+    qq = dx * np.float32(-si * ib) + dy * np.float32(co * ib)
+    rho2 = pp * pp + qq * qq
     k = float(np.sqrt(a_out[0] * a_out[1])) / max(r_in_px, 1e-9)
-    rho = _ellipse_radius_map(X, Y, c0, a_in, cand["inner_angle"])
-    mid = 0.5 * (1.0 + k)
-    radial = (X - c0[0]) * gx + (Y - c0[1]) * gy  # > 0: gradient points outwards
+    mid2 = (0.5 * (1.0 + k)) ** 2
+    radial = dx * gx + dy * gy  # > 0: gradient points outwards
     gm2 = gx * gx + gy * gy
-    inner_band = (rho > 0.35) & (rho < mid)
-    outer_band = (rho > mid) & (rho < k + (k - 1.0) * 0.75 + 2.0 / r_in_px)
     # Levels of the three regions (medians), for the contrast and edge-spread checks.
-    dot = float(np.median(win[rho < 0.5])) if np.any(rho < 0.5) else np.nan
-    ring_zone = (rho > 1.0 + 0.35 * (k - 1.0)) & (rho < 1.0 + 0.65 * (k - 1.0))
-    ring = float(np.median(win[ring_zone])) if np.any(ring_zone) else np.nan
-    bgz = rho > k + 0.5 * (k - 1.0)
-    bg = float(np.median(win[bgz])) if np.any(bgz) else np.nan
+    v = win[rho2 < 0.25]
+    dot = float(np.median(v)) if v.size else np.nan
+    v = win[(rho2 > (1.0 + 0.35 * (k - 1.0)) ** 2) & (rho2 < (1.0 + 0.65 * (k - 1.0)) ** 2)]
+    ring = float(np.median(v)) if v.size else np.nan
+    v = win[rho2 > (k + 0.5 * (k - 1.0)) ** 2]
+    bg = float(np.median(v)) if v.size else np.nan
     if not (np.isfinite(dot) and np.isfinite(ring) and dot > ring and bg > ring):
         raise _Reject("fit")
-    g_in = inner_band & (radial < 0)
-    g_out = outer_band & (radial > 0)
-    gpk_in = float(np.sqrt(np.percentile(gm2[g_in], 99.0))) if np.count_nonzero(g_in) > 10 else 0.0
-    gpk_out = float(np.sqrt(np.percentile(gm2[g_out], 99.0))) if np.count_nonzero(g_out) > 10 else 0.0
+    g_in = (rho2 > 0.35**2) & (rho2 < mid2) & (radial < 0)
+    g_out = (rho2 > mid2) & (rho2 < (k + (k - 1.0) * 0.75 + 2.0 / r_in_px) ** 2) & (radial > 0)
+    gm_in, gm_out = gm2[g_in], gm2[g_out]
+    gpk_in = float(np.sqrt(_percentile99(gm_in))) if gm_in.size > 10 else 0.0
+    gpk_out = float(np.sqrt(_percentile99(gm_out))) if gm_out.size > 10 else 0.0
     if gpk_in <= 0 or gpk_out <= 0:
         raise _Reject("fit")
     spread = (dot - ring) / gpk_in
     # Keep gradients above 5 % of the edge peak (drops pure-noise pixels symmetrically about the edge).
-    sel_in = g_in & (gm2 > (0.05 * gpk_in) ** 2)
-    sel_out = g_out & (gm2 > (0.05 * gpk_out) ** 2)
-    fits, jac = [], []
-    for sel in (sel_in, sel_out):
-        pts = np.stack([X[sel], Y[sel]], axis=1)
-        g = np.stack([gx[sel], gy[sel]], axis=1).astype(np.float64)
-        w = gm2[sel].astype(np.float64)
-        fits.append((pts, g, w))
     if intr is not None:
-        xy_c = unproject(intr, c0[None])[0]
-        s_n = 1.0 / intr.fx  # normalised units per pixel near the axis
-        conv = []
-        for pts, g, w in fits:
-            xy = unproject(intr, pts)
-            A = np.array([[intr.fx, intr.skew], [0.0, intr.fy]]) @ distort_jacobian(intr, xy)  # d uv / d xy
-            n = np.einsum("nji,nj->ni", A, g)  # ∂I/∂xy = Aᵀ ∂I/∂uv
-            conv.append(((xy - xy_c) / (s_n * r_in_px), n, np.einsum("ni,ni->n", n, n)))
-            jac.append(A)
-        fits = conv
-        origin, unit = xy_c, s_n * r_in_px
+        unit = r_in_px / intr.fx  # normalised units per fit unit (≈ the disk radius)
+        lens = _LensPatch(intr, c0, half, unit)
+        origin = lens.xy_c
     else:
-        fits = [((pts - c0) / r_in_px, g, w) for pts, g, w in fits]
-        jac = [None, None]
-        origin, unit = c0, r_in_px
+        unit, origin = r_in_px, c0
+    edges, sols = [], []
     try:
-        f_in = fit_dual_conic(*fits[0], sensitivity=True)
-        f_out = fit_dual_conic(*fits[1], sensitivity=True)
+        for g_sel, gpk in ((g_in, gpk_in), (g_out, gpk_out)):
+            rows, cols = np.nonzero(g_sel & (gm2 > (0.05 * gpk) ** 2))
+            gu = gx[rows, cols].astype(np.float64)
+            gv = gy[rows, cols].astype(np.float64)
+            du, dv = du_cols[cols], dv_rows[rows]
+            if intr is not None:
+                qx, qy, nx, ny, A = lens.map(du, dv, gu, gv)
+            else:
+                qx, qy, nx, ny, A = du / r_in_px, dv / r_in_px, gu, gv, None
+            sol = solve_dual_conic(qx, qy, nx, ny, nx * nx + ny * ny, sensitivity=True)
+            tx, ty = sol.tx, sol.ty
+            if A is not None:  # d/dg = d/dn Aᵀ (n = Aᵀ g)
+                a00, a01, a10, a11 = (a[sol.ok] for a in A)
+                tx, ty = tx * a00 + ty * a01, tx * a10 + ty * a11
+            edges.append((rows[sol.ok], cols[sol.ok], sol.inv, tx, ty))
+            sols.append(sol)
+        f_in, f_out = sols
         ci, ax_i, ang_i = ellipse_from_conic(f_in.conic)
-        co, ax_o, _ = ellipse_from_conic(f_out.conic)
+        co_, ax_o, _ = ellipse_from_conic(f_out.conic)
     except DegenerateError:
         raise _Reject("fit") from None
-    var = _noise_variance(win, rho, k, dot, ring)
-    cov_i = _param_covariance(f_in.sensitivity, jac[0], sel_in, var)
-    cov_o = _param_covariance(f_out.sensitivity, jac[1], sel_out, var)
     if ax_i[0] / ax_i[1] > cfg.max_eccentricity_ratio:
         raise _Reject("fit")
     k_fit = float(np.sqrt(ax_o[0] * ax_o[1] / (ax_i[0] * ax_i[1])))
@@ -449,21 +497,26 @@ def _refine(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics |
     ring_w_fit = (np.sqrt(ax_o[0] * ax_o[1]) - np.sqrt(ax_i[0] * ax_i[1])) * r_in_px
     if spread > cfg.max_blur_fraction * ring_w_fit:
         raise _Reject("blurred")
-    if np.linalg.norm(ci - co) > 0.05 + 0.02 * k_fit:
+    if np.linalg.norm(ci - co_) > 0.05 + 0.02 * k_fit:
         raise _Reject("not concentric")
+    var = _noise_variance(win, rho2, k, dot, ring)
+    cov10 = _param_covariance(edges, win.shape, var)  # inner params 0-4, outer 5-9
     if cfg.bias_correction == "pole":
         try:
             c_n, J = pencil_centre_jacobian(f_in.params, f_out.params)
         except DegenerateError:
             raise _Reject("fit") from None
-        cov_n = J[:, :5] @ cov_i @ J[:, :5].T + J[:, 5:] @ cov_o @ J[:, 5:].T
+        cov_n = J @ cov10 @ J.T
     elif cfg.bias_correction == "r2":
         a2, b2 = float(ax_i[0] * ax_i[1]), float(ax_o[0] * ax_o[1])
         wi, wo = b2 / (b2 - a2), -a2 / (b2 - a2)
-        c_n = wi * ci + wo * co
-        cov_n = wi**2 * cov_i[3:, 3:] / 4 + wo**2 * cov_o[3:, 3:] / 4
+        c_n = wi * ci + wo * co_
+        L = np.zeros((2, 10))
+        L[:, 3:5] = 0.5 * wi * np.eye(2)  # centre = (p_4, p_5) / 2
+        L[:, 8:10] = 0.5 * wo * np.eye(2)
+        cov_n = L @ cov10 @ L.T
     else:
-        c_n, cov_n = ci, cov_i[3:, 3:] / 4
+        c_n, cov_n = ci, cov10[3:5, 3:5] / 4
     # Back to pixels.
     def to_px(c):
         p = origin + unit * np.asarray(c)
@@ -479,7 +532,7 @@ def _refine(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics |
         scale_px = unit
     if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(cov))):
         raise _Reject("fit")
-    return _Found(uv, cov, float(np.sqrt(ax_i[0] * ax_i[1]) * scale_px), to_px(ci), to_px(co), ax_i * scale_px, spread)
+    return _Found(uv, cov, float(np.sqrt(ax_i[0] * ax_i[1]) * scale_px), to_px(ci), to_px(co_), ax_i * scale_px, spread)
 
 
 def _collect(img, cands, rej, cfg, intr) -> MarkerDetections:
