@@ -163,6 +163,8 @@ def main(argv=None) -> int:
     print(f"blob/ours rms ratio: min {min(ratios):.1f}, median {np.median(ratios):.1f} (goal >= 3)")
     print(f"full-frame time: max {1e3 * max(s[10] for s in summary):.0f} ms, median {1e3 * np.median([s[10] for s in summary]):.0f} ms (goal <= 200)")
     print(f"tracking time (20 markers): max {1e3 * max(s[11] for s in summary):.1f} ms, median {1e3 * np.median([s[11] for s in summary]):.1f} ms (goal <= 10)")
+    per_size = ", ".join(f"{sz} px {1e3 * np.median([s[11] for s in summary if s[0] == sz]):.1f} ms" for sz in SIZES_PX)
+    print(f"tracking time (20 markers) median per marker size: {per_size}")
     print(f"false detections: ours {sum(s[8] for s in summary)}, blob {sum(s[9] for s in summary)}")
     return 0
 

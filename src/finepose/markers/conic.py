@@ -184,14 +184,12 @@ def fit_dual_conic(points, normals, weights, *, sensitivity: bool = False) -> Du
     if x.ndim != 2 or x.shape[1] != 2 or g.shape != x.shape or w.shape != (x.shape[0],):
         raise ShapeError(f"points, normals, weights: expected (N, 2), (N, 2), (N,); got {x.shape}, {g.shape}, {w.shape}")
     n = x.shape[0]
-    sol = solve_dual_conic(x[:, 0], x[:, 1], g[:, 0], g[:, 1], w, sensitivity=sensitivity)
+    sol = solve_dual_conic(x[:, 0], x[:, 1], g[:, 0], g[:, 1], w)
     S = None
     if sensitivity:
-        # S = -G⁻¹ T, one (5, 5) @ (5, 2N) product.
-        Tk = np.stack([sol.tx, sol.ty], axis=-1)  # (5, n_ok, 2)
-        Sk = -(sol.inv @ Tk.reshape(5, -1)).reshape(Tk.shape)
+        tx, ty = sol.sensitivity(-sol.inv)  # d params / d normals = -G⁻¹ T
         S = np.zeros((n, 5, 2))
-        S[sol.ok] = np.transpose(Sk, (1, 0, 2))
+        S[slice(None) if sol.ok is None else sol.ok] = np.stack([tx.T, ty.T], axis=-1)
     cov = sol.inv * sol.s2 * sol.mean_w
     return DualConicFit(sol.dual, sol.conic, np.array([sol.params[3] / 2, sol.params[4] / 2]), sol.params, cov,
                         float(np.sqrt(sol.s2)), sol.n, S)
@@ -215,11 +213,10 @@ class DualConicSolution:
         Mean weight of the lines used.
     n : int
         Number of lines used (non-zero normals).
-    ok : (N,) bool
-        Which input lines were used.
-    tx, ty : (5, n) float or None
-        ``T = G d params/d normal`` per used line, for the normal's first and
-        second component (``d params / d normal = -G⁻¹ T``).
+    ok : (N,) bool or None
+        Which input lines were used (None: all).
+    lines : tuple
+        Per-line arrays kept for :meth:`sensitivity`.
     """
 
     params: np.ndarray
@@ -229,12 +226,40 @@ class DualConicSolution:
     s2: float
     mean_w: float
     n: int
-    ok: np.ndarray
-    tx: np.ndarray | None
-    ty: np.ndarray | None
+    ok: np.ndarray | None
+    lines: tuple
+
+    def sensitivity(self, P=None) -> tuple[np.ndarray, np.ndarray]:
+        """``P T`` for the first and second normal component, ``(k, n)`` each, with ``d params / d n = -G⁻¹ T``.
+
+        ``P`` ``(k, 5)`` projects the five parameter rows (default: identity), so
+        that ``d (Q params) / d n = -(Q G⁻¹) T`` costs ``k`` rows per line instead of 5.
+        Assumes ``weights = |n|²`` for the derivative of the weights.
+        """
+        x, y, nx, ny, w, gn, l1, l2, l3, m, e = self.lines
+        p = self.params
+        P = np.eye(5) if P is None else np.asarray(P, dtype=np.float64)
+        # δp = -G⁻¹ [w (m ∂e/∂n + e ∂m/∂n) + m e ∂w/∂n] δn with e = lᵀ C* l, w = |n|².
+        # The unit line normal only turns: δl̂ = t (tᵀ δn)/|n| with the tangent t = (-l2, l1),
+        # so δl = (-l2, l1, x l2 - y l1) δτ with δτ = tᵀ δn / |n| (l3 = -l̂·x).
+        d1, d2, d3 = -l2, l1, x * l2 - y * l1
+        f1 = p[0] * l1 + 0.5 * (p[1] * l2 + p[3] * l3)  # (C* l)_1
+        f2 = 0.5 * p[1] * l1 + p[2] * l2 + 0.5 * p[4] * l3
+        f3 = 0.5 * (p[3] * l1 + p[4] * l2) + l3
+        de = 2.0 * (f1 * d1 + f2 * d2 + f3 * d3)
+        dm = np.empty_like(m)
+        np.multiply(2.0 * l1, d1, out=dm[0])
+        dm[1] = l1 * d2 + l2 * d1
+        np.multiply(2.0 * l2, d2, out=dm[2])
+        dm[3] = l1 * d3 + l3 * d1
+        dm[4] = l2 * d3 + l3 * d2
+        Pm = P @ m
+        R = (Pm * de + (P @ dm) * e) * (w / gn)  # w × (rotation part per δτ) / |n|
+        me2 = Pm * (2.0 * e)
+        return R * (-l2) + me2 * nx, R * l1 + me2 * ny
 
 
-def solve_dual_conic(x, y, nx, ny, w, *, sensitivity: bool = False) -> DualConicSolution:
+def solve_dual_conic(x, y, nx, ny, w) -> DualConicSolution:
     """Weighted least squares of :func:`fit_dual_conic` on flat float64 arrays, without validation.
 
     Parameters
@@ -244,9 +269,7 @@ def solve_dual_conic(x, y, nx, ny, w, *, sensitivity: bool = False) -> DualConic
     nx, ny : (N,) float
         Line normals (any length).
     w : (N,) float
-        Weights (``|n|²`` when ``sensitivity`` is wanted).
-    sensitivity : bool
-        Also return ``T`` (see :class:`DualConicSolution`).
+        Weights (``|n|²`` when :meth:`DualConicSolution.sensitivity` is wanted).
 
     Returns
     -------
@@ -261,7 +284,9 @@ def solve_dual_conic(x, y, nx, ny, w, *, sensitivity: bool = False) -> DualConic
         raise DegenerateError(f"dual-conic fit needs at least 6 edge pixels, got {x.shape[0]}")
     gn = np.sqrt(nx * nx + ny * ny)
     ok = gn > 0
-    if not ok.all():
+    if ok.all():
+        ok = None
+    else:
         x, y, nx, ny, w, gn = x[ok], y[ok], nx[ok], ny[ok], w[ok], gn[ok]
     l1, l2 = nx / gn, ny / gn
     l3 = -(l1 * x + l2 * y)
@@ -290,27 +315,7 @@ def solve_dual_conic(x, y, nx, ny, w, *, sensitivity: bool = False) -> DualConic
         C = np.linalg.inv(F)
     except np.linalg.LinAlgError:
         raise DegenerateError("dual-conic fit: degenerate dual conic") from None
-    tx = ty = None
-    if sensitivity:
-        # δp = -G⁻¹ [w (m ∂e/∂n + e ∂m/∂n) + m e ∂w/∂n] δn with e = lᵀ C* l, w = |n|².
-        # The unit line normal only turns: δl̂ = t (tᵀ δn)/|n| with the tangent t = (-l2, l1),
-        # so δl = (-l2, l1, x l2 - y l1) δτ with δτ = tᵀ δn / |n| (l3 = -l̂·x).
-        d1, d2, d3 = -l2, l1, x * l2 - y * l1
-        f1 = p[0] * l1 + 0.5 * (p[1] * l2 + p[3] * l3)  # (C* l)_1
-        f2 = 0.5 * p[1] * l1 + p[2] * l2 + 0.5 * p[4] * l3
-        f3 = 0.5 * (p[3] * l1 + p[4] * l2) + l3
-        de = 2.0 * (f1 * d1 + f2 * d2 + f3 * d3)
-        dm = np.empty_like(m)
-        np.multiply(2.0 * l1, d1, out=dm[0])
-        dm[1] = l1 * d2 + l2 * d1
-        np.multiply(2.0 * l2, d2, out=dm[2])
-        dm[3] = l1 * d3 + l3 * d1
-        dm[4] = l2 * d3 + l3 * d2
-        R = (m * de + dm * e) * (w / gn)  # w × (rotation part per δτ) / |n|
-        me2 = m * (2.0 * e)
-        tx = R * (-l2) + me2 * nx
-        ty = R * l1 + me2 * ny
-    return DualConicSolution(p, inv, F, C, s2, mean_w, k, ok, tx, ty)
+    return DualConicSolution(p, inv, F, C, s2, mean_w, k, ok, (x, y, nx, ny, w, gn, l1, l2, l3, m, e))
 
 
 def _pencil_centres(C1: np.ndarray, C2: np.ndarray) -> np.ndarray:

@@ -20,11 +20,10 @@ Full-frame search (:func:`detect_markers`):
    the vanishing line of the pencil of the two conics
    (:func:`.conic.pencil_centre`), not the centre of either ellipse. With
    intrinsics the corrected centre is distorted back to pixels.
-4. *Covariance* of the centre from the two fits' parameter covariances,
-   which are propagated to first order from the pixel noise (its variance
-   estimated in the window itself, linear in the signal as shot noise is),
-   through the Scharr gradients, the weighted least squares, the pole
-   (finite-difference Jacobian) and the lens. Checked by Monte Carlo in
+4. *Covariance* of the centre, propagated to first order from the pixel noise
+   (its variance estimated in the window itself, linear in the signal as shot
+   noise is) through the Scharr gradients, the weighted least squares of both
+   fits jointly, the pole (finite-difference Jacobian) and the lens. Checked by Monte Carlo in
    tests/markers/test_detect.py.
 5. *Rejections* carry a reason: ``border`` (window cut by the image border),
    ``merged`` (several holes or a non-elliptic dark region), ``blurred`` (edge
@@ -303,8 +302,8 @@ _SCHARR_X = np.array([[-3.0, 0.0, 3.0], [-10.0, 0.0, 10.0], [-3.0, 0.0, 3.0]], n
 _LAPLACE_N = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]], np.float32)
 
 
-def _noise_variance(win, rho2, k, dot, ring) -> np.ndarray:
-    """Per-pixel noise variance (float32, window shape), ``a + b I`` through the dot's and the ring's noise.
+def _noise_model(win, rho2, k, dot, ring) -> tuple[float, float]:
+    """Per-pixel noise variance ``a + b I`` of a window, from the dot's and the ring's noise -> ``(a, b)``.
 
     Each region's σ is Immerkær's (1996) estimator, the MAD of the 3×3 Laplacian
     difference filter (Σ N² = 36), which ignores smooth structure. Shot noise
@@ -317,7 +316,7 @@ def _noise_variance(win, rho2, k, dot, ring) -> np.ndarray:
         v = lap[m]
         if v.size < 8:
             return np.nan
-        return (1.4826 * np.median(np.abs(v - np.median(v)))) ** 2 / 36.0
+        return (1.4826 * _median(np.abs(v - _median(v)))) ** 2 / 36.0
 
     v_dot = region_var(rho2 < 0.36)
     v_ring = region_var((rho2 > (1.0 + 0.3 * (k - 1.0)) ** 2) & (rho2 < (1.0 + 0.7 * (k - 1.0)) ** 2))
@@ -329,37 +328,57 @@ def _noise_variance(win, rho2, k, dot, ring) -> np.ndarray:
         v_dot = v_ring = 1.0 / 12.0
     b = max((v_dot - v_ring) / max(dot - ring, 1e-6), 0.0)
     a = max(v_ring - b * ring, 1.0 / 12.0)
-    return np.float32(a) + np.float32(b) * np.maximum(win, np.float32(0.0))
+    return a, b
 
 
-def _param_covariance(edges, shape, var) -> np.ndarray:
-    """Joint covariance ``(5E, 5E)`` of the dual-conic parameters of E edge fits from pixel noise, to first order.
+def _centre_covariance(sols, edges, A, L, win, noise) -> np.ndarray:
+    """Covariance ``(2, 2)`` of a centre ``c = c(params)`` of the edge fits from pixel noise, to first order.
 
-    ``edges`` holds, per fit, the pixel rows and columns ``(n,)`` of its lines,
-    ``inv`` ``(5, 5)`` (the inverse normal matrix) and ``tx, ty`` ``(5, n)``, the
-    normal-equation sensitivities ``T`` to the pixel's Scharr gradient
-    (``d params / d g = -inv @ T``). The gradient at a pixel is the Scharr
-    correlation of the image, so each pixel's noise reaches the parameters
-    through its 3×3 neighbourhood: the influence image of a parameter is the
-    coefficient image convolved with the Scharr kernel. ``var`` is the per-pixel
-    noise variance (window shape ``shape``).
+    ``sols`` are the fits (:class:`.conic.DualConicSolution`), ``edges`` the
+    ``(rows, cols)`` in ``win`` of their lines, ``A`` ``(2, 2)`` the map of pixel
+    gradients to line normals (``n = Aᵀ g``; None: identity), ``L`` ``(2, 5E)``
+    is ``dc / d params`` and ``noise = (a, b)`` the per-pixel noise variance
+    ``a + b I``. The parameter sensitivities ``-G⁻¹ T`` are projected onto ``c``
+    first (two numbers per gradient component and pixel). The gradient at a pixel
+    is the Scharr correlation of the image, so each pixel's noise reaches ``c``
+    through its 3×3 neighbourhood: the influence image is the coefficient image
+    convolved with the Scharr kernel, computed on the bounding box of the lines
+    plus one pixel.
     """
-    h, w = shape
-    nc = 5 * len(edges)
-    cx = np.zeros((h, w, nc), np.float32)
-    cy = np.zeros((h, w, nc), np.float32)
-    for i, (rows, cols, _, tx, ty) in enumerate(edges):
-        cx[rows, cols, 5 * i:5 * i + 5] = tx.T
-        cy[rows, cols, 5 * i:5 * i + 5] = ty.T
+    r0 = max(min(int(rows.min()) for rows, _ in edges) - 1, 0)
+    c0 = max(min(int(cols.min()) for _, cols in edges) - 1, 0)
+    r1 = min(max(int(rows.max()) for rows, _ in edges) + 2, win.shape[0])
+    c1 = min(max(int(cols.max()) for _, cols in edges) + 2, win.shape[1])
+    h, w = r1 - r0, c1 - c0
+    cx = np.zeros((h, w, 2), np.float32)
+    cy = np.zeros((h, w, 2), np.float32)
+    for i, (sol, (rows, cols)) in enumerate(zip(sols, edges)):
+        tx, ty = sol.sensitivity(L[:, 5 * i:5 * i + 5] @ sol.inv)  # (2, n) each; the sign of -G⁻¹ does not matter
+        if A is not None:  # d/dg = d/dn Aᵀ (n = Aᵀ g)
+            tx, ty = tx * A[0, 0] + ty * A[0, 1], tx * A[1, 0] + ty * A[1, 1]
+        cx[rows - r0, cols - c0] = tx.T  # the edges' pixel sets are disjoint
+        cy[rows - r0, cols - c0] = ty.T
     # convolution with K = correlation with the flipped kernel, and flip(K_x) = -K_x
     infl = cv2.filter2D(cx, cv2.CV_32F, -_SCHARR_X, borderType=cv2.BORDER_CONSTANT)
     infl += cv2.filter2D(cy, cv2.CV_32F, -_SCHARR_X.T, borderType=cv2.BORDER_CONSTANT)
-    infl = infl.reshape(-1, nc).astype(np.float64)
-    cov_t = (infl.T * var.reshape(-1)) @ infl
-    inv = np.zeros((nc, nc))
-    for i, (_, _, inv_i, _, _) in enumerate(edges):
-        inv[5 * i:5 * i + 5, 5 * i:5 * i + 5] = inv_i
-    return inv @ cov_t @ inv.T
+    a, b = noise
+    var = np.float32(a) + np.float32(b) * np.maximum(win[r0:r1, c0:c1], np.float32(0.0))
+    i0, i1 = infl[..., 0].reshape(-1), infl[..., 1].reshape(-1)
+    vi0, vi1 = (var.reshape(-1) * i0).astype(np.float64), (var.reshape(-1) * i1).astype(np.float64)
+    c00, c01, c11 = float(vi0 @ i0), float(vi0 @ i1), float(vi1 @ i1)
+    return np.array([[c00, c01], [c01, c11]])
+
+
+def _median(v: np.ndarray) -> float:
+    """``np.median`` of a non-empty flat array by partial sorting (NaN if empty)."""
+    n = v.size
+    if n == 0:
+        return np.nan
+    k = n // 2
+    if n % 2:
+        return float(np.partition(v, k)[k])
+    part = np.partition(v, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2)
 
 
 def _percentile99(v: np.ndarray) -> float:
@@ -380,12 +399,17 @@ class _LensPatch:
     with radial coefficient ``k1`` (``|d|`` in normalised units): ≤ 1e-4 px at the
     edges of a 160 px ring with the seed-000 lens, far below the centre noise.
     Fit coordinates are ``q = (xy - xy_c) / unit``.
+
+    Line normals are mapped with the Jacobian at the centre, ``n = Aᵀ g`` with
+    ``A = (dq/duv)⁻¹``: a line through an edge pixel turned by a small angle δ
+    changes its algebraic residual only at O(δ²) (the tangent is a double root
+    among the lines through a point of the conic), and ``A`` varies by ~1e-4 over
+    a window.
     """
 
-    def __init__(self, intr: Intrinsics, c0: np.ndarray, h: float, unit: float):
-        g = np.array([-h, 0.0, h])
-        nodes = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2) + c0  # rows v, columns u
-        f = unproject(intr, nodes).reshape(3, 3, 2)  # [iv, iu, xy]
+    def __init__(self, f: np.ndarray, h: float, unit: float):
+        """``f`` (3, 3, 2): exact undistorted coordinates of the nodes ``c0 + h (j - 1, i - 1)`` at ``[i, j]``."""
+        self.unit = unit
         self.xy_c = f[1, 1].copy()
         s = 1.0 / unit
         self.au = (f[1, 2] - f[1, 0]) / (2 * h) * s
@@ -393,34 +417,56 @@ class _LensPatch:
         self.auu = (f[1, 2] - 2 * f[1, 1] + f[1, 0]) / (2 * h * h) * s
         self.avv = (f[2, 1] - 2 * f[1, 1] + f[0, 1]) / (2 * h * h) * s
         self.auv = (f[2, 2] - f[2, 0] - f[0, 2] + f[0, 0]) / (4 * h * h) * s
+        self.A = np.linalg.inv(np.array([[self.au[0], self.av[0]], [self.au[1], self.av[1]]]))  # d uv / d q
 
-    def map(self, du, dv, gu, gv):
-        """Fit coordinates, line normals ``B⁻ᵀ g`` and ``A = B⁻¹`` entries (``B = dq/d(u, v)``) for pixels."""
+    @staticmethod
+    def for_candidates(intr: Intrinsics, cands, cfg: DetectorConfig) -> list:
+        """One patch per candidate (None where the window size is rejected), with one :func:`unproject` call."""
+        geo = []
+        for cand in cands:
+            try:
+                geo.append(_window_half(cand, cfg))
+            except _Reject:
+                geo.append(None)
+        ok = [i for i, g in enumerate(geo) if g is not None]
+        out = [None] * len(cands)
+        if not ok:
+            return out
+        g = np.array([-1.0, 0.0, 1.0])
+        unit_grid = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)  # rows v, columns u
+        nodes = np.concatenate([cands[i]["centre"] + geo[i][1] * unit_grid for i in ok])
+        f = unproject(intr, nodes).reshape(len(ok), 3, 3, 2)
+        for j, i in enumerate(ok):
+            out[i] = _LensPatch(f[j], geo[i][1], geo[i][0] / intr.fx)
+        return out
+
+    def points(self, du, dv):
+        """Fit coordinates ``(qx, qy)`` of pixel offsets ``(du, dv)`` (n,)."""
         au, av, auu, avv, auv = self.au, self.av, self.auu, self.avv, self.auv
         uu, vv, uv = du * du, dv * dv, du * dv
         qx = au[0] * du + av[0] * dv + auu[0] * uu + auv[0] * uv + avv[0] * vv
         qy = au[1] * du + av[1] * dv + auu[1] * uu + auv[1] * uv + avv[1] * vv
-        bxu = au[0] + 2 * auu[0] * du + auv[0] * dv
-        bxv = av[0] + 2 * avv[0] * dv + auv[0] * du
-        byu = au[1] + 2 * auu[1] * du + auv[1] * dv
-        byv = av[1] + 2 * avv[1] * dv + auv[1] * du
-        det = bxu * byv - bxv * byu
-        a00, a01, a10, a11 = byv / det, -bxv / det, -byu / det, bxu / det
-        nx = a00 * gu + a10 * gv  # n = Aᵀ g: ∂I/∂q = (∂uv/∂q)ᵀ ∂I/∂uv
-        ny = a01 * gu + a11 * gv
-        return qx, qy, nx, ny, (a00, a01, a10, a11)
+        return qx, qy
 
 
-def _refine(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics | None) -> _Found:
-    H, W = img.shape
-    c0 = cand["centre"]
+def _window_half(cand: dict, cfg: DetectorConfig) -> tuple[float, float]:
+    """Coarse inner radius and half-size of the refinement window of a candidate, px (``_Reject("size")``)."""
     a_in = cand["inner_axes"]
     a_out = cand["outer_axes"]
     r_in_px = float(np.sqrt(a_in[0] * a_in[1]))
     if 2 * r_in_px < 0.5 * cfg.min_diameter_px or 2 * r_in_px > 1.5 * cfg.max_diameter_px:
         raise _Reject("size")
     ring_w = max(float(np.sqrt(a_out[0] * a_out[1])) - r_in_px, 1.0, 0.5 * (cfg.ring_ratio - 1.0) * r_in_px)
-    half = float(max(a_out)) + 0.75 * ring_w + 4.0
+    return r_in_px, float(max(a_out)) + 0.75 * ring_w + 4.0
+
+
+def _refine(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics | None, lens) -> _Found:
+    """Sub-pixel ellipses, bias-corrected centre and covariance of one candidate (``lens``: its :class:`_LensPatch`)."""
+    H, W = img.shape
+    c0 = cand["centre"]
+    a_in = cand["inner_axes"]
+    a_out = cand["outer_axes"]
+    r_in_px, half = _window_half(cand, cfg)
     x0, y0 = int(np.floor(c0[0] - half)), int(np.floor(c0[1] - half))
     x1, y1 = int(np.ceil(c0[0] + half)) + 1, int(np.ceil(c0[1] + half)) + 1
     if x0 < 0 or y0 < 0 or x1 > W or y1 > H:
@@ -443,12 +489,9 @@ def _refine(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics |
     radial = dx * gx + dy * gy  # > 0: gradient points outwards
     gm2 = gx * gx + gy * gy
     # Levels of the three regions (medians), for the contrast and edge-spread checks.
-    v = win[rho2 < 0.25]
-    dot = float(np.median(v)) if v.size else np.nan
-    v = win[(rho2 > (1.0 + 0.35 * (k - 1.0)) ** 2) & (rho2 < (1.0 + 0.65 * (k - 1.0)) ** 2)]
-    ring = float(np.median(v)) if v.size else np.nan
-    v = win[rho2 > (k + 0.5 * (k - 1.0)) ** 2]
-    bg = float(np.median(v)) if v.size else np.nan
+    dot = _median(win[rho2 < 0.25])
+    ring = _median(win[(rho2 > (1.0 + 0.35 * (k - 1.0)) ** 2) & (rho2 < (1.0 + 0.65 * (k - 1.0)) ** 2)])
+    bg = _median(win[rho2 > (k + 0.5 * (k - 1.0)) ** 2])
     if not (np.isfinite(dot) and np.isfinite(ring) and dot > ring and bg > ring):
         raise _Reject("fit")
     g_in = (rho2 > 0.35**2) & (rho2 < mid2) & (radial < 0)
@@ -461,28 +504,31 @@ def _refine(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics |
     spread = (dot - ring) / gpk_in
     # Keep gradients above 5 % of the edge peak (drops pure-noise pixels symmetrically about the edge).
     if intr is not None:
-        unit = r_in_px / intr.fx  # normalised units per fit unit (≈ the disk radius)
-        lens = _LensPatch(intr, c0, half, unit)
+        unit = lens.unit  # normalised units per fit unit (r_in_px / fx ≈ the disk radius)
         origin = lens.xy_c
     else:
         unit, origin = r_in_px, c0
+    A = lens.A if intr is not None else None
+    gxf, gyf, gmf = gx.reshape(-1), gy.reshape(-1), gm2.reshape(-1)
+    wcols = win.shape[1]
     edges, sols = [], []
     try:
         for g_sel, gpk in ((g_in, gpk_in), (g_out, gpk_out)):
-            rows, cols = np.nonzero(g_sel & (gm2 > (0.05 * gpk) ** 2))
-            gu = gx[rows, cols].astype(np.float64)
-            gv = gy[rows, cols].astype(np.float64)
+            idx = np.flatnonzero(g_sel.reshape(-1) & (gmf > (0.05 * gpk) ** 2))
+            rows, cols = np.divmod(idx, wcols)
+            gu = gxf[idx].astype(np.float64)
+            gv = gyf[idx].astype(np.float64)
             du, dv = du_cols[cols], dv_rows[rows]
-            if intr is not None:
-                qx, qy, nx, ny, A = lens.map(du, dv, gu, gv)
+            if A is not None:
+                qx, qy = lens.points(du, dv)
+                nx = A[0, 0] * gu + A[1, 0] * gv  # n = Aᵀ g: ∂I/∂q = (∂uv/∂q)ᵀ ∂I/∂uv
+                ny = A[0, 1] * gu + A[1, 1] * gv
             else:
-                qx, qy, nx, ny, A = du / r_in_px, dv / r_in_px, gu, gv, None
-            sol = solve_dual_conic(qx, qy, nx, ny, nx * nx + ny * ny, sensitivity=True)
-            tx, ty = sol.tx, sol.ty
-            if A is not None:  # d/dg = d/dn Aᵀ (n = Aᵀ g)
-                a00, a01, a10, a11 = (a[sol.ok] for a in A)
-                tx, ty = tx * a00 + ty * a01, tx * a10 + ty * a11
-            edges.append((rows[sol.ok], cols[sol.ok], sol.inv, tx, ty))
+                qx, qy, nx, ny = du / r_in_px, dv / r_in_px, gu, gv
+            sol = solve_dual_conic(qx, qy, nx, ny, nx * nx + ny * ny)
+            if sol.ok is not None:
+                rows, cols = rows[sol.ok], cols[sol.ok]
+            edges.append((rows, cols))
             sols.append(sol)
         f_in, f_out = sols
         ci, ax_i, ang_i = ellipse_from_conic(f_in.conic)
@@ -499,24 +545,23 @@ def _refine(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics |
         raise _Reject("blurred")
     if np.linalg.norm(ci - co_) > 0.05 + 0.02 * k_fit:
         raise _Reject("not concentric")
-    var = _noise_variance(win, rho2, k, dot, ring)
-    cov10 = _param_covariance(edges, win.shape, var)  # inner params 0-4, outer 5-9
+    L = np.zeros((2, 10))  # d c_n / d (inner params, outer params)
     if cfg.bias_correction == "pole":
         try:
-            c_n, J = pencil_centre_jacobian(f_in.params, f_out.params)
+            c_n, L = pencil_centre_jacobian(f_in.params, f_out.params)
         except DegenerateError:
             raise _Reject("fit") from None
-        cov_n = J @ cov10 @ J.T
     elif cfg.bias_correction == "r2":
         a2, b2 = float(ax_i[0] * ax_i[1]), float(ax_o[0] * ax_o[1])
         wi, wo = b2 / (b2 - a2), -a2 / (b2 - a2)
         c_n = wi * ci + wo * co_
-        L = np.zeros((2, 10))
-        L[:, 3:5] = 0.5 * wi * np.eye(2)  # centre = (p_4, p_5) / 2
+        L[:, 3:5] = 0.5 * wi * np.eye(2)  # ellipse centre = (p_4, p_5) / 2
         L[:, 8:10] = 0.5 * wo * np.eye(2)
-        cov_n = L @ cov10 @ L.T
     else:
-        c_n, cov_n = ci, cov10[3:5, 3:5] / 4
+        c_n = ci
+        L[:, 3:5] = 0.5 * np.eye(2)
+    noise = _noise_model(win, rho2, k, dot, ring)
+    cov_n = _centre_covariance(sols, edges, A, L, win, noise)
     # Back to pixels.
     def to_px(c):
         p = origin + unit * np.asarray(c)
@@ -537,9 +582,10 @@ def _refine(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics |
 
 def _collect(img, cands, rej, cfg, intr) -> MarkerDetections:
     found, rej_uv, rej_why = [], [r[0] for r in rej], [r[1] for r in rej]
-    for cand in cands:
+    lenses = _LensPatch.for_candidates(intr, cands, cfg) if intr is not None else [None] * len(cands)
+    for cand, lens in zip(cands, lenses):
         try:
-            found.append(_refine(img, cand, cfg, intr))
+            found.append(_refine(img, cand, cfg, intr, lens))
         except _Reject as r:
             rej_uv.append(cand["centre"])
             rej_why.append(r.reason)
