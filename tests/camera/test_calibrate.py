@@ -11,8 +11,8 @@ from finepose.camera.calibrate import (
     calibrate_intrinsics,
     calibrate_rig,
     detect_board,
-    render_board,
 )
+from finepose.markers.render import render_board
 from finepose.errors import CalibrationError, FileFormatError, InputError
 from finepose.geometry import invert, matrix_from_rotvec, rotvec_from_matrix, transform_from
 

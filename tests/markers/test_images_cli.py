@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 
 from finepose.camera import two_camera_rig
-from finepose.camera.calibrate import render_board
+from finepose.markers.render import render_board
 from finepose.cli import main
 
 from ._scenes import OPTICS, crop_camera, markers_at

@@ -37,11 +37,12 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from ..camera.calibrate import CharucoBoardSpec
 from ..camera.model import Intrinsics, project, project_normalized, unproject
 from ..camera.rig import Camera, Optics
 from ..camera.simulate import blur_diameter_px, ellipse_centres
 from ..errors import InputError, ShapeError
-from ..geometry import as_points
+from ..geometry import as_points, as_transform
 from ..utils import as_rng
 
 __all__ = [
@@ -56,6 +57,8 @@ __all__ = [
     "render_frame",
     "render_markers",
     "render_windows",
+    "RenderedBoard",
+    "render_board",
 ]
 
 AIRY_SIGMA_PER_LAMBDA_N = 0.42  # Gaussian fit to the Airy disk: σ = 0.42 λ N (Zhang et al. 2007)
@@ -613,3 +616,122 @@ def render_windows(camera, P_cam, normals_cam, diameters, windows, *, rng=None, 
     for x0, y0, x1, y1 in win:
         img[y0:y1, x0:x1] = expose(sig[y0:y1, x0:x1], sensor=sensor, rng=rng, noise=noise, dtype=dtype)
     return RenderedFrame(img, truth, None)
+
+
+# --------------------------------------------------------------------------- calibration boards
+@dataclass(frozen=True)
+class RenderedBoard:
+    """A rendered board image: ``image`` (H, W) uint16, true corner pixels ``corners_uv`` (N, 2), ``visible`` (N,) bool."""
+
+    image: np.ndarray
+    corners_uv: np.ndarray
+    visible: np.ndarray
+
+
+def render_board(camera, T_cam_board, board: CharucoBoardSpec, *, rng=None, optics: Optics | None = None,
+                 sensor=None, noise: bool = True, white_level: float = 0.75, surround_reflectance: float = 0.3,
+                 texels_per_px: float = 2.0) -> RenderedBoard:
+    """Render a ChArUco board seen by a camera.
+
+    The board image (``generateImage``) is the texture; every pixel centre's
+    ray (exact inverse lens model on a node grid, :func:`finepose.markers.render.normalised_grid`)
+    is intersected with the board plane and the texture, pre-blurred by a box
+    of one image pixel (pixel integration), is sampled bilinearly. The frame is
+    then blurred with the PSF at the board centre's distance (defocus disk and
+    diffraction, as the markers) and exposed with the EMVA 1288 model.
+
+    Parameters
+    ----------
+    camera : Camera or Intrinsics
+        The *true* camera.
+    T_cam_board : (4, 4) float
+        Board pose, metres. The printed side faces the camera when the board's z
+        axis points away from it (OpenCV's convention; ``R ≈ I`` fronto-parallel).
+    board : CharucoBoardSpec
+    rng : Generator, int or None
+    sensor : SensorModel, optional
+    noise : bool
+    white_level : float
+        Signal of the white squares' paper (reflectance 1) as a fraction of full well.
+
+    Returns
+    -------
+    RenderedBoard
+    """
+
+    rng = as_rng(rng)
+    if isinstance(camera, Camera):
+        intr, optics = camera.intrinsics, optics if optics is not None else camera.optics
+    elif isinstance(camera, Intrinsics):
+        intr = camera
+    else:
+        raise InputError(f"camera: expected a Camera or Intrinsics, got {type(camera).__name__}")
+    sensor = sensor if sensor is not None else SensorModel()
+    T = as_transform(T_cam_board, "T_cam_board")
+    W, H = intr.width, intr.height
+    full = white_level * sensor.full_well_e
+    obj = board.corners_board
+    Pc = obj @ T[:3, :3].T + T[:3, 3]
+    if np.any(Pc[:, 2] <= 0):
+        raise InputError("render_board: the board must be in front of the camera")
+    uv = project(intr, Pc)
+    # Board outline in the image -> region to render.
+    bw, bh = board.size_m
+    outline = np.array([[x, y, 0.0] for x in np.linspace(0, bw, 9) for y in np.linspace(0, bh, 9)])
+    Po = outline @ T[:3, :3].T + T[:3, 3]
+    sig = np.full((H, W), surround_reflectance * full, np.float32)
+    if np.all(Po[:, 2] > 0):
+        uo = project(intr, Po)
+        x0, y0 = np.clip(np.floor(uo.min(axis=0)).astype(int) - 2, 0, [W, H])
+        x1, y1 = np.clip(np.ceil(uo.max(axis=0)).astype(int) + 3, 0, [W, H])
+        if x1 > x0 and y1 > y0:
+            # Texture resolution: texels_per_px texels per image pixel at the finest sampling.
+            px_per_m = float(np.max(np.linalg.norm(np.diff(uo.reshape(9, 9, 2), axis=0), axis=-1))) / (bw / 8)
+            pps = int(np.clip(np.ceil(texels_per_px * px_per_m * board.square_length_m), 16, 600))  # texels per square
+            tw, th = board.squares_x * pps, board.squares_y * pps  # exact multiples: no letterboxing by OpenCV
+            if tw * th > 1.5e8:
+                raise InputError("render_board: board texture too large; move the board away or lower texels_per_px")
+            tex = None
+            for _ in range(16):  # OpenCV 5.1 rejects a few sizes (marker rounding); the next size works
+                try:
+                    tex = board.cv_board().generateImage((tw, th), marginSize=0, borderBits=1)
+                    break
+                except cv2.error:
+                    pps += 1
+                    tw, th = board.squares_x * pps, board.squares_y * pps
+            if tex is None:
+                raise InputError(f"render_board: OpenCV cannot draw the board at {pps} px per square")
+            tex = tex.astype(np.float32) / 255.0
+            k = max(1, int(round(texels_per_px)))
+            # One image pixel of box integration: a centred box of k texels (k + 1 taps, half-weight ends).
+            box = np.ones(k + 1, np.float32)
+            box[0] = box[-1] = 0.5
+            box /= box.sum()
+            tex = cv2.sepFilter2D(tex, -1, box, box, borderType=cv2.BORDER_REPLICATE)
+            gx, gy = normalised_grid(intr, np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
+            Hm = np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3]])  # board plane -> camera rays, [r1 r2 t]
+            Hi = np.linalg.inv(Hm)
+            Xb = Hi[0, 0] * gx + Hi[0, 1] * gy + Hi[0, 2]
+            Yb = Hi[1, 0] * gx + Hi[1, 1] * gy + Hi[1, 2]
+            Wb = Hi[2, 0] * gx + Hi[2, 1] * gy + Hi[2, 2]
+            mx = (Xb / Wb * (tw / bw) - 0.5).astype(np.float32)
+            my = (Yb / Wb * (th / bh) - 0.5).astype(np.float32)
+            val = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+            inside = val >= 0
+            refl = 0.05 + 0.83 * np.clip(val, 0, 1)  # printed black ~5 %, paper white ~88 %
+            if T[:3, 2] @ T[:3, 3] <= 0:  # board z points at the camera: its blank back is seen
+                refl[:] = 0.6
+            region = sig[y0:y1, x0:x1]
+            region[inside] = (refl[inside] * full).astype(np.float32)
+    if optics is not None:
+        b = float(blur_diameter_px(optics, np.linalg.norm(T[:3, 3] + T[:3, :3] @ np.array([bw / 2, bh / 2, 0]))))
+    else:
+        b = 0.0
+    K = psf_kernel(b, _diffraction_sigma_px(optics, SceneModel()), supersample=1)
+    sig = cv2.filter2D(sig, -1, K, borderType=cv2.BORDER_REPLICATE)
+    img = expose(sig, sensor=sensor, rng=rng, noise=noise)
+    vis = (uv[:, 0] > 2) & (uv[:, 1] > 2) & (uv[:, 0] < W - 3) & (uv[:, 1] < H - 3)
+    return RenderedBoard(img, uv, vis)
+
+
+# --------------------------------------------------------------------------- detection
