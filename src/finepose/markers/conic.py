@@ -42,9 +42,12 @@ __all__ = [
     "ellipse_from_conic",
     "fit_dual_conic",
     "solve_dual_conic",
+    "ellipses_from_conics",
     "pencil_centre",
     "pencil_centre_jacobian",
+    "pencil_centres_jacobian",
     "r2_extrapolated_centre",
+    "solve_dual_conics",
 ]
 
 
@@ -108,6 +111,26 @@ def ellipse_from_conic(C) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     ax = 1.0 / np.sqrt(w)  # eigh sorts ascending -> axes descending
     angle = float(np.arctan2(V[1, 0], V[0, 0]))
     return c, ax, angle
+
+
+def ellipses_from_conics(C) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Batched :func:`ellipse_from_conic`: ``(k, 3, 3)`` point conics -> centres ``(k, 2)``, semi-axes ``(k, 2)``
+    (``a ≥ b``), angles ``(k,)`` (rad) and ``ok`` ``(k,)`` (False where the conic is not a real ellipse; its
+    other outputs are then meaningless)."""
+    C = np.asarray(C, dtype=np.float64)
+    A = C[:, :2, :2]
+    b = C[:, :2, 2]
+    det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+    ok = np.abs(det) > 1e-300
+    det = np.where(ok, det, 1.0)
+    c = -np.stack([A[:, 1, 1] * b[:, 0] - A[:, 0, 1] * b[:, 1], A[:, 0, 0] * b[:, 1] - A[:, 1, 0] * b[:, 0]], -1) / det[:, None]
+    k = -(C[:, 2, 2] + np.sum(b * c, axis=1))  # xᵀ A x = k about the centre
+    ok &= k != 0
+    k = np.where(ok, k, 1.0)
+    w, V = np.linalg.eigh(A / k[:, None, None])
+    ok &= np.all(w > 0, axis=1) & np.all(np.isfinite(c), axis=1)
+    ax = 1.0 / np.sqrt(np.where(w > 0, w, 1.0))  # eigh sorts ascending -> axes descending
+    return c, ax, np.arctan2(V[:, 1, 0], V[:, 0, 0]), ok
 
 
 @dataclass(frozen=True)
@@ -318,6 +341,123 @@ def solve_dual_conic(x, y, nx, ny, w) -> DualConicSolution:
     return DualConicSolution(p, inv, F, C, s2, mean_w, k, ok, (x, y, nx, ny, w, gn, l1, l2, l3, m, e))
 
 
+@dataclass(frozen=True)
+class DualConicBatch:
+    """Normal-equation solutions of :func:`solve_dual_conics`: ``S`` fits on one flat set of lines.
+
+    Attributes
+    ----------
+    params : (S, 5) float
+        ``(C*_11, 2 C*_12, C*_22, 2 C*_13, 2 C*_23)`` per fit.
+    inv : (S, 5, 5) float
+        Inverses of the normal matrices.
+    conic : (S, 3, 3) float
+        Point conics ``C = C*⁻¹``.
+    ok : (S,) bool
+        False where a fit failed (too few lines, singular system, degenerate dual conic);
+        its other entries are then meaningless.
+    seg : (N,) int
+        Fit index of every line.
+    lines : tuple
+        Per-line arrays kept for :meth:`sensitivity`.
+    """
+
+    params: np.ndarray
+    inv: np.ndarray
+    conic: np.ndarray
+    ok: np.ndarray
+    seg: np.ndarray
+    lines: tuple
+
+    def sensitivity(self, P) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`DualConicSolution.sensitivity` of every line with the projection ``P[seg]`` ``(S, k, 5)`` -> ``(k, N)`` twice."""
+        x, y, nx, ny, w, gn, l1, l2, l3, m, e = self.lines
+        p = self.params[self.seg].T  # (5, N)
+        Ps = np.asarray(P, dtype=np.float64)[self.seg]  # (N, k, 5)
+        d1, d2, d3 = -l2, l1, x * l2 - y * l1
+        f1 = p[0] * l1 + 0.5 * (p[1] * l2 + p[3] * l3)
+        f2 = 0.5 * p[1] * l1 + p[2] * l2 + 0.5 * p[4] * l3
+        f3 = 0.5 * (p[3] * l1 + p[4] * l2) + l3
+        de = 2.0 * (f1 * d1 + f2 * d2 + f3 * d3)
+        dm = np.empty_like(m)
+        np.multiply(2.0 * l1, d1, out=dm[0])
+        dm[1] = l1 * d2 + l2 * d1
+        np.multiply(2.0 * l2, d2, out=dm[2])
+        dm[3] = l1 * d3 + l3 * d1
+        dm[4] = l2 * d3 + l3 * d2
+        Pm = np.einsum("nkj,jn->kn", Ps, m)
+        Pdm = np.einsum("nkj,jn->kn", Ps, dm)
+        R = (Pm * de + Pdm * e) * (w / gn)
+        me2 = Pm * (2.0 * e)
+        return R * (-l2) + me2 * nx, R * l1 + me2 * ny
+
+
+_PAIRS = [(i, j) for i in range(5) for j in range(i, 5)]
+
+
+def solve_dual_conics(x, y, nx, ny, w, starts) -> DualConicBatch:
+    """:func:`solve_dual_conic` for many fits at once, on flat float64 arrays sorted by fit, without validation.
+
+    Parameters
+    ----------
+    x, y, nx, ny, w : (N,) float
+        Lines of all fits (as :func:`solve_dual_conic`; normals must be non-zero).
+    starts : (S,) int
+        Index of the first line of each fit (increasing; fit ``s`` is ``starts[s]:starts[s+1]``).
+
+    Returns
+    -------
+    DualConicBatch
+        Fits with fewer than 6 lines or singular systems are flagged in ``ok``.
+    """
+    starts = np.asarray(starts, dtype=np.intp)
+    S, N = starts.shape[0], x.shape[0]
+    counts = np.diff(np.append(starts, N))
+    seg = np.repeat(np.arange(S), counts)
+    gn = np.sqrt(nx * nx + ny * ny)
+    l1, l2 = nx / gn, ny / gn
+    l3 = -(l1 * x + l2 * y)
+    m = np.empty((5, N))
+    np.multiply(l1, l1, out=m[0])
+    np.multiply(l1, l2, out=m[1])
+    np.multiply(l2, l2, out=m[2])
+    np.multiply(l1, l3, out=m[3])
+    np.multiply(l2, l3, out=m[4])
+    b = -(l3 * l3)  # Eq. (9): m·p = b for a line tangent to the conic
+    mw = m * w
+    ok = counts >= 6
+    st = np.minimum(starts, max(N - 1, 0))  # reduceat needs valid indices; empty fits are flagged anyway
+    prods = np.empty((len(_PAIRS) + 5, N))
+    for r, (i, j) in enumerate(_PAIRS):
+        np.multiply(mw[i], m[j], out=prods[r])
+    np.multiply(mw, b, out=prods[len(_PAIRS):])
+    sums = np.add.reduceat(prods, st, axis=1) if N else np.zeros((prods.shape[0], S))
+    G = np.empty((S, 5, 5))
+    for r, (i, j) in enumerate(_PAIRS):
+        G[:, i, j] = G[:, j, i] = sums[r]
+    rhs = sums[len(_PAIRS):].T  # (S, 5)
+    G[~ok] = np.eye(5)
+    det = np.linalg.det(G)
+    scale = np.prod(np.diagonal(G, axis1=1, axis2=2), axis=1)
+    ok &= np.isfinite(det) & (np.abs(det) > 1e-13 * np.abs(scale))
+    G[~ok] = np.eye(5)
+    inv = np.linalg.inv(G)
+    p = np.einsum("sij,sj->si", inv, rhs)
+    ok &= np.all(np.isfinite(p), axis=1)
+    p[~ok] = 0.0
+    e = np.sum(p[seg].T * m, axis=0) - b  # algebraic residual lᵀ C* l
+    F = np.empty((S, 3, 3))
+    F[:, 0, 0], F[:, 1, 1], F[:, 2, 2] = p[:, 0], p[:, 2], 1.0
+    F[:, 0, 1] = F[:, 1, 0] = p[:, 1] / 2
+    F[:, 0, 2] = F[:, 2, 0] = p[:, 3] / 2
+    F[:, 1, 2] = F[:, 2, 1] = p[:, 4] / 2
+    detF = np.linalg.det(F)
+    ok &= np.abs(detF) > 1e-300
+    F[~ok] = np.eye(3)
+    C = np.linalg.inv(F)
+    return DualConicBatch(p, inv, C, ok, seg, (x, y, nx, ny, w, gn, l1, l2, l3, m, e))
+
+
 def _pencil_centres(C1: np.ndarray, C2: np.ndarray) -> np.ndarray:
     """Batched core of :func:`pencil_centre`: ``(..., 3, 3)`` conics -> ``(..., 3)`` homogeneous centres (NaN if none)."""
     w, V = np.linalg.eig(np.linalg.solve(C2, C1))
@@ -368,27 +508,40 @@ def pencil_centre(C1, C2) -> np.ndarray:
 
 def pencil_centre_jacobian(p1, p2, *, step: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:
     """:func:`pencil_centre` of two dual-conic parameter vectors and its Jacobian ``(2, 10)`` (central differences)."""
-    q0 = np.concatenate([np.asarray(p1, dtype=np.float64), np.asarray(p2, dtype=np.float64)])
-    h = step * np.maximum(1.0, np.abs(q0))
-    Q = np.repeat(q0[None], 21, axis=0)
-    Q[1:11][np.arange(10), np.arange(10)] += h
-    Q[11:][np.arange(10), np.arange(10)] -= h
-    F1 = np.zeros((21, 3, 3))
-    F2 = np.zeros((21, 3, 3))
-    for F, q in ((F1, Q[:, :5]), (F2, Q[:, 5:])):
-        F[:, 0, 0], F[:, 1, 1], F[:, 2, 2] = q[:, 0], q[:, 2], 1.0
-        F[:, 0, 1] = F[:, 1, 0] = q[:, 1] / 2
-        F[:, 0, 2] = F[:, 2, 0] = q[:, 3] / 2
-        F[:, 1, 2] = F[:, 2, 1] = q[:, 4] / 2
-    try:
-        v = _pencil_centres(np.linalg.inv(F1), np.linalg.inv(F2))
-    except np.linalg.LinAlgError:
-        raise DegenerateError("pencil_centre: singular conic") from None
-    if not np.all(np.isfinite(v)):
+    c, J, ok = pencil_centres_jacobian(np.asarray(p1, dtype=np.float64)[None], np.asarray(p2, dtype=np.float64)[None], step=step)
+    if not ok[0]:
         raise DegenerateError("pencil_centre: no real finite simple eigenvector (conics not images of concentric circles)")
-    c = v[:, :2] / v[:, 2:3]
-    J = ((c[1:11] - c[11:]) / (2 * h[:, None])).T
-    return c[0], J
+    return c[0], J[0]
+
+
+def pencil_centres_jacobian(p1, p2, *, step: float = 1e-7) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Batched :func:`pencil_centre_jacobian`: ``(k, 5)`` twice -> centres ``(k, 2)``, Jacobians ``(k, 2, 10)``, ``ok`` ``(k,)``.
+
+    ``ok`` is False where a conic is singular or the pole is not real and finite.
+    """
+    q0 = np.concatenate([np.asarray(p1, dtype=np.float64), np.asarray(p2, dtype=np.float64)], axis=1)  # (k, 10)
+    k = q0.shape[0]
+    h = step * np.maximum(1.0, np.abs(q0))
+    Q = np.repeat(q0[:, None], 21, axis=1)  # (k, 21, 10)
+    Q[:, 1:11][:, np.arange(10), np.arange(10)] += h
+    Q[:, 11:][:, np.arange(10), np.arange(10)] -= h
+    F1 = np.zeros((k, 21, 3, 3))
+    F2 = np.zeros((k, 21, 3, 3))
+    for F, q in ((F1, Q[..., :5]), (F2, Q[..., 5:])):
+        F[..., 0, 0], F[..., 1, 1], F[..., 2, 2] = q[..., 0], q[..., 2], 1.0
+        F[..., 0, 1] = F[..., 1, 0] = q[..., 1] / 2
+        F[..., 0, 2] = F[..., 2, 0] = q[..., 3] / 2
+        F[..., 1, 2] = F[..., 2, 1] = q[..., 4] / 2
+    good = (np.abs(np.linalg.det(F1)) > 1e-300) & (np.abs(np.linalg.det(F2)) > 1e-300)  # (k, 21)
+    F1[~good] = F2[~good] = np.eye(3)
+    C1, C2 = np.linalg.inv(F1), np.linalg.inv(F2)
+    good &= np.abs(np.linalg.det(C2)) > 1e-300
+    C2[~good] = np.eye(3)
+    v = _pencil_centres(C1, C2)
+    ok = np.all(good, axis=1) & np.all(np.isfinite(v), axis=(1, 2))
+    c = v[..., :2] / np.where(ok[:, None], v[..., 2], 1.0)[..., None]
+    J = np.swapaxes((c[:, 1:11] - c[:, 11:]) / (2 * h[..., None]), 1, 2)
+    return c[:, 0], J, ok
 
 
 def r2_extrapolated_centre(c1, c2, r1, r2) -> np.ndarray:

@@ -32,6 +32,11 @@ Full-frame search (:func:`detect_markers`):
 
 Tracking mode (:func:`track_markers`) skips step 1: it thresholds small windows
 around predicted positions.
+
+Steps 2-4 run per window only for the pixel work; the fits, checks, poles and the
+mapping back to pixels are batched over all windows of an image. Large markers can
+be refined on a Gaussian-pyramid reduction of their window
+(``DetectorConfig.max_refine_diameter_px``, off by default).
 """
 
 from __future__ import annotations
@@ -44,7 +49,7 @@ import numpy as np
 from ..camera.detections import Detections
 from ..camera.model import Intrinsics, distort_jacobian, project_normalized, unproject
 from ..errors import DegenerateError, InputError, ShapeError
-from .conic import ellipse_from_conic, pencil_centre_jacobian, solve_dual_conic
+from .conic import ellipses_from_conics, pencil_centres_jacobian, solve_dual_conics
 
 __all__ = [
     "DetectorConfig",
@@ -77,6 +82,9 @@ class DetectorConfig:
     bias_correction : str
         ``"pole"`` (exact, pencil of the two conics), ``"r2"`` (first-order
         extrapolation of the two ellipse centres in r²) or ``"none"`` (inner ellipse centre).
+    max_refine_diameter_px : float or None
+        Markers whose coarse disk diameter exceeds this are refined on a window area-averaged by
+        the smallest power of 2 that brings them below it (both modes; None: always full resolution).
     """
 
     ring_ratio: float = 2.0
@@ -87,12 +95,15 @@ class DetectorConfig:
     max_blur_fraction: float = 0.6
     max_eccentricity_ratio: float = 4.0
     bias_correction: str = "pole"
+    max_refine_diameter_px: float | None = None
 
     def __post_init__(self):
         if self.bias_correction not in ("pole", "r2", "none"):
             raise InputError(f"Unknown bias_correction {self.bias_correction!r}. Choose from: 'pole', 'r2', 'none'")
         if not (self.ring_ratio > 1.05 and self.coarse >= 1 and 0 < self.dark_fraction < 1):
             raise InputError("DetectorConfig: ring_ratio > 1.05, coarse >= 1 and 0 < dark_fraction < 1 are required")
+        if self.max_refine_diameter_px is not None and not self.max_refine_diameter_px >= 8.0:
+            raise InputError(f"DetectorConfig: max_refine_diameter_px must be >= 8 px or None, got {self.max_refine_diameter_px}")
 
 
 @dataclass(frozen=True)
@@ -302,21 +313,42 @@ _SCHARR_X = np.array([[-3.0, 0.0, 3.0], [-10.0, 0.0, 10.0], [-3.0, 0.0, 3.0]], n
 _LAPLACE_N = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]], np.float32)
 
 
-def _noise_model(win, rho2, k, dot, ring) -> tuple[float, float]:
+def _pyramid_laplace_gain(scale: int) -> float:
+    """``Σ h²`` of the full-resolution kernel ``h`` of the Laplacian difference filter applied after
+    ``log2 scale`` ``cv2.pyrDown`` levels (36 for ``scale = 1``): the variance of its response to
+    unit white noise of the full-resolution pixels."""
+    g1 = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
+    g = np.array([1.0])
+    step = 1
+    for _ in range(scale.bit_length() - 1):  # level kernels compose as g ∗ (g upsampled by the step so far)
+        up = np.zeros(4 * step + 1)
+        up[::step] = g1
+        g = np.convolve(g, up)
+        step *= 2
+    n1 = np.zeros(2 * scale + 1)
+    n1[[0, scale, 2 * scale]] = [1.0, -2.0, 1.0]
+    h = np.convolve(n1, g)  # N = n1 n1ᵀ is separable, so is h
+    return float(np.sum(h**2) ** 2)
+
+
+def _noise_model(win, rho2, k, dot, ring, scale: int = 1) -> tuple[float, float]:
     """Per-pixel noise variance ``a + b I`` of a window, from the dot's and the ring's noise -> ``(a, b)``.
 
     Each region's σ is Immerkær's (1996) estimator, the MAD of the 3×3 Laplacian
     difference filter (Σ N² = 36), which ignores smooth structure. Shot noise
     makes the variance grow linearly with the signal (EMVA 1288), hence the line.
-    ``rho2`` is the squared normalised radius of the pixels.
+    ``rho2`` is the squared normalised radius of the pixels. With ``scale > 1`` the window is a
+    Gaussian-pyramid reduction and ``(a, b)`` describe its full-resolution pixels
+    (:func:`_pyramid_laplace_gain`).
     """
+    gain = 36.0 if scale == 1 else _pyramid_laplace_gain(scale)
     lap = cv2.filter2D(win, cv2.CV_32F, _LAPLACE_N, borderType=cv2.BORDER_REPLICATE)
 
     def region_var(m):
         v = lap[m]
         if v.size < 8:
             return np.nan
-        return (1.4826 * _median(np.abs(v - _median(v)))) ** 2 / 36.0
+        return (1.4826 * _median(np.abs(v - _median(v)))) ** 2 / gain
 
     v_dot = region_var(rho2 < 0.36)
     v_ring = region_var((rho2 > (1.0 + 0.3 * (k - 1.0)) ** 2) & (rho2 < (1.0 + 0.7 * (k - 1.0)) ** 2))
@@ -326,24 +358,25 @@ def _noise_model(win, rho2, k, dot, ring) -> tuple[float, float]:
         v_ring = v_dot
     if not np.isfinite(v_dot):
         v_dot = v_ring = 1.0 / 12.0
-    b = max((v_dot - v_ring) / max(dot - ring, 1e-6), 0.0)
+    b = max((v_dot - v_ring) / max(dot - ring, 1e-6), 0.0)  # the pyramid keeps levels: dot, ring are full-res DN
     a = max(v_ring - b * ring, 1.0 / 12.0)
     return a, b
 
 
-def _centre_covariance(sols, edges, A, L, win, noise) -> np.ndarray:
+def _centre_covariance(sens, edges, A, win, noise, scale=1, full=None) -> np.ndarray:
     """Covariance ``(2, 2)`` of a centre ``c = c(params)`` of the edge fits from pixel noise, to first order.
 
-    ``sols`` are the fits (:class:`.conic.DualConicSolution`), ``edges`` the
-    ``(rows, cols)`` in ``win`` of their lines, ``A`` ``(2, 2)`` the map of pixel
-    gradients to line normals (``n = Aᵀ g``; None: identity), ``L`` ``(2, 5E)``
-    is ``dc / d params`` and ``noise = (a, b)`` the per-pixel noise variance
-    ``a + b I``. The parameter sensitivities ``-G⁻¹ T`` are projected onto ``c``
-    first (two numbers per gradient component and pixel). The gradient at a pixel
-    is the Scharr correlation of the image, so each pixel's noise reaches ``c``
-    through its 3×3 neighbourhood: the influence image is the coefficient image
-    convolved with the Scharr kernel, computed on the bounding box of the lines
-    plus one pixel.
+    ``sens`` holds, per edge, ``(tx, ty)`` ``(2, n)``: the derivatives of ``c`` (in fit units) with
+    respect to the two components of each line normal, ``L G⁻¹ T`` (:meth:`.conic.DualConicBatch.sensitivity`
+    with ``P = L G⁻¹``; the sign of ``-G⁻¹`` does not matter); ``edges`` the ``(rows, cols)`` in
+    ``win`` of the lines, ``A`` ``(2, 2)`` the map of pixel gradients to line normals (``n = Aᵀ g``;
+    None: identity) and ``noise = (a, b)`` the per-pixel noise variance ``a + b I``. The gradient
+    at a pixel is the Scharr correlation of the image, so each pixel's noise reaches ``c`` through
+    its 3×3 neighbourhood: the influence image is the coefficient image convolved with the Scharr
+    kernel, computed on the bounding box of the lines plus one pixel. With ``scale > 1`` (``win`` is
+    ``full`` reduced by ``log2 scale`` ``cv2.pyrDown`` levels) the influence image is carried back
+    to the full-resolution pixels, whose noise is independent, through the transpose of each level
+    (``cv2.pyrUp / 4``).
     """
     r0 = max(min(int(rows.min()) for rows, _ in edges) - 1, 0)
     c0 = max(min(int(cols.min()) for _, cols in edges) - 1, 0)
@@ -352,8 +385,7 @@ def _centre_covariance(sols, edges, A, L, win, noise) -> np.ndarray:
     h, w = r1 - r0, c1 - c0
     cx = np.zeros((h, w, 2), np.float32)
     cy = np.zeros((h, w, 2), np.float32)
-    for i, (sol, (rows, cols)) in enumerate(zip(sols, edges)):
-        tx, ty = sol.sensitivity(L[:, 5 * i:5 * i + 5] @ sol.inv)  # (2, n) each; the sign of -G⁻¹ does not matter
+    for (tx, ty), (rows, cols) in zip(sens, edges):
         if A is not None:  # d/dg = d/dn Aᵀ (n = Aᵀ g)
             tx, ty = tx * A[0, 0] + ty * A[0, 1], tx * A[1, 0] + ty * A[1, 1]
         cx[rows - r0, cols - c0] = tx.T  # the edges' pixel sets are disjoint
@@ -362,6 +394,15 @@ def _centre_covariance(sols, edges, A, L, win, noise) -> np.ndarray:
     infl = cv2.filter2D(cx, cv2.CV_32F, -_SCHARR_X, borderType=cv2.BORDER_CONSTANT)
     infl += cv2.filter2D(cy, cv2.CV_32F, -_SCHARR_X.T, borderType=cv2.BORDER_CONSTANT)
     a, b = noise
+    if scale > 1:
+        big = np.zeros(win.shape + (2,), np.float32)
+        big[r0:r1, c0:c1] = infl
+        sizes = [full.shape]
+        for _ in range(scale.bit_length() - 2):
+            sizes.append(((sizes[-1][0] + 1) // 2, (sizes[-1][1] + 1) // 2))
+        for hh, ww in reversed(sizes):
+            big = cv2.pyrUp(big, dstsize=(ww, hh)) * np.float32(0.25)
+        infl, win, r0, r1, c0, c1 = big, full, 0, full.shape[0], 0, full.shape[1]
     var = np.float32(a) + np.float32(b) * np.maximum(win[r0:r1, c0:c1], np.float32(0.0))
     i0, i1 = infl[..., 0].reshape(-1), infl[..., 1].reshape(-1)
     vi0, vi1 = (var.reshape(-1) * i0).astype(np.float64), (var.reshape(-1) * i1).astype(np.float64)
@@ -460,22 +501,66 @@ def _window_half(cand: dict, cfg: DetectorConfig) -> tuple[float, float]:
     return r_in_px, float(max(a_out)) + 0.75 * ring_w + 4.0
 
 
-def _refine(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics | None, lens) -> _Found:
-    """Sub-pixel ellipses, bias-corrected centre and covariance of one candidate (``lens``: its :class:`_LensPatch`)."""
+@dataclass
+class _Window:
+    """Pixel-stage result of one candidate: the analysed window and the lines of its two edges."""
+
+    c0: np.ndarray
+    r_in_px: float
+    unit: float
+    origin: np.ndarray
+    A: np.ndarray | None
+    win: np.ndarray  # float32, at the refinement resolution
+    spread: float  # px (full resolution)
+    noise: tuple
+    lines: list  # [(rows, cols, qx, qy, nx, ny)] for the inner and the outer edge
+    scale: int  # pyramid reduction of ``win`` (1: full resolution)
+    full: np.ndarray  # the full-resolution window (float32)
+
+
+def _refine_scale(r_in_px: float, cfg: DetectorConfig) -> int:
+    """Area-downsampling factor of a refinement window: the smallest power of 2 that brings the disk to
+    ``max_refine_diameter_px`` or below (1 when that option is None)."""
+    s = 1
+    if cfg.max_refine_diameter_px is not None:
+        while 2.0 * r_in_px / s > cfg.max_refine_diameter_px:
+            s *= 2
+    return s
+
+
+def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics | None, lens) -> _Window:
+    """Pixel stage of the refinement of one candidate: window, gradients, levels, edge lines and noise model.
+
+    With ``s = _refine_scale(...) > 1`` the window is reduced by ``log2 s`` Gaussian pyramid levels
+    (``cv2.pyrDown``: 5×5 binomial, σ = 1 px of its input, then every second pixel; a plain 2×2 area
+    average leaves the edges under-sampled and moved the pole by 0.009 px RMS on the 80 px, 45° bias
+    frames, the pyramid by 0.0012 px). Pixel ``i`` of the reduced window is centred on full-resolution
+    pixel ``x0 + s i``, so positions stay exact; the gradients are per reduced pixel (a common scale,
+    which the fit ignores) and the noise is propagated back through the pyramid to the
+    full-resolution pixels (:func:`_centre_covariance`).
+    """
     H, W = img.shape
     c0 = cand["centre"]
     a_in = cand["inner_axes"]
     a_out = cand["outer_axes"]
     r_in_px, half = _window_half(cand, cfg)
+    s = _refine_scale(r_in_px, cfg)
+    if s > 1:
+        half += 2.0 * s  # the pyramid's border rows stay outside the edge bands
     x0, y0 = int(np.floor(c0[0] - half)), int(np.floor(c0[1] - half))
     x1, y1 = int(np.ceil(c0[0] + half)) + 1, int(np.ceil(c0[1] + half)) + 1
+    nw, nh = -(-(x1 - x0) // s), -(-(y1 - y0) // s)
+    x1, y1 = x0 + s * nw, y0 + s * nh
     if x0 < 0 or y0 < 0 or x1 > W or y1 > H:
         raise _Reject("border")
-    win = img[y0:y1, x0:x1].astype(np.float32)
+    full = img[y0:y1, x0:x1].astype(np.float32)
+    win = full
+    for _ in range(s.bit_length() - 1):
+        win = cv2.pyrDown(win)
     gx = cv2.Scharr(win, cv2.CV_32F, 1, 0, scale=1.0 / 32.0)
     gy = cv2.Scharr(win, cv2.CV_32F, 0, 1, scale=1.0 / 32.0)
-    du_cols = np.arange(x0, x1, dtype=np.float64) - c0[0]  # pixel offsets from the coarse centre
-    dv_rows = np.arange(y0, y1, dtype=np.float64) - c0[1]
+    du_cols = x0 + s * np.arange(nw, dtype=np.float64) - c0[0]  # pixel offsets from the coarse centre
+    dv_rows = y0 + s * np.arange(nh, dtype=np.float64) - c0[1]
     dx = du_cols.astype(np.float32)[None, :]
     dy = dv_rows.astype(np.float32)[:, None]
     # Squared normalised radius w.r.t. the coarse inner ellipse (1 on it); the outer boundary sits near k.
@@ -501,94 +586,127 @@ def _refine(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics |
     gpk_out = float(np.sqrt(_percentile99(gm_out))) if gm_out.size > 10 else 0.0
     if gpk_in <= 0 or gpk_out <= 0:
         raise _Reject("fit")
-    spread = (dot - ring) / gpk_in
-    # Keep gradients above 5 % of the edge peak (drops pure-noise pixels symmetrically about the edge).
+    spread = s * (dot - ring) / gpk_in  # step / peak gradient, full-resolution px
+    if s > 1:  # less the pyramid's Gaussian (σ² = (s² - 1)/3 px²), in quadrature (Gaussian edge: spread = √(2π) σ)
+        spread = float(np.sqrt(max(spread**2 - 2.0 * np.pi * (s * s - 1) / 3.0, 0.0)))
     if intr is not None:
-        unit = lens.unit  # normalised units per fit unit (r_in_px / fx ≈ the disk radius)
-        origin = lens.xy_c
+        unit, origin, A = lens.unit, lens.xy_c, lens.A  # normalised units per fit unit (r_in_px / fx ≈ the disk radius)
     else:
-        unit, origin = r_in_px, c0
-    A = lens.A if intr is not None else None
+        unit, origin, A = r_in_px, c0, None
     gxf, gyf, gmf = gx.reshape(-1), gy.reshape(-1), gm2.reshape(-1)
-    wcols = win.shape[1]
-    edges, sols = [], []
-    try:
-        for g_sel, gpk in ((g_in, gpk_in), (g_out, gpk_out)):
-            idx = np.flatnonzero(g_sel.reshape(-1) & (gmf > (0.05 * gpk) ** 2))
-            rows, cols = np.divmod(idx, wcols)
-            gu = gxf[idx].astype(np.float64)
-            gv = gyf[idx].astype(np.float64)
-            du, dv = du_cols[cols], dv_rows[rows]
-            if A is not None:
-                qx, qy = lens.points(du, dv)
-                nx = A[0, 0] * gu + A[1, 0] * gv  # n = Aᵀ g: ∂I/∂q = (∂uv/∂q)ᵀ ∂I/∂uv
-                ny = A[0, 1] * gu + A[1, 1] * gv
-            else:
-                qx, qy, nx, ny = du / r_in_px, dv / r_in_px, gu, gv
-            sol = solve_dual_conic(qx, qy, nx, ny, nx * nx + ny * ny)
-            if sol.ok is not None:
-                rows, cols = rows[sol.ok], cols[sol.ok]
-            edges.append((rows, cols))
-            sols.append(sol)
-        f_in, f_out = sols
-        ci, ax_i, ang_i = ellipse_from_conic(f_in.conic)
-        co_, ax_o, _ = ellipse_from_conic(f_out.conic)
-    except DegenerateError:
-        raise _Reject("fit") from None
-    if ax_i[0] / ax_i[1] > cfg.max_eccentricity_ratio:
-        raise _Reject("fit")
-    k_fit = float(np.sqrt(ax_o[0] * ax_o[1] / (ax_i[0] * ax_i[1])))
-    if not (0.7 * cfg.ring_ratio < k_fit < 1.4 * cfg.ring_ratio):
-        raise _Reject("ratio")
-    ring_w_fit = (np.sqrt(ax_o[0] * ax_o[1]) - np.sqrt(ax_i[0] * ax_i[1])) * r_in_px
-    if spread > cfg.max_blur_fraction * ring_w_fit:
-        raise _Reject("blurred")
-    if np.linalg.norm(ci - co_) > 0.05 + 0.02 * k_fit:
-        raise _Reject("not concentric")
-    L = np.zeros((2, 10))  # d c_n / d (inner params, outer params)
-    if cfg.bias_correction == "pole":
+    lines = []
+    for g_sel, gpk in ((g_in, gpk_in), (g_out, gpk_out)):
+        # Keep gradients above 5 % of the edge peak (drops pure-noise pixels symmetrically about the edge).
+        idx = np.flatnonzero(g_sel.reshape(-1) & (gmf > (0.05 * gpk) ** 2))
+        if idx.size < 6:
+            raise _Reject("fit")
+        rows, cols = np.divmod(idx, nw)
+        gu = gxf[idx].astype(np.float64)
+        gv = gyf[idx].astype(np.float64)
+        du, dv = du_cols[cols], dv_rows[rows]
+        if A is not None:
+            qx, qy = lens.points(du, dv)
+            nx = A[0, 0] * gu + A[1, 0] * gv  # n = Aᵀ g: ∂I/∂q = (∂uv/∂q)ᵀ ∂I/∂uv
+            ny = A[0, 1] * gu + A[1, 1] * gv
+        else:
+            qx, qy, nx, ny = du / r_in_px, dv / r_in_px, gu, gv
+        lines.append((rows, cols, qx, qy, nx, ny))
+    noise = _noise_model(win, rho2, k, dot, ring, s)
+    return _Window(c0, r_in_px, unit, origin, A, win, spread, noise, lines, s, full)
+
+
+def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None) -> tuple[list, list]:
+    """Sub-pixel ellipses, bias-corrected centres and covariances of candidates -> (found, [(uv, reason)]).
+
+    The pixel stage runs per window (:func:`_window_edges`); the fits, ellipse checks, poles and the
+    mapping back to pixels run once for all windows (batched arrays).
+    """
+    lenses = _LensPatch.for_candidates(intr, cands, cfg) if intr is not None else [None] * len(cands)
+    wins, rej = [], []
+    for cand, lens in zip(cands, lenses):
         try:
-            c_n, L = pencil_centre_jacobian(f_in.params, f_out.params)
-        except DegenerateError:
-            raise _Reject("fit") from None
+            wins.append(_window_edges(img, cand, cfg, intr, lens))
+        except _Reject as r:
+            rej.append((cand["centre"], r.reason))
+    if not wins:
+        return [], rej
+    n = len(wins)
+    lines = [ln for w in wins for ln in w.lines]  # fit 2i: inner edge of window i, 2i + 1: outer
+    counts = np.array([ln[2].size for ln in lines])
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    qx, qy, nx, ny = (np.concatenate([ln[j] for ln in lines]) for j in range(2, 6))
+    fits = solve_dual_conics(qx, qy, nx, ny, nx * nx + ny * ny, starts)
+    ce, axe, _, ok_e = ellipses_from_conics(fits.conic)
+    reason = [None] * n
+    for i, w in enumerate(wins):
+        a, b = 2 * i, 2 * i + 1
+        if not (fits.ok[a] and fits.ok[b] and ok_e[a] and ok_e[b]):
+            reason[i] = "fit"
+        elif axe[a, 0] / axe[a, 1] > cfg.max_eccentricity_ratio:
+            reason[i] = "fit"
+        else:
+            k_fit = float(np.sqrt(axe[b, 0] * axe[b, 1] / (axe[a, 0] * axe[a, 1])))
+            ring_w_fit = (np.sqrt(axe[b, 0] * axe[b, 1]) - np.sqrt(axe[a, 0] * axe[a, 1])) * w.r_in_px
+            if not (0.7 * cfg.ring_ratio < k_fit < 1.4 * cfg.ring_ratio):
+                reason[i] = "ratio"
+            elif w.spread > cfg.max_blur_fraction * ring_w_fit:
+                reason[i] = "blurred"
+            elif np.linalg.norm(ce[a] - ce[b]) > 0.05 + 0.02 * k_fit:
+                reason[i] = "not concentric"
+    ci, co_ = ce[0::2], ce[1::2]
+    L = np.zeros((n, 2, 10))  # d c_n / d (inner params, outer params)
+    if cfg.bias_correction == "pole":
+        c_n, L, ok_p = pencil_centres_jacobian(fits.params[0::2], fits.params[1::2])
+        for i in np.flatnonzero(~ok_p):
+            reason[i] = reason[i] or "fit"
     elif cfg.bias_correction == "r2":
-        a2, b2 = float(ax_i[0] * ax_i[1]), float(ax_o[0] * ax_o[1])
+        a2, b2 = axe[0::2, 0] * axe[0::2, 1], axe[1::2, 0] * axe[1::2, 1]
         wi, wo = b2 / (b2 - a2), -a2 / (b2 - a2)
-        c_n = wi * ci + wo * co_
-        L[:, 3:5] = 0.5 * wi * np.eye(2)  # ellipse centre = (p_4, p_5) / 2
-        L[:, 8:10] = 0.5 * wo * np.eye(2)
+        c_n = wi[:, None] * ci + wo[:, None] * co_
+        L[:, :, 3:5] = 0.5 * wi[:, None, None] * np.eye(2)  # ellipse centre = (p_4, p_5) / 2
+        L[:, :, 8:10] = 0.5 * wo[:, None, None] * np.eye(2)
     else:
         c_n = ci
-        L[:, 3:5] = 0.5 * np.eye(2)
-    noise = _noise_model(win, rho2, k, dot, ring)
-    cov_n = _centre_covariance(sols, edges, A, L, win, noise)
-    # Back to pixels.
-    def to_px(c):
-        p = origin + unit * np.asarray(c)
-        return project_normalized(intr, p[None])[0] if intr is not None else p
-
-    uv = to_px(c_n)
+        L[:, :, 3:5] = 0.5 * np.eye(2)
+    # Sensitivities of every line, projected onto the centre: P = L_edge G⁻¹ per fit.
+    P = np.einsum("skj,sji->ski", L.reshape(n, 2, 2, 5).transpose(0, 2, 1, 3).reshape(2 * n, 2, 5), fits.inv)
+    tx_all, ty_all = fits.sensitivity(P)  # the sign of -G⁻¹ does not matter
+    unit = np.array([w.unit for w in wins])
+    origin = np.array([w.origin for w in wins])
+    cov_n = np.zeros((n, 2, 2))
+    for i, w in enumerate(wins):
+        if reason[i] is None:
+            sl = [slice(starts[j], starts[j] + counts[j]) for j in (2 * i, 2 * i + 1)]
+            cov_n[i] = _centre_covariance([(tx_all[:, q], ty_all[:, q]) for q in sl],
+                                          [ln[:2] for ln in w.lines], w.A, w.win, w.noise, w.scale, w.full)
+    # Back to pixels (all centres, inner and outer ellipse centres in one call).
+    pts = origin[:, None] + unit[:, None, None] * np.stack([c_n, ci, co_], axis=1)  # (n, 3, 2)
     if intr is not None:
-        Jp = np.array([[intr.fx, intr.skew], [0.0, intr.fy]]) @ distort_jacobian(intr, (origin + unit * c_n)[None])[0]
-        cov = (unit**2) * Jp @ cov_n @ Jp.T
-        scale_px = unit * np.sqrt(abs(np.linalg.det(Jp)))
+        px = project_normalized(intr, pts.reshape(-1, 2)).reshape(n, 3, 2)
+        Jp = np.array([[intr.fx, intr.skew], [0.0, intr.fy]]) @ distort_jacobian(intr, pts[:, 0])
+        cov = (unit**2)[:, None, None] * Jp @ cov_n @ np.swapaxes(Jp, 1, 2)
+        scale_px = unit * np.sqrt(np.abs(np.linalg.det(Jp)))
     else:
-        cov = (unit**2) * cov_n
+        px = pts
+        cov = (unit**2)[:, None, None] * cov_n
         scale_px = unit
-    if not (np.all(np.isfinite(uv)) and np.all(np.isfinite(cov))):
-        raise _Reject("fit")
-    return _Found(uv, cov, float(np.sqrt(ax_i[0] * ax_i[1]) * scale_px), to_px(ci), to_px(co_), ax_i * scale_px, spread)
+    found = []
+    for i, w in enumerate(wins):
+        if reason[i] is None and not (np.all(np.isfinite(px[i, 0])) and np.all(np.isfinite(cov[i]))):
+            reason[i] = "fit"
+        if reason[i] is not None:
+            rej.append((w.c0, reason[i]))
+            continue
+        ax_i = axe[2 * i]
+        found.append(_Found(px[i, 0], cov[i], float(np.sqrt(ax_i[0] * ax_i[1]) * scale_px[i]), px[i, 1], px[i, 2],
+                            ax_i * scale_px[i], w.spread))
+    return found, rej
 
 
 def _collect(img, cands, rej, cfg, intr) -> MarkerDetections:
-    found, rej_uv, rej_why = [], [r[0] for r in rej], [r[1] for r in rej]
-    lenses = _LensPatch.for_candidates(intr, cands, cfg) if intr is not None else [None] * len(cands)
-    for cand, lens in zip(cands, lenses):
-        try:
-            found.append(_refine(img, cand, cfg, intr, lens))
-        except _Reject as r:
-            rej_uv.append(cand["centre"])
-            rej_why.append(r.reason)
+    found, rej2 = _refine_all(img, cands, cfg, intr)
+    rej_uv = [r[0] for r in rej] + [r[0] for r in rej2]
+    rej_why = [r[1] for r in rej] + [r[1] for r in rej2]
     # Two detections of one marker (from two thresholds or windows) -> keep one.
     keep = []
     for f in found:
