@@ -150,8 +150,8 @@ class ServoConfig:
     max_frames: int = 8
     approach_joint: float | None = float(np.radians(0.05))
     gain: float = 1.0
-    goal_fraction: float = 0.5
-    settle_steps: int = 2
+    goal_fraction: float = 0.45
+    settle_steps: int = 1
 
     def __post_init__(self):
         choose("controller", self.controller, CONTROLLERS)
