@@ -218,6 +218,26 @@ def fit_dual_conic(points, normals, weights, *, sensitivity: bool = False) -> Du
                         float(np.sqrt(sol.s2)), sol.n, S)
 
 
+def _line_derivatives(x, y, l1, l2, l3, m, p):
+    """Derivatives of ``e = lᵀ C* l`` and of the design row ``m`` per unit turn ``δτ`` of each line normal.
+
+    ``p`` holds the dual-conic parameters, ``(5,)`` for one fit or ``(5, N)`` per line.
+    The unit normal only turns: ``δl = (-l2, l1, x l2 - y l1) δτ`` (``l3 = -l̂·x``).
+    """
+    d1, d2, d3 = -l2, l1, x * l2 - y * l1
+    f1 = p[0] * l1 + 0.5 * (p[1] * l2 + p[3] * l3)  # (C* l)_1
+    f2 = 0.5 * p[1] * l1 + p[2] * l2 + 0.5 * p[4] * l3
+    f3 = 0.5 * (p[3] * l1 + p[4] * l2) + l3
+    de = 2.0 * (f1 * d1 + f2 * d2 + f3 * d3)
+    dm = np.empty_like(m)
+    np.multiply(2.0 * l1, d1, out=dm[0])
+    dm[1] = l1 * d2 + l2 * d1
+    np.multiply(2.0 * l2, d2, out=dm[2])
+    dm[3] = l1 * d3 + l3 * d1
+    dm[4] = l2 * d3 + l3 * d2
+    return de, dm
+
+
 @dataclass(frozen=True)
 class DualConicSolution:
     """Normal-equation solution of :func:`solve_dual_conic` (the core of :func:`fit_dual_conic`).
@@ -265,17 +285,7 @@ class DualConicSolution:
         # δp = -G⁻¹ [w (m ∂e/∂n + e ∂m/∂n) + m e ∂w/∂n] δn with e = lᵀ C* l, w = |n|².
         # The unit line normal only turns: δl̂ = t (tᵀ δn)/|n| with the tangent t = (-l2, l1),
         # so δl = (-l2, l1, x l2 - y l1) δτ with δτ = tᵀ δn / |n| (l3 = -l̂·x).
-        d1, d2, d3 = -l2, l1, x * l2 - y * l1
-        f1 = p[0] * l1 + 0.5 * (p[1] * l2 + p[3] * l3)  # (C* l)_1
-        f2 = 0.5 * p[1] * l1 + p[2] * l2 + 0.5 * p[4] * l3
-        f3 = 0.5 * (p[3] * l1 + p[4] * l2) + l3
-        de = 2.0 * (f1 * d1 + f2 * d2 + f3 * d3)
-        dm = np.empty_like(m)
-        np.multiply(2.0 * l1, d1, out=dm[0])
-        dm[1] = l1 * d2 + l2 * d1
-        np.multiply(2.0 * l2, d2, out=dm[2])
-        dm[3] = l1 * d3 + l3 * d1
-        dm[4] = l2 * d3 + l3 * d2
+        de, dm = _line_derivatives(x, y, l1, l2, l3, m, p)
         Pm = P @ m
         R = (Pm * de + (P @ dm) * e) * (w / gn)  # w × (rotation part per δτ) / |n|
         me2 = Pm * (2.0 * e)
@@ -374,17 +384,7 @@ class DualConicBatch:
         x, y, nx, ny, w, gn, l1, l2, l3, m, e = self.lines
         p = self.params[self.seg].T  # (5, N)
         Ps = np.asarray(P, dtype=np.float64)[self.seg]  # (N, k, 5)
-        d1, d2, d3 = -l2, l1, x * l2 - y * l1
-        f1 = p[0] * l1 + 0.5 * (p[1] * l2 + p[3] * l3)
-        f2 = 0.5 * p[1] * l1 + p[2] * l2 + 0.5 * p[4] * l3
-        f3 = 0.5 * (p[3] * l1 + p[4] * l2) + l3
-        de = 2.0 * (f1 * d1 + f2 * d2 + f3 * d3)
-        dm = np.empty_like(m)
-        np.multiply(2.0 * l1, d1, out=dm[0])
-        dm[1] = l1 * d2 + l2 * d1
-        np.multiply(2.0 * l2, d2, out=dm[2])
-        dm[3] = l1 * d3 + l3 * d1
-        dm[4] = l2 * d3 + l3 * d2
+        de, dm = _line_derivatives(x, y, l1, l2, l3, m, p)
         Pm = np.einsum("nkj,jn->kn", Ps, m)
         Pdm = np.einsum("nkj,jn->kn", Ps, dm)
         R = (Pm * de + Pdm * e) * (w / gn)
