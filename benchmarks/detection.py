@@ -94,6 +94,7 @@ def main(argv=None) -> int:
     print(hdr)
     print("-" * len(hdr))
     summary = []
+    all_o, all_b = [], []  # errors of every scene, for the pooled ratio
     for size in SIZES_PX:
         for tilt in (0, 45):
             for focus, dz in (("sharp", 0.0), ("defocus", 0.04)):
@@ -133,6 +134,7 @@ def main(argv=None) -> int:
                     det_b += int(ok.sum())
                     false_b += fa
                 ro, rb = rms(np.concatenate(e_o)), rms(np.concatenate(e_b))
+                all_o.extend(e_o), all_b.extend(e_b)
                 rs = ", ".join(f"{k}:{v}" for k, v in sorted(reasons.items()))
                 print(f"{size:>5} {tilt:>4} {focus:>8} | {ro:9.4f} {det_o:>3}/{vis:<2} {false_o:>5} {1e3 * t_o / frames:9.1f} "
                       f"{1e3 * t_t / frames:10.1f} | {rb:9.4f} {det_b:>3}/{vis:<2} {false_b:>5} {1e3 * t_b / frames:7.0f} | "
@@ -141,26 +143,29 @@ def main(argv=None) -> int:
     # Perspective bias: noise-free, plain background, 45° tilt, with and without the pencil-pole correction.
     print()
     print("# perspective bias at 45 deg tilt: noise-free frames, plain background (no texture, no highlights), sharp")
-    print(f"{'size':>5} | {'uncorrected rms':>15} {'max':>7} | {'pole rms':>9} {'max':>7} | {'r2 rms':>9} | {'exact bias rms':>14}")
+    print("# cone = the default (inner conic's calibrated cone, branch by the pencil, intensity fit); pole = pencil of both conics")
+    print(f"{'size':>5} | {'uncorrected rms':>15} {'max':>7} | {'cone rms':>9} {'max':>7} | {'pole rms':>9} {'max':>7} | {'r2 rms':>9} | {'exact bias rms':>14}")
     plain = SceneModel(texture_contrast=0.0, highlights=0.0)
     for size in SIZES_PX:
         P, nrm, D = scene(cam, size, 45, 0.0, rng)
         fr = render_frame(cam, P, nrm, D, rng=rng, noise=False, scene=plain)
         tr = fr.truth.uv
         out = []
-        for mode in ("none", "pole", "r2"):
+        for mode in ("none", "cone", "pole", "r2"):
             res = detect_markers(fr.image, intrinsics=intr, config=DetectorConfig(bias_correction=mode))
             e, ok, _ = match(res.uv, tr, 0.5 * size)
             out.append((rms(e), float(np.max(np.linalg.norm(e, axis=1))) if len(e) else float("nan")))
         eb = fr.truth.ellipse_uv - tr
-        print(f"{size:>5} | {out[0][0]:15.4f} {out[0][1]:7.4f} | {out[1][0]:9.4f} {out[1][1]:7.4f} | {out[2][0]:9.4f} | {rms(eb):14.4f}")
+        print(f"{size:>5} | {out[0][0]:15.4f} {out[0][1]:7.4f} | {out[1][0]:9.4f} {out[1][1]:7.4f} | {out[2][0]:9.4f} {out[2][1]:7.4f} | "
+              f"{out[3][0]:9.4f} | {rms(eb):14.4f}")
     print()
     print("# summary (markers >= 20 px)")
     big = [s for s in summary if s[0] >= 20]
     worst = max(s[3] for s in big)
     ratios = [s[4] / s[3] for s in summary if np.isfinite(s[3]) and np.isfinite(s[4]) and s[3] > 0]
     print(f"worst ours rms (>= 20 px): {worst:.4f} px (goal <= 0.02)")
-    print(f"blob/ours rms ratio: min {min(ratios):.1f}, median {np.median(ratios):.1f} (goal >= 3)")
+    print(f"blob/ours rms ratio: min {min(ratios):.1f}, median {np.median(ratios):.1f} (goal >= 3); "
+          f"pooled over all scenes {rms(np.concatenate(all_b)) / rms(np.concatenate(all_o)):.1f}")
     print(f"full-frame time: max {1e3 * max(s[10] for s in summary):.0f} ms, median {1e3 * np.median([s[10] for s in summary]):.0f} ms (goal <= 200)")
     print(f"tracking time (20 markers): max {1e3 * max(s[11] for s in summary):.1f} ms, median {1e3 * np.median([s[11] for s in summary]):.1f} ms (goal <= 10)")
     per_size = ", ".join(f"{sz} px {1e3 * np.median([s[11] for s in summary if s[0] == sz]):.1f} ms" for sz in SIZES_PX)

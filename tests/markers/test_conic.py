@@ -119,3 +119,54 @@ def test_pencil_jacobian_matches_direct_evaluation():
         pytest.skip("these two conics have no real simple eigenvector")
     np.testing.assert_allclose(c, ref, atol=1e-9)
     assert J.shape == (2, 10) and np.all(np.isfinite(J))
+
+
+def _fit_params(C_ray, origin, unit):
+    """Dual-conic parameters in fit coordinates ``x = origin + unit q`` of a point conic in normalised coordinates."""
+    M = np.array([[unit, 0.0, origin[0]], [0.0, unit, origin[1]], [0.0, 0.0, 1.0]])
+    F = np.linalg.inv(M.T @ C_ray @ M)
+    F /= F[2, 2]
+    return np.array([F[0, 0], 2 * F[0, 1], F[1, 1], 2 * F[0, 2], 2 * F[1, 2]])
+
+
+@pytest.mark.parametrize("tilt", [0.0, 20.0, 45.0, 70.0])
+def test_cone_gives_the_true_normal_and_centre_as_one_of_two(tilt):
+    from finepose.markers.conic import cone_centres, cone_normals
+
+    rng = np.random.default_rng(10 + int(tilt))
+    for _ in range(20):
+        c, n = _random_circle(rng, tilt)
+        r = rng.uniform(0.002, 0.01)
+        C = _image_conic(c, n, r)
+        normals, ok = cone_normals(C * rng.choice([-1.0, 1.0]) * rng.uniform(0.1, 10))  # any scale and sign
+        assert ok
+        n_cam = n if n[2] < 0 else -n
+        assert min(np.linalg.norm(normals[s] - n_cam) for s in range(2)) < 1e-6  # √(λ1 - λ2): ill-conditioned face-on
+        origin = c[:2] / c[2] + rng.normal(0, 0.3 * r, 2)
+        unit = r / c[2]
+        cc, J, ok = cone_centres(_fit_params(C, origin, unit)[None], origin[None], np.array([unit]))
+        truth_q = (c[:2] / c[2] - origin) / unit
+        err = np.linalg.norm(cc[0] - truth_q, axis=1)
+        assert ok[0] and err.min() < 1e-8
+        # The other solution is off by about twice the ellipse-centre bias (zero for a frontal view).
+        e, _ = ellipse_centres(c[None], n[None], [r])
+        bias_q = np.linalg.norm(e[0] - c[:2] / c[2]) / unit
+        assert err.max() < 3 * bias_q + 1e-8
+
+
+def test_cone_centre_jacobian_matches_differences():
+    from finepose.markers.conic import cone_centres
+
+    rng = np.random.default_rng(3)
+    c, n = _random_circle(rng, 40.0)
+    r = 0.005
+    origin, unit = c[:2] / c[2], r / c[2]
+    p = _fit_params(_image_conic(c, n, r), origin, unit)
+    cc, J, ok = cone_centres(p[None], origin[None], np.array([unit]))
+    for j in range(5):
+        h = 1e-6
+        dp = np.zeros(5)
+        dp[j] = h
+        cp = cone_centres((p + dp)[None], origin[None], np.array([unit]))[0][0]
+        cm = cone_centres((p - dp)[None], origin[None], np.array([unit]))[0][0]
+        np.testing.assert_allclose(J[0, :, :, j], (cp - cm) / (2 * h), rtol=1e-4, atol=1e-9)

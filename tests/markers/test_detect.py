@@ -85,6 +85,11 @@ def test_border_merged_and_blurred_markers_are_rejected_with_a_reason():
     assert fr.truth.blur_px[0] > 10
     res = detect_markers(fr.image)
     assert len(res) == 0
+    # ... and it is rejected as blurred, not missed silently (full frame and tracking mode)
+    assert res.rejected_reason == ("blurred",) and np.linalg.norm(res.rejected_uv[0] - fr.truth.uv[0]) < 5
+    tr = track_markers(fr.image, fr.truth.uv + 1.0, search_px=5.0, diameter_px=14.0)
+    assert len(tr) == 0 and tr.rejected_reason == ("blurred",)
+    assert detect_markers(fr.image, config=DetectorConfig(faint_fraction=None)).rejected_reason == ()
 
 
 def test_tracking_mode_agrees_with_full_frame_and_feeds_detections():
@@ -118,3 +123,43 @@ def test_input_errors():
         detect_markers(np.zeros((100, 100), np.uint16), intrinsics=crop_camera(size=200))
     with pytest.raises(ShapeError, match="equal lengths"):
         detections_from_results(["a"], [])
+
+
+def test_default_cone_centre_beats_the_pencil_on_defocused_textured_markers():
+    """The default (inner cone + intensity fit) against the two-conic pencil: textured background leaks
+    into the outer edge, which the pencil weights by -1/3; on the same frames the default is ≥1.5× better."""
+    intr = crop_camera(1200.0, size=600)
+    rng = np.random.default_rng(12)
+    uv = np.array([[120.0 + 120 * i, 120.0 + 120 * j] for i in range(4) for j in range(4)]) + rng.uniform(-10, 10, (16, 2))
+    e_cone, e_pole = [], []
+    for s in range(3):
+        P, n, D = markers_at(intr, uv, 20.0, 45.0, dz=0.04, rng=20 + s)
+        fr = render_frame(intr, P, n, D, rng=30 + s, optics=OPTICS)
+        for cfg, out in ((DetectorConfig(), e_cone), (DetectorConfig(bias_correction="pole"), e_pole)):
+            res = detect_markers(fr.image, intrinsics=intr, config=cfg)
+            j, d = _nearest(res, fr.truth.uv)
+            assert np.all(d < 0.5)
+            out.append(res.uv[j] - fr.truth.uv)
+    rc, rp = (np.sqrt(np.mean(np.concatenate(e) ** 2)) for e in (e_cone, e_pole))
+    assert rc < 0.0065 and rc < rp / 1.5, (rc, rp)
+
+
+def test_default_centre_noise_matches_the_reported_covariance_with_intrinsics():
+    """Monte Carlo of the default (cone + intensity fit) centre: empirical σ vs reported σ, bias within noise."""
+    intr = crop_camera(800.0, size=200)
+    P, n, D = markers_at(intr, [[100.3, 99.6]], 20.0, 30.0, dz=0.02, rng=4)
+    fr = render_frame(intr, P, n, D, rng=0, noise=False, optics=OPTICS, keep_signal=True)
+    est, sig = [], []
+    for s in range(60):
+        r = detect_markers(expose(fr.signal_e, rng=200 + s), intrinsics=intr)
+        assert len(r) == 1
+        est.append(r.uv[0]), sig.append(np.sqrt(np.diag(r.cov[0])))
+    est, sig = np.array(est), np.array(sig)
+    emp = est.std(axis=0, ddof=1)
+    ratio = emp / sig.mean(axis=0)
+    assert np.all((ratio > 0.7) & (ratio < 1.4)), ratio  # 60 samples: σ known to ±18 % (2σ); includes the branch spread
+    # Where noise hides which plane solution is right, the centre leans to their mean, the ellipse
+    # centre: a residual bias of at most the perspective bias (here ~0.002 px), never more.
+    e_ell, _ = ellipse_centres(P, n, D / 2)
+    bias = np.linalg.norm(project_normalized(intr, e_ell)[0] - fr.truth.uv[0])
+    assert np.linalg.norm(est.mean(axis=0) - fr.truth.uv[0]) < 3 * emp.max() / np.sqrt(60) + bias

@@ -89,7 +89,7 @@ def _detect(args) -> int:
         if not (args.rig and args.camera):
             raise InputError("--rig and --camera go together: the lens model of that camera is used")
         intr = CameraRig.load(args.rig)[args.camera].intrinsics
-    cfg = DetectorConfig(ring_ratio=args.ring_ratio, bias_correction="none" if args.no_bias_correction else "pole")
+    cfg = DetectorConfig(ring_ratio=args.ring_ratio, bias_correction="none" if args.no_bias_correction else "cone")
     res = detect_markers(img, intrinsics=intr, config=cfg)
     if args.json:
         print(json.dumps(res.to_dict(), indent=1))

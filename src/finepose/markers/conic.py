@@ -563,3 +563,126 @@ def r2_extrapolated_centre(c1, c2, r1, r2) -> np.ndarray:
     c2 = np.asarray(c2, dtype=np.float64)
     a, b = np.asarray(r1, dtype=np.float64) ** 2, np.asarray(r2, dtype=np.float64) ** 2
     return (b[..., None] * c1 - a[..., None] * c2) / (b - a)[..., None]
+
+
+# --------------------------------------------------------------------------- calibrated cone
+def _dual_from_params_batch(p: np.ndarray) -> np.ndarray:
+    """``(..., 5)`` dual-conic parameters -> ``(..., 3, 3)`` dual conics (``C*_33 = 1``)."""
+    F = np.empty(p.shape[:-1] + (3, 3))
+    F[..., 0, 0], F[..., 1, 1], F[..., 2, 2] = p[..., 0], p[..., 2], 1.0
+    F[..., 0, 1] = F[..., 1, 0] = p[..., 1] / 2
+    F[..., 0, 2] = F[..., 2, 0] = p[..., 3] / 2
+    F[..., 1, 2] = F[..., 2, 1] = p[..., 4] / 2
+    return F
+
+
+def cone_normals(C_ray) -> tuple[np.ndarray, np.ndarray]:
+    """The two plane normals of a circle whose image cone is ``C_ray`` (calibrated camera).
+
+    ``C_ray`` is the point conic of the image in undistorted normalised
+    coordinates, i.e. the cone ``Xᵀ C X = 0`` of rays ``X = (x, y, 1)`` through
+    the circle. With the eigenvalues ordered ``λ1 ≥ λ2 > 0 > λ3`` (sign of ``C``
+    chosen so that two are positive) and eigenvectors ``e1, e2, e3``, the circle
+    lies in a plane with normal ``±√((λ1-λ2)/(λ1-λ3)) e1 + √((λ2-λ3)/(λ1-λ3)) e3``
+    (Safaee-Rad et al. 1992, "Three-dimensional location estimation of circular
+    features for machine vision", IEEE Trans. Robot. Autom. 8(5), Eq. (24)-(29);
+    Chen, Wu & Wada 2004, Eq. (8)): two solutions, equal for a view along the
+    cone's axis. Normals are returned facing the camera (``n_z < 0``).
+
+    Parameters
+    ----------
+    C_ray : (..., 3, 3) float
+
+    Returns
+    -------
+    normals : (..., 2, 3) float
+        Unit normals of the two solutions.
+    ok : (...,) bool
+        False where the signature is not (2 positive, 1 negative): not the cone of an ellipse.
+    """
+    C = np.asarray(C_ray, dtype=np.float64)
+    C = C / np.linalg.norm(C, axis=(-2, -1), keepdims=True)
+    w, V = np.linalg.eigh(C)  # ascending
+    flip = np.sum(w > 0, axis=-1) == 1
+    w = np.where(flip[..., None], -w[..., ::-1], w)
+    V = np.where(flip[..., None, None], V[..., ::-1], V)
+    # now w ascending with w[0] < 0 < w[1] <= w[2]: λ3 = w[0], λ2 = w[1], λ1 = w[2]
+    l3, l2, l1 = w[..., 0], w[..., 1], w[..., 2]
+    ok = (l3 < 0) & (l2 > 0)
+    den = np.where(ok, l1 - l3, 1.0)
+    a = np.sqrt(np.clip((l1 - l2) / den, 0.0, 1.0))
+    b = np.sqrt(np.clip((l2 - l3) / den, 0.0, 1.0))
+    e1, e3 = V[..., :, 2], V[..., :, 0]
+    n = np.stack([a[..., None] * e1 + b[..., None] * e3, -a[..., None] * e1 + b[..., None] * e3], axis=-2)
+    n = np.where(n[..., 2:3] > 0, -n, n)
+    return n, ok
+
+
+def _cone_centres(p: np.ndarray, origin: np.ndarray, unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Core of :func:`cone_centres` without derivatives: ``(..., 5)`` -> ``(..., 2, 2)`` centres, ``(...)`` ok."""
+    F = _dual_from_params_batch(p)
+    ok = np.abs(np.linalg.det(F)) > 1e-300
+    F = np.where(ok[..., None, None], F, np.eye(3))
+    C_q = np.linalg.inv(F)
+    # ray X = M (q, 1): M = [[u, 0, ox], [0, u, oy], [0, 0, 1]]; C_ray = M⁻ᵀ C_q M⁻¹
+    Minv = np.zeros(p.shape[:-1] + (3, 3))
+    Minv[..., 0, 0] = Minv[..., 1, 1] = 1.0 / unit
+    Minv[..., 0, 2] = -origin[..., 0] / unit
+    Minv[..., 1, 2] = -origin[..., 1] / unit
+    Minv[..., 2, 2] = 1.0
+    C_ray = np.swapaxes(Minv, -1, -2) @ C_q @ Minv
+    n, ok_n = cone_normals(C_ray)
+    # vanishing line n·X = 0 in fit coordinates: l_q = Mᵀ n; the centre is its pole C_q⁻¹ l_q = F l_q
+    lq = np.stack([unit[..., None] * n[..., 0], unit[..., None] * n[..., 1],
+                   origin[..., None, 0] * n[..., 0] + origin[..., None, 1] * n[..., 1] + n[..., 2]], axis=-1)
+    h = np.einsum("...ij,...kj->...ki", F, lq)
+    good = ok & ok_n & np.all(np.abs(h[..., 2]) > 1e-300, axis=-1)
+    c = h[..., :2] / np.where(good[..., None], h[..., 2], 1.0)[..., None]
+    return c, good
+
+
+def cone_centres(p, origin, unit, *, step: float = 1e-7) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Images of a circle's centre from its image alone, for the two plane solutions of a calibrated camera.
+
+    The image of the centre is the pole of the plane's vanishing line (module
+    docstring); with a calibrated camera the vanishing line of each solution of
+    :func:`cone_normals` is ``n · X = 0``. One of the two centres is exact; which
+    one must come from elsewhere (the second circle of the marker,
+    :func:`pencil_centre`). Because the correction from the ellipse centre is
+    ``O(r/f)`` of the radius, the centres carry essentially the noise of the
+    ellipse centre alone.
+
+    Parameters
+    ----------
+    p : (k, 5) float
+        Dual-conic parameters in fit coordinates ``q``, where the undistorted
+        normalised coordinates are ``x = origin + unit q``.
+    origin : (k, 2) float
+    unit : (k,) float
+    step : float
+        Relative step of the central differences.
+
+    Returns
+    -------
+    centres : (k, 2, 2) float
+        ``[:, s]``: centre (fit coordinates) for plane solution ``s``.
+    jacobians : (k, 2, 2, 5) float
+        Derivatives of each centre with respect to ``p``.
+    ok : (k,) bool
+        False where the conic is singular or not an ellipse's cone.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    origin = np.asarray(origin, dtype=np.float64)
+    unit = np.asarray(unit, dtype=np.float64)
+    k = p.shape[0]
+    h = step * np.maximum(1.0, np.abs(p))
+    Q = np.repeat(p[:, None], 11, axis=1)  # (k, 11, 5): p, p + h e_j, p - h e_j
+    Q[:, 1:6][:, np.arange(5), np.arange(5)] += h
+    Q[:, 6:][:, np.arange(5), np.arange(5)] -= h
+    c, good = _cone_centres(Q, np.repeat(origin[:, None], 11, axis=1), np.repeat(unit[:, None], 11, axis=1))
+    # keep each branch matched across the perturbed evaluations (nearest to the unperturbed centre)
+    c0 = c[:, :1]
+    swap = np.sum((c[..., 0, :] - c0[..., 0, :]) ** 2, -1) > np.sum((c[..., 1, :] - c0[..., 0, :]) ** 2, -1)
+    c = np.where(swap[..., None, None], c[..., ::-1, :], c)
+    J = (c[:, 1:6] - c[:, 6:]) / (2 * h[:, :, None, None])  # (k, 5, 2, 2)
+    return c[:, 0], np.transpose(J, (0, 2, 3, 1)), np.all(good, axis=1)

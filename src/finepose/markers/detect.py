@@ -49,7 +49,8 @@ import numpy as np
 from ..camera.detections import Detections
 from ..camera.model import Intrinsics, distort_jacobian, project_normalized, unproject
 from ..errors import DegenerateError, InputError, ShapeError
-from .conic import ellipses_from_conics, pencil_centres_jacobian, solve_dual_conics
+from .conic import cone_centres, ellipses_from_conics, pencil_centres_jacobian, solve_dual_conics
+from .edgefit import fit_blurred_ellipses, point_conic_params
 
 __all__ = [
     "DetectorConfig",
@@ -80,11 +81,21 @@ class DetectorConfig:
     max_eccentricity_ratio : float
         Reject ellipses whose axis ratio exceeds this (viewing angle ≈ 75°).
     bias_correction : str
-        ``"pole"`` (exact, pencil of the two conics), ``"r2"`` (first-order
-        extrapolation of the two ellipse centres in r²) or ``"none"`` (inner ellipse centre).
+        ``"cone"`` (default: pole of the vanishing line from the inner conic's calibrated cone, the
+        plane solution chosen by the pencil; needs ``intrinsics``, else ``"pole"`` is used),
+        ``"pole"`` (exact, pencil of the two conics), ``"r2"`` (first-order extrapolation of the
+        two ellipse centres in r²) or ``"none"`` (inner ellipse centre).
     max_refine_diameter_px : float or None
         Markers whose coarse disk diameter exceeds this are refined on a window area-averaged by
         the smallest power of 2 that brings them below it (both modes; None: always full resolution).
+    faint_fraction : float or None
+        A second, looser dark threshold (fraction of the background): a ring-with-hole found only at
+        this level is a marker whose blur keeps the ring above ``dark_fraction`` (its edges overlap),
+        and is rejected as ``blurred`` rather than missed silently (None: off).
+    intensity_fit : bool
+        With ``bias_correction="cone"``: refine the inner edge by a Gauss-Newton fit of a blurred
+        ellipse to the pixel values (:mod:`.edgefit`; near the Cramér-Rao bound on defocused
+        edges, where the gradient fit loses ~2×). Full-resolution windows only.
     """
 
     ring_ratio: float = 2.0
@@ -94,14 +105,18 @@ class DetectorConfig:
     max_diameter_px: float = 400.0
     max_blur_fraction: float = 0.6
     max_eccentricity_ratio: float = 4.0
-    bias_correction: str = "pole"
+    bias_correction: str = "cone"
     max_refine_diameter_px: float | None = None
+    intensity_fit: bool = True
+    faint_fraction: float | None = 0.7
 
     def __post_init__(self):
-        if self.bias_correction not in ("pole", "r2", "none"):
-            raise InputError(f"Unknown bias_correction {self.bias_correction!r}. Choose from: 'pole', 'r2', 'none'")
+        if self.bias_correction not in ("cone", "pole", "r2", "none"):
+            raise InputError(f"Unknown bias_correction {self.bias_correction!r}. Choose from: 'cone', 'pole', 'r2', 'none'")
         if not (self.ring_ratio > 1.05 and self.coarse >= 1 and 0 < self.dark_fraction < 1):
             raise InputError("DetectorConfig: ring_ratio > 1.05, coarse >= 1 and 0 < dark_fraction < 1 are required")
+        if self.faint_fraction is not None and not (self.dark_fraction < self.faint_fraction < 1):
+            raise InputError(f"DetectorConfig: faint_fraction must lie between dark_fraction and 1 (or be None), got {self.faint_fraction}")
         if self.max_refine_diameter_px is not None and not self.max_refine_diameter_px >= 8.0:
             raise InputError(f"DetectorConfig: max_refine_diameter_px must be >= 8 px or None, got {self.max_refine_diameter_px}")
 
@@ -501,6 +516,9 @@ def _window_half(cand: dict, cfg: DetectorConfig) -> tuple[float, float]:
     return r_in_px, float(max(a_out)) + 0.75 * ring_w + 4.0
 
 
+_MAX_BAND_PIXELS = 8000  # per window, for the intensity fit (a ±6 px band of a 200 px disk)
+
+
 @dataclass
 class _Window:
     """Pixel-stage result of one candidate: the analysed window and the lines of its two edges."""
@@ -516,6 +534,8 @@ class _Window:
     lines: list  # [(rows, cols, qx, qy, nx, ny)] for the inner and the outer edge
     scale: int  # pyramid reduction of ``win`` (1: full resolution)
     full: np.ndarray  # the full-resolution window (float32)
+    levels: tuple  # (dot, ring) medians
+    band: tuple | None  # (qx, qy, value) of the inner-edge band for the intensity fit, or None
 
 
 def _refine_scale(r_in_px: float, cfg: DetectorConfig) -> int:
@@ -612,7 +632,20 @@ def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrin
             qx, qy, nx, ny = du / r_in_px, dv / r_in_px, gu, gv
         lines.append((rows, cols, qx, qy, nx, ny))
     noise = _noise_model(win, rho2, k, dot, ring, s)
-    return _Window(c0, r_in_px, unit, origin, A, win, spread, noise, lines, s, full)
+    band = None
+    if s == 1 and cfg.intensity_fit:
+        # Pixels of a band about the inner edge for the intensity fit (:mod:`.edgefit`): ±(2.5 σ + 2) px
+        # of the coarse disk, inside the middle of the ring.
+        hw = (2.5 * spread / np.sqrt(2.0 * np.pi) + 2.0) / r_in_px
+        lo, hi = max(0.35, 1.0 - hw), min(0.5 * (1.0 + k), 1.0 + hw)
+        idx = np.flatnonzero(((rho2 > lo * lo) & (rho2 < hi * hi)).reshape(-1))
+        if idx.size > _MAX_BAND_PIXELS:  # very big markers: an even subset (σ grows as 1/√pixels)
+            idx = idx[:: -(-idx.size // _MAX_BAND_PIXELS)]
+        rows, cols = np.divmod(idx, nw)
+        du, dv = du_cols[cols], dv_rows[rows]
+        bq = lens.points(du, dv) if A is not None else (du / r_in_px, dv / r_in_px)
+        band = (bq[0], bq[1], win.reshape(-1)[idx].astype(np.float64))
+    return _Window(c0, r_in_px, unit, origin, A, win, spread, noise, lines, s, full, (dot, ring), band)
 
 
 def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None) -> tuple[list, list]:
@@ -654,12 +687,17 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None) -> tup
             elif np.linalg.norm(ce[a] - ce[b]) > 0.05 + 0.02 * k_fit:
                 reason[i] = "not concentric"
     ci, co_ = ce[0::2], ce[1::2]
+    unit = np.array([w.unit for w in wins])
+    origin = np.array([w.origin for w in wins])
+    mode = cfg.bias_correction
+    if mode == "cone" and intr is None:
+        mode = "pole"  # the cone needs a calibrated camera
     L = np.zeros((n, 2, 10))  # d c_n / d (inner params, outer params)
-    if cfg.bias_correction == "pole":
+    if mode in ("pole", "cone"):
         c_n, L, ok_p = pencil_centres_jacobian(fits.params[0::2], fits.params[1::2])
         for i in np.flatnonzero(~ok_p):
             reason[i] = reason[i] or "fit"
-    elif cfg.bias_correction == "r2":
+    elif mode == "r2":
         a2, b2 = axe[0::2, 0] * axe[0::2, 1], axe[1::2, 0] * axe[1::2, 1]
         wi, wo = b2 / (b2 - a2), -a2 / (b2 - a2)
         c_n = wi[:, None] * ci + wo[:, None] * co_
@@ -668,17 +706,15 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None) -> tup
     else:
         c_n = ci
         L[:, :, 3:5] = 0.5 * np.eye(2)
-    # Sensitivities of every line, projected onto the centre: P = L_edge G⁻¹ per fit.
-    P = np.einsum("skj,sji->ski", L.reshape(n, 2, 2, 5).transpose(0, 2, 1, 3).reshape(2 * n, 2, 5), fits.inv)
-    tx_all, ty_all = fits.sensitivity(P)  # the sign of -G⁻¹ does not matter
-    unit = np.array([w.unit for w in wins])
-    origin = np.array([w.origin for w in wins])
-    cov_n = np.zeros((n, 2, 2))
-    for i, w in enumerate(wins):
-        if reason[i] is None:
-            sl = [slice(starts[j], starts[j] + counts[j]) for j in (2 * i, 2 * i + 1)]
-            cov_n[i] = _centre_covariance([(tx_all[:, q], ty_all[:, q]) for q in sl],
-                                          [ln[:2] for ln in w.lines], w.A, w.win, w.noise, w.scale, w.full)
+    cov_n = _edge_covariances(wins, reason, fits, L, starts, counts)
+    if mode == "cone":
+        p_in, cov_in = _inner_edges(wins, fits, reason, cfg)
+        c_n, L, mix = _cone_choice(p_in, origin, unit, c_n, cov_n, reason)
+        refit = np.array([w.band is not None and cfg.intensity_fit for w in wins])
+        if np.any(~refit):
+            L[refit] = 0.0
+            cov_n = _edge_covariances(wins, reason, fits, L, starts, counts)
+        cov_n = np.where(refit[:, None, None], cov_in, cov_n) + mix
     # Back to pixels (all centres, inner and outer ellipse centres in one call).
     pts = origin[:, None] + unit[:, None, None] * np.stack([c_n, ci, co_], axis=1)  # (n, 3, 2)
     if intr is not None:
@@ -702,6 +738,88 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None) -> tup
                             ax_i * scale_px[i], w.spread))
     return found, rej
 
+
+
+def _edge_covariances(wins, reason, fits, L, starts, counts) -> np.ndarray:
+    """Pixel-noise covariances ``(n, 2, 2)`` (fit units) of centres with derivatives ``L`` ``(n, 2, 10)`` w.r.t.
+    the (inner, outer) fit parameters of each window (zero for rejected windows)."""
+    n = len(wins)
+    # Sensitivities of every line, projected onto the centre: P = L_edge G⁻¹ per fit.
+    P = np.einsum("skj,sji->ski", L.reshape(n, 2, 2, 5).transpose(0, 2, 1, 3).reshape(2 * n, 2, 5), fits.inv)
+    tx_all, ty_all = fits.sensitivity(P)  # the sign of -G⁻¹ does not matter
+    cov_n = np.zeros((n, 2, 2))
+    for i, w in enumerate(wins):
+        if reason[i] is None:
+            sl = [slice(starts[j], starts[j] + counts[j]) for j in (2 * i, 2 * i + 1)]
+            cov_n[i] = _centre_covariance([(tx_all[:, q], ty_all[:, q]) for q in sl],
+                                          [ln[:2] for ln in w.lines], w.A, w.win, w.noise, w.scale, w.full)
+    return cov_n
+
+
+def _inner_edges(wins, fits, reason, cfg):
+    """Inner-edge conics for the cone centre: the intensity fit where a band was collected, else the dual conic.
+
+    Returns the dual-conic parameters ``(n, 5)`` and, for the intensity fits, the ellipse-centre
+    covariances ``(n, 2, 2)`` (fit units; zero elsewhere).
+    """
+    n = len(wins)
+    p_in = fits.params[0::2].copy()
+    cov = np.zeros((n, 2, 2))
+    use = [i for i, w in enumerate(wins) if w.band is not None and cfg.intensity_fit and reason[i] is None]
+    if not use:
+        return p_in, cov
+    conic0, ok0 = point_conic_params(p_in[use])
+    bands = [wins[i].band for i in use]
+    seg = np.repeat(np.arange(len(use)), [b[0].size for b in bands])
+    x, y, val = (np.concatenate([b[j] for b in bands]) for j in range(3))
+    noise = np.array([wins[i].noise for i in use])
+    dot = np.array([wins[i].levels[0] for i in use])
+    ring = np.array([wins[i].levels[1] for i in use])
+    sigma = np.array([wins[i].spread / np.sqrt(2.0 * np.pi) / wins[i].r_in_px for i in use])
+    ef = fit_blurred_ellipses(x, y, val, seg, noise, conic0, ring, dot - ring, sigma)
+    ok = ef.ok & ok0
+    dual = ef.dual_params()
+    for j, i in enumerate(use):
+        if ok[j]:
+            p_in[i], cov[i] = dual[j], ef.centre_cov[j]
+        else:
+            reason[i] = "fit"
+    return p_in, cov
+
+
+def _cone_choice(p_in, origin, unit, c_pencil, cov_pencil, reason):
+    """Centres from the inner conic's calibrated cone, the plane solution weighted by the pencil centre.
+
+    Each of the two plane solutions of :func:`.conic.cone_centres` gives a centre
+    ``c_s``; one is exact. The pencil centre ``c_p`` (covariance ``Σ_p``) says
+    which: the weights are the posterior probabilities ``w_s ∝ exp(-½ |c_p - c_s|²_Σp)``
+    and the centre is ``Σ w_s c_s``, whose covariance gains the spread of the two
+    solutions, ``Σ w_s (c_s - c̄)(c_s - c̄)ᵀ``. Where the data cannot tell the
+    solutions apart they are ``2 × bias`` apart at most, so the result stays
+    within the bias of the better one; the noise is that of the inner ellipse.
+
+    Returns
+    -------
+    centres (n, 2), L (n, 2, 10) derivatives w.r.t. the (inner, outer) parameters, mix (n, 2, 2), all fit units.
+    """
+    n = p_in.shape[0]
+    cc, Jc, ok = cone_centres(p_in, origin, unit)
+    for i in np.flatnonzero(~ok):
+        reason[i] = reason[i] or "fit"
+    d = c_pencil[:, None] - cc  # (n, 2, 2)
+    S = cov_pencil + 1e-18 * np.eye(2)
+    m2 = np.einsum("nsi,nij,nsj->ns", d, np.linalg.inv(S), d)
+    m2 -= m2.min(axis=1, keepdims=True)
+    wts = np.exp(-0.5 * m2)
+    wts /= wts.sum(axis=1, keepdims=True)
+    c = np.einsum("ns,nsi->ni", wts, cc)
+    L = np.zeros((n, 2, 10))
+    L[:, :, :5] = np.einsum("ns,nsij->nij", wts, Jc)
+    dc = cc - c[:, None]
+    mix = np.einsum("ns,nsi,nsj->nij", wts, dc, dc)
+    bad = ~ok
+    c[bad], L[bad], mix[bad] = c_pencil[bad], 0.0, 0.0
+    return c, L, mix
 
 def _collect(img, cands, rej, cfg, intr) -> MarkerDetections:
     found, rej2 = _refine_all(img, cands, cfg, intr)
@@ -757,9 +875,17 @@ def detect_markers(image, *, intrinsics: Intrinsics | None = None, config: Detec
         small = img
     bg = _background(small, 32)
     thr = bg * np.float32(config.dark_fraction)
-    mask = (small.astype(np.float32) < thr) if small.dtype != np.float32 else (small < thr)
-    mask = mask.astype(np.uint8)
-    cands, rej = _candidates(mask, float(s), config)
+    small32 = small if small.dtype == np.float32 else small.astype(np.float32)
+    cands, rej = _candidates((small32 < thr).astype(np.uint8), float(s), config)
+    if config.faint_fraction is not None:
+        # A ring that blur keeps above the dark threshold is marker-shaped only at the looser level: too
+        # blurred to measure (its edges overlap), so it is rejected as such instead of silently missed.
+        faint, _ = _candidates((small32 < bg * np.float32(config.faint_fraction)).astype(np.uint8), float(s), config)
+        seen = np.array([c["centre"] for c in cands] + [r[0] for r in rej]).reshape(-1, 2)
+        for c in faint:
+            r = float(np.sqrt(np.prod(c["outer_axes"])))
+            if seen.size == 0 or np.min(np.linalg.norm(seen - c["centre"], axis=1)) > r:
+                rej.append((c["centre"], "blurred"))
     return _collect(img, cands, rej, config, intrinsics)
 
 
@@ -801,8 +927,13 @@ def track_markers(image, predicted_uv, *, search_px: float = 20.0, diameter_px=N
         win = img[y0:y1, x0:x1]
         border = np.concatenate([win[0], win[-1], win[:, 0], win[:, -1]]).astype(np.float32)
         thr = np.float32(config.dark_fraction) * np.float32(np.median(border))
-        mask = (win.astype(np.float32) < thr).astype(np.uint8)
-        cs, rs = _candidates(mask, 1.0, config, offset=(x0, y0))
+        win32 = win.astype(np.float32)
+        cs, rs = _candidates((win32 < thr).astype(np.uint8), 1.0, config, offset=(x0, y0))
+        if not cs and config.faint_fraction is not None:  # a ring blurred above the dark level (detect_markers)
+            thr = np.float32(config.faint_fraction) * np.float32(np.median(border))
+            faint, _ = _candidates((win32 < thr).astype(np.uint8), 1.0, config, offset=(x0, y0))
+            if faint:
+                rs = [(faint[0]["centre"], "blurred")]
         if not cs:
             rej.append((np.array([u, v]), rs[0][1] if rs else "not found"))
             continue
