@@ -119,8 +119,11 @@ def main(argv=None) -> int:
                     det_o += int(ok.sum())
                     false_o += fa
                     pred = tr + rng.normal(0, 2.0, tr.shape)
+                    # the tracker's pose prediction gives the marker normals to a few degrees (here 3° RMS)
+                    pn = np.array([matrix_from_rotvec(rng.normal(0, np.deg2rad(3.0) / np.sqrt(2), 3)) @ m for m in nrm])
                     t0 = time.perf_counter()
-                    rt = track_markers(fr.image, pred, search_px=8.0, diameter_px=fr.truth.diameter_px, intrinsics=intr)
+                    rt = track_markers(fr.image, pred, search_px=8.0, diameter_px=fr.truth.diameter_px, intrinsics=intr,
+                                       normals=pn)
                     t_t += time.perf_counter() - t0
                     e_t.append(match(rt.uv, tr, 0.5 * size)[0])
                     img8 = (fr.image >> 4).astype(np.uint8)
@@ -139,7 +142,8 @@ def main(argv=None) -> int:
                 print(f"{size:>5} {tilt:>4} {focus:>8} | {ro:9.4f} {det_o:>3}/{vis:<2} {false_o:>5} {1e3 * t_o / frames:9.1f} "
                       f"{1e3 * t_t / frames:10.1f} | {rb:9.4f} {det_b:>3}/{vis:<2} {false_b:>5} {1e3 * t_b / frames:7.0f} | "
                       f"{rb / ro if ro > 0 else float('nan'):9.1f} | {rs}")
-                summary.append((size, tilt, focus, ro, rb, det_o, det_b, vis, false_o, false_b, t_o / frames, t_t / frames, blur))
+                summary.append((size, tilt, focus, ro, rb, det_o, det_b, vis, false_o, false_b, t_o / frames, t_t / frames, blur,
+                                rms(np.concatenate(e_t))))
     # Perspective bias: noise-free, plain background, 45° tilt, with and without the pencil-pole correction.
     print()
     print("# perspective bias at 45 deg tilt: noise-free frames, plain background (no texture, no highlights), sharp")
@@ -171,6 +175,8 @@ def main(argv=None) -> int:
     per_size = ", ".join(f"{sz} px {1e3 * np.median([s[11] for s in summary if s[0] == sz]):.1f} ms" for sz in SIZES_PX)
     print(f"tracking time (20 markers) median per marker size: {per_size}")
     print(f"false detections: ours {sum(s[8] for s in summary)}, blob {sum(s[9] for s in summary)}")
+    print("tracking mode with predicted normals (3 deg RMS), centre rms px: "
+          + ", ".join(f"{s[0]}/{s[1]}/{s[2]} {s[13]:.4f}" for s in summary if np.isfinite(s[13])))
     return 0
 
 

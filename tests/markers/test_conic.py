@@ -144,10 +144,12 @@ def test_cone_gives_the_true_normal_and_centre_as_one_of_two(tilt):
         assert min(np.linalg.norm(normals[s] - n_cam) for s in range(2)) < 1e-6  # √(λ1 - λ2): ill-conditioned face-on
         origin = c[:2] / c[2] + rng.normal(0, 0.3 * r, 2)
         unit = r / c[2]
-        cc, J, ok = cone_centres(_fit_params(C, origin, unit)[None], origin[None], np.array([unit]))
+        cc, J, ok, nn = cone_centres(_fit_params(C, origin, unit)[None], origin[None], np.array([unit]))
         truth_q = (c[:2] / c[2] - origin) / unit
         err = np.linalg.norm(cc[0] - truth_q, axis=1)
         assert ok[0] and err.min() < 1e-8
+        # the exact centre belongs to the true normal
+        assert np.linalg.norm(nn[0, np.argmin(err)] - n_cam) < 1e-6 or tilt == 0.0
         # The other solution is off by about twice the ellipse-centre bias (zero for a frontal view).
         e, _ = ellipse_centres(c[None], n[None], [r])
         bias_q = np.linalg.norm(e[0] - c[:2] / c[2]) / unit
@@ -162,7 +164,7 @@ def test_cone_centre_jacobian_matches_differences():
     r = 0.005
     origin, unit = c[:2] / c[2], r / c[2]
     p = _fit_params(_image_conic(c, n, r), origin, unit)
-    cc, J, ok = cone_centres(p[None], origin[None], np.array([unit]))
+    cc, J, ok, _ = cone_centres(p[None], origin[None], np.array([unit]))
     for j in range(5):
         h = 1e-6
         dp = np.zeros(5)

@@ -7,6 +7,7 @@ from finepose.camera import Detections
 from finepose.camera.model import project_normalized
 from finepose.camera.simulate import ellipse_centres
 from finepose.errors import InputError, ShapeError
+from finepose.geometry import matrix_from_rotvec
 from finepose.markers.detect import DetectorConfig, detect_markers, detections_from_results, track_markers
 from finepose.markers.render import SceneModel, expose, render_frame
 
@@ -163,3 +164,28 @@ def test_default_centre_noise_matches_the_reported_covariance_with_intrinsics():
     e_ell, _ = ellipse_centres(P, n, D / 2)
     bias = np.linalg.norm(project_normalized(intr, e_ell)[0] - fr.truth.uv[0])
     assert np.linalg.norm(est.mean(axis=0) - fr.truth.uv[0]) < 3 * emp.max() / np.sqrt(60) + bias
+
+
+def test_predicted_normals_pick_the_plane_solution_in_tracking_mode():
+    """40 px, 45°, defocused, textured: the pencil cannot always tell the two plane solutions apart
+    (they are 2 × 0.007 px apart); a predicted normal 3° off can. Tracking with it is unbiased."""
+    intr = crop_camera(1500.0, size=700)
+    rng = np.random.default_rng(40)
+    uv = np.array([[130.0 + 145 * i, 130.0 + 145 * j] for i in range(4) for j in range(4)]) + rng.uniform(-8, 8, (16, 2))
+    e_with, e_without, sig = [], [], []
+    for s in range(3):
+        P, n, D = markers_at(intr, uv, 40.0, 45.0, dz=0.04, rng=50 + s)
+        fr = render_frame(intr, P, n, D, rng=60 + s, optics=OPTICS)
+        pred = fr.truth.uv + rng.normal(0, 1.5, fr.truth.uv.shape)
+        off = np.array([matrix_from_rotvec(rng.normal(0, np.deg2rad(3.0) / np.sqrt(2), 3)) @ m for m in n])
+        a = track_markers(fr.image, pred, search_px=5.0, diameter_px=40.0, intrinsics=intr, normals=off)
+        b = track_markers(fr.image, pred, search_px=5.0, diameter_px=40.0, intrinsics=intr)
+        assert len(a) == len(b) == 16
+        e_with.append(a.uv - fr.truth.uv), e_without.append(b.uv - fr.truth.uv), sig.append(a.sigma_px)
+    rw, ro = (np.sqrt(np.mean(np.concatenate(e) ** 2)) for e in (e_with, e_without))
+    assert rw < 0.004 and rw < ro, (rw, ro)
+    # reported σ consistent with the error: conservative here (measured 0.65), because the χ² of the Gaussian
+    # edge model on the pill-box defocus inflates it; never optimistic beyond the 48-sample scatter
+    assert 0.5 < rw / np.sqrt(np.mean(np.concatenate(sig) ** 2)) < 1.25
+    with pytest.raises(ShapeError, match="normals"):
+        track_markers(fr.image, pred, diameter_px=40.0, intrinsics=intr, normals=np.zeros((3, 3)))

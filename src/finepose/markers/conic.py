@@ -45,9 +45,12 @@ __all__ = [
     "ellipses_from_conics",
     "pencil_centre",
     "pencil_centre_jacobian",
+    "pencil_centres",
     "pencil_centres_jacobian",
     "r2_extrapolated_centre",
     "solve_dual_conics",
+    "cone_centres",
+    "cone_normals",
 ]
 
 
@@ -382,17 +385,15 @@ class DualConicBatch:
     def sensitivity(self, P) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`DualConicSolution.sensitivity` of every line with the projection ``P[seg]`` ``(S, k, 5)`` -> ``(k, N)`` twice."""
         x, y, nx, ny, w, gn, l1, l2, l3, m, e = self.lines
-        p = self.params[self.seg].T  # (5, N)
-        Ps = np.asarray(P, dtype=np.float64)[self.seg]  # (N, k, 5)
+        counts = np.bincount(self.seg, minlength=self.params.shape[0])  # lines are sorted by fit
+        p = np.repeat(self.params.T, counts, axis=1)  # (5, N)
+        Ps = np.repeat(np.asarray(P, dtype=np.float64).transpose(1, 2, 0), counts, axis=2)  # (k, 5, N)
         de, dm = _line_derivatives(x, y, l1, l2, l3, m, p)
-        Pm = np.einsum("nkj,jn->kn", Ps, m)
-        Pdm = np.einsum("nkj,jn->kn", Ps, dm)
+        Pm = np.einsum("kjn,jn->kn", Ps, m)
+        Pdm = np.einsum("kjn,jn->kn", Ps, dm)
         R = (Pm * de + Pdm * e) * (w / gn)
         me2 = Pm * (2.0 * e)
         return R * (-l2) + me2 * nx, R * l1 + me2 * ny
-
-
-_PAIRS = [(i, j) for i in range(5) for j in range(i, 5)]
 
 
 def solve_dual_conics(x, y, nx, ny, w, starts) -> DualConicBatch:
@@ -417,25 +418,23 @@ def solve_dual_conics(x, y, nx, ny, w, starts) -> DualConicBatch:
     gn = np.sqrt(nx * nx + ny * ny)
     l1, l2 = nx / gn, ny / gn
     l3 = -(l1 * x + l2 * y)
-    m = np.empty((5, N))
+    mb = np.empty((6, N))  # design rows m (5) and right-hand side b of every line
+    m = mb[:5]
     np.multiply(l1, l1, out=m[0])
     np.multiply(l1, l2, out=m[1])
     np.multiply(l2, l2, out=m[2])
     np.multiply(l1, l3, out=m[3])
     np.multiply(l2, l3, out=m[4])
-    b = -(l3 * l3)  # Eq. (9): m·p = b for a line tangent to the conic
+    np.multiply(l3, l3, out=mb[5])
+    b = np.negative(mb[5], out=mb[5])  # Eq. (9): m·p = b for a line tangent to the conic
     mw = m * w
     ok = counts >= 6
-    st = np.minimum(starts, max(N - 1, 0))  # reduceat needs valid indices; empty fits are flagged anyway
-    prods = np.empty((len(_PAIRS) + 5, N))
-    for r, (i, j) in enumerate(_PAIRS):
-        np.multiply(mw[i], m[j], out=prods[r])
-    np.multiply(mw, b, out=prods[len(_PAIRS):])
-    sums = np.add.reduceat(prods, st, axis=1) if N else np.zeros((prods.shape[0], S))
-    G = np.empty((S, 5, 5))
-    for r, (i, j) in enumerate(_PAIRS):
-        G[:, i, j] = G[:, j, i] = sums[r]
-    rhs = sums[len(_PAIRS):].T  # (S, 5)
+    # Normal equations [G | rhs] = Σ w m [mᵀ | b] per fit: one small sum of products per fit (no BLAS threads).
+    sums = np.empty((S, 5, 6))
+    for f, (i0, i1) in enumerate(zip(starts, starts + counts)):
+        np.einsum("in,jn->ij", mw[:, i0:i1], mb[:, i0:i1], out=sums[f])
+    G = np.ascontiguousarray(sums[:, :, :5])
+    rhs = sums[:, :, 5]  # (S, 5)
     G[~ok] = np.eye(5)
     det = np.linalg.det(G)
     scale = np.prod(np.diagonal(G, axis1=1, axis2=2), axis=1)
@@ -445,7 +444,7 @@ def solve_dual_conics(x, y, nx, ny, w, starts) -> DualConicBatch:
     p = np.einsum("sij,sj->si", inv, rhs)
     ok &= np.all(np.isfinite(p), axis=1)
     p[~ok] = 0.0
-    e = np.sum(p[seg].T * m, axis=0) - b  # algebraic residual lᵀ C* l
+    e = np.sum(np.repeat(p.T, counts, axis=1) * m, axis=0) - b  # algebraic residual lᵀ C* l
     F = np.empty((S, 3, 3))
     F[:, 0, 0], F[:, 1, 1], F[:, 2, 2] = p[:, 0], p[:, 2], 1.0
     F[:, 0, 1] = F[:, 1, 0] = p[:, 1] / 2
@@ -544,6 +543,17 @@ def pencil_centres_jacobian(p1, p2, *, step: float = 1e-7) -> tuple[np.ndarray, 
     return c[:, 0], J, ok
 
 
+def pencil_centres(p1, p2) -> tuple[np.ndarray, np.ndarray]:
+    """Batched :func:`pencil_centre` of dual-conic parameter vectors ``(k, 5)`` twice -> ``(k, 2)`` and ok ``(k,)``."""
+    F1 = _dual_from_params_batch(np.asarray(p1, dtype=np.float64))
+    F2 = _dual_from_params_batch(np.asarray(p2, dtype=np.float64))
+    good = (np.abs(np.linalg.det(F1)) > 1e-300) & (np.abs(np.linalg.det(F2)) > 1e-300)
+    F1[~good] = F2[~good] = np.eye(3)
+    v = _pencil_centres(np.linalg.inv(F1), np.linalg.inv(F2))
+    ok = good & np.all(np.isfinite(v), axis=-1)
+    return v[:, :2] / np.where(ok, v[:, 2], 1.0)[:, None], ok
+
+
 def r2_extrapolated_centre(c1, c2, r1, r2) -> np.ndarray:
     """Linear extrapolation of two ellipse centres to zero radius in ``r²``.
 
@@ -619,7 +629,7 @@ def cone_normals(C_ray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _cone_centres(p: np.ndarray, origin: np.ndarray, unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Core of :func:`cone_centres` without derivatives: ``(..., 5)`` -> ``(..., 2, 2)`` centres, ``(...)`` ok."""
+    """Core of :func:`cone_centres` without derivatives: ``(..., 5)`` -> centres ``(..., 2, 2)``, ok ``(...)``, normals ``(..., 2, 3)``."""
     F = _dual_from_params_batch(p)
     ok = np.abs(np.linalg.det(F)) > 1e-300
     F = np.where(ok[..., None, None], F, np.eye(3))
@@ -638,7 +648,7 @@ def _cone_centres(p: np.ndarray, origin: np.ndarray, unit: np.ndarray) -> tuple[
     h = np.einsum("...ij,...kj->...ki", F, lq)
     good = ok & ok_n & np.all(np.abs(h[..., 2]) > 1e-300, axis=-1)
     c = h[..., :2] / np.where(good[..., None], h[..., 2], 1.0)[..., None]
-    return c, good
+    return c, good, n
 
 
 def cone_centres(p, origin, unit, *, step: float = 1e-7) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -670,6 +680,8 @@ def cone_centres(p, origin, unit, *, step: float = 1e-7) -> tuple[np.ndarray, np
         Derivatives of each centre with respect to ``p``.
     ok : (k,) bool
         False where the conic is singular or not an ellipse's cone.
+    normals : (k, 2, 3) float
+        The plane normal of each solution (camera frame, facing the camera).
     """
     p = np.asarray(p, dtype=np.float64)
     origin = np.asarray(origin, dtype=np.float64)
@@ -679,10 +691,10 @@ def cone_centres(p, origin, unit, *, step: float = 1e-7) -> tuple[np.ndarray, np
     Q = np.repeat(p[:, None], 11, axis=1)  # (k, 11, 5): p, p + h e_j, p - h e_j
     Q[:, 1:6][:, np.arange(5), np.arange(5)] += h
     Q[:, 6:][:, np.arange(5), np.arange(5)] -= h
-    c, good = _cone_centres(Q, np.repeat(origin[:, None], 11, axis=1), np.repeat(unit[:, None], 11, axis=1))
+    c, good, nrm = _cone_centres(Q, np.repeat(origin[:, None], 11, axis=1), np.repeat(unit[:, None], 11, axis=1))
     # keep each branch matched across the perturbed evaluations (nearest to the unperturbed centre)
     c0 = c[:, :1]
     swap = np.sum((c[..., 0, :] - c0[..., 0, :]) ** 2, -1) > np.sum((c[..., 1, :] - c0[..., 0, :]) ** 2, -1)
     c = np.where(swap[..., None, None], c[..., ::-1, :], c)
     J = (c[:, 1:6] - c[:, 6:]) / (2 * h[:, :, None, None])  # (k, 5, 2, 2)
-    return c[:, 0], np.transpose(J, (0, 2, 3, 1)), np.all(good, axis=1)
+    return c[:, 0], np.transpose(J, (0, 2, 3, 1)), np.all(good, axis=1), nrm[:, 0]

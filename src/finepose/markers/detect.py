@@ -16,24 +16,35 @@ Full-frame search (:func:`detect_markers`):
    (Ouellet & Hébert 2009; :mod:`.conic`). With ``intrinsics`` the edge pixels and
    their normals are first mapped to undistorted normalised coordinates, where
    the edges are exact conics.
-3. *Perspective-bias correction.* The image of the true centre is the pole of
-   the vanishing line of the pencil of the two conics
-   (:func:`.conic.pencil_centre`), not the centre of either ellipse. With
-   intrinsics the corrected centre is distorted back to pixels.
-4. *Covariance* of the centre, propagated to first order from the pixel noise
-   (its variance estimated in the window itself, linear in the signal as shot
-   noise is) through the Scharr gradients, the weighted least squares of both
-   fits jointly, the pole (finite-difference Jacobian) and the lens. Checked by Monte Carlo in
-   tests/markers/test_detect.py.
-5. *Rejections* carry a reason: ``border`` (window cut by the image border),
+3. *Intensity fit of the inner edge* (:mod:`.edgefit`): the pixel values of a band
+   about the inner edge are fitted with a Gaussian-blurred ellipse by weighted
+   Gauss-Newton from the dual conic; near the Cramér-Rao bound also on defocused
+   edges, where the gradient fit loses ~2×.
+4. *Perspective-bias correction.* The image of the true centre is the pole of the
+   plane's vanishing line, not the centre of either ellipse. Default (``"cone"``,
+   with ``intrinsics``): the inner conic's cone of rays gives the plane normal up to
+   two solutions (:func:`.conic.cone_centres`), one of which holds the exact centre;
+   the pencil of the two conics (:func:`.conic.pencil_centre`) — or, in tracking
+   mode, a predicted normal — weighs them (:func:`_cone_choice`). The centre then
+   carries the inner edge's noise only, not the texture-prone outer edge's.
+   ``"pole"``: the pencil centre itself. With intrinsics the corrected centre is
+   distorted back to pixels.
+5. *Covariance*: the intensity fit's ``(Jᵀ W J)⁻¹`` plus the spread of the two
+   solutions; for the gradient fits, propagated to first order from the pixel
+   noise (its variance estimated in the window itself, linear in the signal as
+   shot noise is) through the Scharr gradients, the weighted least squares of both
+   fits jointly, the pole (finite-difference Jacobian) and the lens. Checked by
+   Monte Carlo in tests/markers/test_detect.py.
+6. *Rejections* carry a reason: ``border`` (window cut by the image border),
    ``merged`` (several holes or a non-elliptic dark region), ``blurred`` (edge
-   spread too wide for the ring), ``no inner disk``, ``ratio``,
+   spread too wide for the ring, or a ring found only at the looser
+   ``faint_fraction`` threshold), ``no inner disk``, ``ratio``,
    ``not concentric``, ``fit``.
 
 Tracking mode (:func:`track_markers`) skips step 1: it thresholds small windows
 around predicted positions.
 
-Steps 2-4 run per window only for the pixel work; the fits, checks, poles and the
+Steps 2-5 run per window only for the pixel work; the fits, checks, poles and the
 mapping back to pixels are batched over all windows of an image. Large markers can
 be refined on a Gaussian-pyramid reduction of their window
 (``DetectorConfig.max_refine_diameter_px``, off by default).
@@ -421,7 +432,8 @@ def _centre_covariance(sens, edges, A, win, noise, scale=1, full=None) -> np.nda
     var = np.float32(a) + np.float32(b) * np.maximum(win[r0:r1, c0:c1], np.float32(0.0))
     i0, i1 = infl[..., 0].reshape(-1), infl[..., 1].reshape(-1)
     vi0, vi1 = (var.reshape(-1) * i0).astype(np.float64), (var.reshape(-1) * i1).astype(np.float64)
-    c00, c01, c11 = float(vi0 @ i0), float(vi0 @ i1), float(vi1 @ i1)
+    # einsum, not ``@``: OpenBLAS would start a helper thread for long float64 dot products
+    c00, c01, c11 = (float(np.einsum("i,i->", a_, b_)) for a_, b_ in ((vi0, i0), (vi0, i1), (vi1, i1)))
     return np.array([[c00, c01], [c01, c11]])
 
 
@@ -516,6 +528,7 @@ def _window_half(cand: dict, cfg: DetectorConfig) -> tuple[float, float]:
     return r_in_px, float(max(a_out)) + 0.75 * ring_w + 4.0
 
 
+_NORMAL_PRIOR_SIGMA_RAD = np.deg2rad(10.0)  # predicted marker normals: a pose known to a few degrees
 _MAX_BAND_PIXELS = 8000  # per window, for the intensity fit (a ±6 px band of a 200 px disk)
 
 
@@ -534,8 +547,8 @@ class _Window:
     lines: list  # [(rows, cols, qx, qy, nx, ny)] for the inner and the outer edge
     scale: int  # pyramid reduction of ``win`` (1: full resolution)
     full: np.ndarray  # the full-resolution window (float32)
-    levels: tuple  # (dot, ring) medians
-    band: tuple | None  # (qx, qy, value) of the inner-edge band for the intensity fit, or None
+    levels: tuple  # (dot, ring, background) medians
+    bands: list | None  # [(qx, qy, value)] of the inner-edge band for the intensity fit, or None
 
 
 def _refine_scale(r_in_px: float, cfg: DetectorConfig) -> int:
@@ -632,35 +645,41 @@ def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrin
             qx, qy, nx, ny = du / r_in_px, dv / r_in_px, gu, gv
         lines.append((rows, cols, qx, qy, nx, ny))
     noise = _noise_model(win, rho2, k, dot, ring, s)
-    band = None
+    bands = None
     if s == 1 and cfg.intensity_fit:
-        # Pixels of a band about the inner edge for the intensity fit (:mod:`.edgefit`): ±(2.5 σ + 2) px
-        # of the coarse disk, inside the middle of the ring.
+        # Pixels of a band of ±(2.5 σ + 2) px about the inner edge for the intensity fit (:mod:`.edgefit`),
+        # inside the middle of the ring. (The outer edge borders the textured metal: fitted by intensity
+        # its reflectance slopes move the edge more than they move the gradient fit, so it keeps that.)
         hw = (2.5 * spread / np.sqrt(2.0 * np.pi) + 2.0) / r_in_px
-        lo, hi = max(0.35, 1.0 - hw), min(0.5 * (1.0 + k), 1.0 + hw)
-        idx = np.flatnonzero(((rho2 > lo * lo) & (rho2 < hi * hi)).reshape(-1))
-        if idx.size > _MAX_BAND_PIXELS:  # very big markers: an even subset (σ grows as 1/√pixels)
-            idx = idx[:: -(-idx.size // _MAX_BAND_PIXELS)]
-        rows, cols = np.divmod(idx, nw)
-        du, dv = du_cols[cols], dv_rows[rows]
-        bq = lens.points(du, dv) if A is not None else (du / r_in_px, dv / r_in_px)
-        band = (bq[0], bq[1], win.reshape(-1)[idx].astype(np.float64))
-    return _Window(c0, r_in_px, unit, origin, A, win, spread, noise, lines, s, full, (dot, ring), band)
+        m = 0.5 * (1.0 + k)
+        bands = []
+        for lo, hi in ((max(0.35, 1.0 - hw), min(m, 1.0 + hw)),):
+            idx = np.flatnonzero(((rho2 > lo * lo) & (rho2 < hi * hi)).reshape(-1))
+            if idx.size > _MAX_BAND_PIXELS:  # very big markers: an even subset (σ grows as 1/√pixels)
+                idx = idx[:: -(-idx.size // _MAX_BAND_PIXELS)]
+            rows, cols = np.divmod(idx, nw)
+            du, dv = du_cols[cols], dv_rows[rows]
+            bq = lens.points(du, dv) if A is not None else (du / r_in_px, dv / r_in_px)
+            bands.append((bq[0], bq[1], win.reshape(-1)[idx].astype(np.float64)))
+    return _Window(c0, r_in_px, unit, origin, A, win, spread, noise, lines, s, full, (dot, ring, bg), bands)
 
 
-def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None) -> tuple[list, list]:
+def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normals=None) -> tuple[list, list]:
     """Sub-pixel ellipses, bias-corrected centres and covariances of candidates -> (found, [(uv, reason)]).
 
     The pixel stage runs per window (:func:`_window_edges`); the fits, ellipse checks, poles and the
-    mapping back to pixels run once for all windows (batched arrays).
+    mapping back to pixels run once for all windows (batched arrays). ``normals`` ``(len(cands), 3)``:
+    predicted plane normals in the camera frame (NaN rows: none), the prior of :func:`_cone_choice`.
     """
     lenses = _LensPatch.for_candidates(intr, cands, cfg) if intr is not None else [None] * len(cands)
-    wins, rej = [], []
-    for cand, lens in zip(cands, lenses):
+    wins, rej, kept = [], [], []
+    for j, (cand, lens) in enumerate(zip(cands, lenses)):
         try:
             wins.append(_window_edges(img, cand, cfg, intr, lens))
+            kept.append(j)
         except _Reject as r:
             rej.append((cand["centre"], r.reason))
+    prior = None if normals is None else (np.asarray(normals, dtype=np.float64)[kept], _NORMAL_PRIOR_SIGMA_RAD)
     if not wins:
         return [], rej
     n = len(wins)
@@ -692,29 +711,11 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None) -> tup
     mode = cfg.bias_correction
     if mode == "cone" and intr is None:
         mode = "pole"  # the cone needs a calibrated camera
-    L = np.zeros((n, 2, 10))  # d c_n / d (inner params, outer params)
-    if mode in ("pole", "cone"):
-        c_n, L, ok_p = pencil_centres_jacobian(fits.params[0::2], fits.params[1::2])
-        for i in np.flatnonzero(~ok_p):
-            reason[i] = reason[i] or "fit"
-    elif mode == "r2":
-        a2, b2 = axe[0::2, 0] * axe[0::2, 1], axe[1::2, 0] * axe[1::2, 1]
-        wi, wo = b2 / (b2 - a2), -a2 / (b2 - a2)
-        c_n = wi[:, None] * ci + wo[:, None] * co_
-        L[:, :, 3:5] = 0.5 * wi[:, None, None] * np.eye(2)  # ellipse centre = (p_4, p_5) / 2
-        L[:, :, 8:10] = 0.5 * wo[:, None, None] * np.eye(2)
-    else:
-        c_n = ci
-        L[:, :, 3:5] = 0.5 * np.eye(2)
-    cov_n = _edge_covariances(wins, reason, fits, L, starts, counts)
     if mode == "cone":
-        p_in, cov_in = _inner_edges(wins, fits, reason, cfg)
-        c_n, L, mix = _cone_choice(p_in, origin, unit, c_n, cov_n, reason)
-        refit = np.array([w.band is not None and cfg.intensity_fit for w in wins])
-        if np.any(~refit):
-            L[refit] = 0.0
-            cov_n = _edge_covariances(wins, reason, fits, L, starts, counts)
-        cov_n = np.where(refit[:, None, None], cov_in, cov_n) + mix
+        c_n, cov_n = _cone_centres(wins, fits, reason, cfg, origin, unit, starts, counts, prior)
+    else:
+        c_n, L = _centres_and_derivatives(mode, fits, axe, ci, co_, reason)
+        cov_n = _edge_covariances(wins, reason, fits, L, starts, counts)
     # Back to pixels (all centres, inner and outer ellipse centres in one call).
     pts = origin[:, None] + unit[:, None, None] * np.stack([c_n, ci, co_], axis=1)  # (n, 3, 2)
     if intr is not None:
@@ -756,38 +757,81 @@ def _edge_covariances(wins, reason, fits, L, starts, counts) -> np.ndarray:
     return cov_n
 
 
-def _inner_edges(wins, fits, reason, cfg):
-    """Inner-edge conics for the cone centre: the intensity fit where a band was collected, else the dual conic.
+def _centres_and_derivatives(mode, fits, axe, ci, co_, reason):
+    """Centres ``(n, 2)`` of the ``"pole"``, ``"r2"`` and ``"none"`` modes and their derivatives ``L``
+    ``(n, 2, 10)`` w.r.t. the (inner, outer) dual-conic parameters of each window (fit units)."""
+    n = ci.shape[0]
+    L = np.zeros((n, 2, 10))
+    if mode == "pole":
+        c_n, L, ok_p = pencil_centres_jacobian(fits.params[0::2], fits.params[1::2])
+        for i in np.flatnonzero(~ok_p):
+            reason[i] = reason[i] or "fit"
+    elif mode == "r2":
+        a2, b2 = axe[0::2, 0] * axe[0::2, 1], axe[1::2, 0] * axe[1::2, 1]
+        wi, wo = b2 / (b2 - a2), -a2 / (b2 - a2)
+        c_n = wi[:, None] * ci + wo[:, None] * co_
+        L[:, :, 3:5] = 0.5 * wi[:, None, None] * np.eye(2)  # ellipse centre = (p_4, p_5) / 2
+        L[:, :, 8:10] = 0.5 * wo[:, None, None] * np.eye(2)
+    else:
+        c_n = ci
+        L[:, :, 3:5] = 0.5 * np.eye(2)
+    return c_n, L
 
-    Returns the dual-conic parameters ``(n, 5)`` and, for the intensity fits, the ellipse-centre
-    covariances ``(n, 2, 2)`` (fit units; zero elsewhere).
+
+def _intensity_fits(wins, fits, reason, cfg):
+    """The inner edge of every window with a band, refitted by :func:`.edgefit.fit_blurred_ellipses`.
+
+    Returns dual-conic parameters ``(n, 5)`` of the inner edges (the gradient fit where there was no
+    intensity fit), their ellipse-centre covariances ``(n, 2, 2)`` (fit units; zero where not
+    refitted) and ``(n,)`` whether the window was refitted. A failed fit rejects the window (``"fit"``).
     """
     n = len(wins)
-    p_in = fits.params[0::2].copy()
+    p = fits.params[0::2].copy()
     cov = np.zeros((n, 2, 2))
-    use = [i for i, w in enumerate(wins) if w.band is not None and cfg.intensity_fit and reason[i] is None]
+    done = np.zeros(n, bool)
+    use = [i for i, w in enumerate(wins) if w.bands is not None and reason[i] is None]
     if not use:
-        return p_in, cov
-    conic0, ok0 = point_conic_params(p_in[use])
-    bands = [wins[i].band for i in use]
+        return p, cov, done
+    conic0, ok0 = point_conic_params(p[use])
+    bands = [wins[i].bands[0] for i in use]
     seg = np.repeat(np.arange(len(use)), [b[0].size for b in bands])
     x, y, val = (np.concatenate([b[j] for b in bands]) for j in range(3))
     noise = np.array([wins[i].noise for i in use])
-    dot = np.array([wins[i].levels[0] for i in use])
-    ring = np.array([wins[i].levels[1] for i in use])
+    dot, ring = (np.array([wins[i].levels[j] for i in use]) for j in (0, 1))
     sigma = np.array([wins[i].spread / np.sqrt(2.0 * np.pi) / wins[i].r_in_px for i in use])
     ef = fit_blurred_ellipses(x, y, val, seg, noise, conic0, ring, dot - ring, sigma)
     ok = ef.ok & ok0
     dual = ef.dual_params()
     for j, i in enumerate(use):
         if ok[j]:
-            p_in[i], cov[i] = dual[j], ef.centre_cov[j]
+            p[i], cov[i], done[i] = dual[j], ef.centre_cov[j], True
         else:
             reason[i] = "fit"
-    return p_in, cov
+    return p, cov, done
 
 
-def _cone_choice(p_in, origin, unit, c_pencil, cov_pencil, reason):
+def _cone_centres(wins, fits, reason, cfg, origin, unit, starts, counts, prior):
+    """Default centres (``bias_correction="cone"``): the inner cone's solutions weighted by the pencil.
+
+    The inner conic is the intensity fit where there is one (:func:`_intensity_fits`), else the
+    gradient fit. The pencil of the two gradient fits, with its pixel-noise covariance
+    (:func:`_edge_covariances`), weighs the solutions (:func:`_cone_choice`). The centre's covariance
+    is the intensity fit's own, or the propagated one of the gradient fit, plus the solution spread.
+    Returns centres ``(n, 2)`` and covariances ``(n, 2, 2)``, fit units.
+    """
+    p_in, cov_in, done = _intensity_fits(wins, fits, reason, cfg)
+    c_p, L_p, ok_p = pencil_centres_jacobian(fits.params[0::2], fits.params[1::2])
+    for i in np.flatnonzero(~ok_p):
+        reason[i] = reason[i] or "fit"
+    cov_p = _edge_covariances(wins, reason, fits, L_p, starts, counts)
+    c_n, L, mix = _cone_choice(p_in, origin, unit, c_p, cov_p, reason, prior)
+    if not np.all(done):
+        rest = [r if not d else "skip" for r, d in zip(reason, done)]  # windows left to the gradient fits
+        cov_in = np.where(done[:, None, None], cov_in, _edge_covariances(wins, rest, fits, L, starts, counts))
+    return c_n, cov_in + mix
+
+
+def _cone_choice(p_in, origin, unit, c_pencil, cov_pencil, reason, prior=None):
     """Centres from the inner conic's calibrated cone, the plane solution weighted by the pencil centre.
 
     Each of the two plane solutions of :func:`.conic.cone_centres` gives a centre
@@ -798,17 +842,26 @@ def _cone_choice(p_in, origin, unit, c_pencil, cov_pencil, reason):
     solutions apart they are ``2 × bias`` apart at most, so the result stays
     within the bias of the better one; the noise is that of the inner ellipse.
 
+    ``prior`` ``(normals (n, 3) camera frame or NaN rows, σ rad)``: predicted plane normals (the
+    tracker knows the sample's pose); each solution's weight gains ``exp(-½ (angle to the prior / σ)²)``.
+    At a 45° tilt the two solutions' normals are ~90° apart, so even a rough prior decides.
+
     Returns
     -------
     centres (n, 2), L (n, 2, 10) derivatives w.r.t. the (inner, outer) parameters, mix (n, 2, 2), all fit units.
     """
     n = p_in.shape[0]
-    cc, Jc, ok = cone_centres(p_in, origin, unit)
+    cc, Jc, ok, nrm = cone_centres(p_in, origin, unit)
     for i in np.flatnonzero(~ok):
         reason[i] = reason[i] or "fit"
     d = c_pencil[:, None] - cc  # (n, 2, 2)
     S = cov_pencil + 1e-18 * np.eye(2)
     m2 = np.einsum("nsi,nij,nsj->ns", d, np.linalg.inv(S), d)
+    if prior is not None:
+        pn, sig = prior
+        pn = pn / np.linalg.norm(pn, axis=1, keepdims=True)
+        ang = np.arccos(np.clip(np.einsum("nsi,ni->ns", nrm, pn), -1.0, 1.0))
+        m2 = m2 + np.where(np.isfinite(ang), (ang / sig) ** 2, 0.0)
     m2 -= m2.min(axis=1, keepdims=True)
     wts = np.exp(-0.5 * m2)
     wts /= wts.sum(axis=1, keepdims=True)
@@ -821,16 +874,18 @@ def _cone_choice(p_in, origin, unit, c_pencil, cov_pencil, reason):
     c[bad], L[bad], mix[bad] = c_pencil[bad], 0.0, 0.0
     return c, L, mix
 
-def _collect(img, cands, rej, cfg, intr) -> MarkerDetections:
-    found, rej2 = _refine_all(img, cands, cfg, intr)
+def _collect(img, cands, rej, cfg, intr, normals=None) -> MarkerDetections:
+    found, rej2 = _refine_all(img, cands, cfg, intr, normals)
     rej_uv = [r[0] for r in rej] + [r[0] for r in rej2]
     rej_why = [r[1] for r in rej] + [r[1] for r in rej2]
-    # Two detections of one marker (from two thresholds or windows) -> keep one.
-    keep = []
-    for f in found:
-        if any(np.linalg.norm(f.uv - g.uv) < 0.5 * min(f.radius, g.radius) for g in keep):
-            continue
-        keep.append(f)
+    # Two detections of one marker (from two thresholds or windows) -> keep the first.
+    uv = np.array([f.uv for f in found]).reshape(-1, 2)
+    radius = np.array([f.radius for f in found])
+    close = np.hypot(*(uv[:, None] - uv[None]).transpose(2, 0, 1)) < 0.5 * np.minimum(radius[:, None], radius[None])
+    kept = np.zeros(len(found), dtype=bool)
+    for i in range(len(found)):
+        kept[i] = not np.any(close[i] & kept)
+    keep = [f for f, k in zip(found, kept) if k]
     n = len(keep)
     return MarkerDetections(
         uv=np.array([f.uv for f in keep]).reshape(n, 2),
@@ -890,7 +945,8 @@ def detect_markers(image, *, intrinsics: Intrinsics | None = None, config: Detec
 
 
 def track_markers(image, predicted_uv, *, search_px: float = 20.0, diameter_px=None,
-                  intrinsics: Intrinsics | None = None, config: DetectorConfig = DetectorConfig()) -> MarkerDetections:
+                  intrinsics: Intrinsics | None = None, normals=None,
+                  config: DetectorConfig = DetectorConfig()) -> MarkerDetections:
     """Tracking mode: look for one marker near each predicted position only.
 
     Parameters
@@ -903,6 +959,10 @@ def track_markers(image, predicted_uv, *, search_px: float = 20.0, diameter_px=N
     diameter_px : float or (n,) float, optional
         Expected inner-disk diameters, px (sets the window; default ``config.max_diameter_px / 4``).
     intrinsics : Intrinsics, optional
+    normals : (n, 3) float, optional
+        Predicted plane normals of the markers in the camera frame (from the tracked pose; NaN rows:
+        unknown). With intrinsics and the default ``bias_correction="cone"`` they pick which of the
+        inner conic's two plane solutions holds the centre (σ = 10°), where pixel noise alone cannot.
 
     Returns
     -------
@@ -915,9 +975,13 @@ def track_markers(image, predicted_uv, *, search_px: float = 20.0, diameter_px=N
     if not np.all(np.isfinite(pred)):
         raise ShapeError("predicted_uv: contains NaN or infinite values")
     d = np.broadcast_to(np.asarray(config.max_diameter_px / 4 if diameter_px is None else diameter_px, float), (pred.shape[0],))
+    if normals is not None:
+        normals = np.asarray(normals, dtype=np.float64)
+        if normals.shape != (pred.shape[0], 3):
+            raise ShapeError(f"normals: expected shape ({pred.shape[0]}, 3) to match predicted_uv, got {normals.shape}")
     H, W = img.shape
-    cands, rej = [], []
-    for (u, v), dd in zip(pred, d):
+    cands, rej, cand_normals = [], [], []
+    for j, ((u, v), dd) in enumerate(zip(pred, d)):
         half = int(np.ceil(0.5 * dd * config.ring_ratio * 1.3 + search_px + 3))
         x0, y0 = max(0, int(u) - half), max(0, int(v) - half)
         x1, y1 = min(W, int(u) + half + 1), min(H, int(v) + half + 1)
@@ -926,12 +990,11 @@ def track_markers(image, predicted_uv, *, search_px: float = 20.0, diameter_px=N
             continue
         win = img[y0:y1, x0:x1]
         border = np.concatenate([win[0], win[-1], win[:, 0], win[:, -1]]).astype(np.float32)
-        thr = np.float32(config.dark_fraction) * np.float32(np.median(border))
-        win32 = win.astype(np.float32)
-        cs, rs = _candidates((win32 < thr).astype(np.uint8), 1.0, config, offset=(x0, y0))
+        level = np.float32(_median(border))
+        cs, rs = _candidates((win < np.float32(config.dark_fraction) * level).view(np.uint8), 1.0, config, offset=(x0, y0))
         if not cs and config.faint_fraction is not None:  # a ring blurred above the dark level (detect_markers)
-            thr = np.float32(config.faint_fraction) * np.float32(np.median(border))
-            faint, _ = _candidates((win32 < thr).astype(np.uint8), 1.0, config, offset=(x0, y0))
+            thr = np.float32(config.faint_fraction) * level
+            faint, _ = _candidates((win < thr).view(np.uint8), 1.0, config, offset=(x0, y0))
             if faint:
                 rs = [(faint[0]["centre"], "blurred")]
         if not cs:
@@ -942,7 +1005,9 @@ def track_markers(image, predicted_uv, *, search_px: float = 20.0, diameter_px=N
             rej.append((np.array([u, v]), "not found"))
             continue
         cands.append(best)
-    return _collect(img, cands, rej, config, intrinsics)
+        if normals is not None:
+            cand_normals.append(normals[j])
+    return _collect(img, cands, rej, config, intrinsics, None if normals is None else np.reshape(cand_normals, (-1, 3)))
 
 
 def detections_from_results(camera_names, results) -> Detections:

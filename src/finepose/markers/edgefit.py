@@ -150,9 +150,9 @@ def _normal_equations(J, r, w, starts, ok):
     Jw = Jr * w[:, None]
     ends = np.append(starts[1:], J.shape[0])
     M = np.zeros((S, 9, 9))
-    for s in np.flatnonzero(ok):  # one BLAS product per fit
+    for s in np.flatnonzero(ok):  # one small sum of products per fit (einsum: no BLAS threads on "one core")
         a, b = starts[s], ends[s]
-        M[s] = Jw[a:b].T @ Jr[a:b]
+        np.einsum("ni,nj->ij", Jw[a:b], Jr[a:b], out=M[s])
     return M[:, :8, :8], M[:, :8, 8], M[:, 8, 8]
 
 

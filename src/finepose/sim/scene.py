@@ -352,7 +352,7 @@ class Scene:
             Nt = N_rig @ cam_true.T_cam_rig[:3, :3].T
             frame = render_windows(cam_true, Pt, Nt, self.diameters, windows.astype(int), rng=self._rng)
             res = track_markers(frame.image, uv, search_px=self.search_px, diameter_px=d_px,
-                                intrinsics=cam_est.intrinsics)
+                                intrinsics=cam_est.intrinsics, normals=Nc[facing])
             if len(res) < self.tracker.min_markers:
                 # lost in tracking mode: search the whole frame, as a real system would
                 full = render_frame(cam_true, Pt, Nt, self.diameters, rng=self._rng)
