@@ -1,6 +1,6 @@
 """CCC marker detection on rendered 20 MP frames: finepose.markers against cv2.SimpleBlobDetector.
 
-Run ``python benchmarks/detection.py [--quick] [--seed N]``. Every scene is a rendered
+Run ``python benchmarks/detection.py [--quick] [--seed N] [--timing]``. Every scene is a rendered
 5472×3648 frame (seed-000 camera of ``two_camera_rig``: 50 mm lens, 2.4 µm pixels,
 f/5.6, mild barrel distortion) with 20 markers of one apparent size on a textured
 metal background with ~25 specular highlights, EMVA 1288 sensor noise at the
@@ -77,15 +77,52 @@ def rms(e):
     return float(np.sqrt(np.mean(np.sum(e**2, axis=1)) / 2)) if len(e) else float("nan")
 
 
+def timing(cam, rng) -> int:
+    """Minimum over repeated calls (7 tracking, 3 full-frame) on one frame per size, 45°, defocused; the
+    default detector against the previous default (pencil centre, no intensity fit) and the blob detector."""
+    intr = cam.intrinsics
+    prev = DetectorConfig(bias_correction="pole", intensity_fit=False)
+    print("# minimum time per call, ms (one core; 20 markers, 45 deg, 40 mm defocus; tracking with predicted normals)")
+    print(f"{'size':>5} | {'track':>7} {'track prev':>10} {'ratio':>6} | {'full':>7} {'full prev':>9} {'ratio':>6} | {'blob':>7}")
+    for size in SIZES_PX:
+        P, nrm, D = scene(cam, size, 45, 0.04 if size > 10 else 0.0, rng)
+        fr = render_frame(cam, P, nrm, D, rng=rng)
+        pred = fr.truth.uv + rng.normal(0, 2.0, fr.truth.uv.shape)
+        img8 = (fr.image >> 4).astype(np.uint8)
+        bd = blob_detector(size)
+
+        def best(f, k):
+            ts = []
+            for _ in range(k):
+                t0 = time.perf_counter()
+                f()
+                ts.append(time.perf_counter() - t0)
+            return 1e3 * min(ts)
+
+        tr = best(lambda: track_markers(fr.image, pred, search_px=8.0, diameter_px=fr.truth.diameter_px, intrinsics=intr,
+                                        normals=nrm), 7)
+        tp = best(lambda: track_markers(fr.image, pred, search_px=8.0, diameter_px=fr.truth.diameter_px, intrinsics=intr,
+                                        config=prev), 7)
+        ff = best(lambda: detect_markers(fr.image, intrinsics=intr), 3)
+        fp = best(lambda: detect_markers(fr.image, intrinsics=intr, config=prev), 3)
+        tb = best(lambda: bd.detect(img8), 3)
+        print(f"{size:>5} | {tr:7.1f} {tp:10.1f} {tr / tp:6.2f} | {ff:7.1f} {fp:9.1f} {ff / fp:6.2f} | {tb:7.0f}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one frame per scene, fewer bias markers")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--timing", action="store_true",
+                    help="only times: minimum of repeated calls per marker size (steadier on a shared machine)")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     rng = np.random.default_rng(args.seed)
     cam = two_camera_rig()[0]
     intr = cam.intrinsics
+    if args.timing:
+        return timing(cam, rng)
     frames = 1 if args.quick else 3
     print(f"# detection benchmark: {intr.width}x{intr.height} px, 20 markers per frame, {frames} frame(s) per scene, one core")
     print("# RMS = per-axis centre error RMS vs exact projected centre (px); det = detected/visible; false = detections on no marker")

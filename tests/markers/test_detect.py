@@ -118,6 +118,8 @@ def test_tracking_mode_agrees_with_full_frame_and_feeds_detections():
 def test_input_errors():
     with pytest.raises(InputError, match="Choose from"):
         DetectorConfig(bias_correction="median")
+    with pytest.raises(InputError, match="faint_fraction"):
+        DetectorConfig(faint_fraction=0.3)  # below dark_fraction
     with pytest.raises(ShapeError, match="grey-scale"):
         detect_markers(np.zeros((4, 4, 4, 4), np.uint8))
     with pytest.raises(ShapeError, match="intrinsics are for"):

@@ -820,10 +820,15 @@ def _cone_centres(wins, fits, reason, cfg, origin, unit, starts, counts, prior):
     Returns centres ``(n, 2)`` and covariances ``(n, 2, 2)``, fit units.
     """
     p_in, cov_in, done = _intensity_fits(wins, fits, reason, cfg)
-    c_p, L_p, ok_p = pencil_centres_jacobian(fits.params[0::2], fits.params[1::2])
-    for i in np.flatnonzero(~ok_p):
-        reason[i] = reason[i] or "fit"
-    cov_p = _edge_covariances(wins, reason, fits, L_p, starts, counts)
+    if prior is not None and np.all(done) and np.all(np.isfinite(prior[0])):
+        # Predicted normals decide alone: the two solutions' normals are 2 × tilt apart, and where that is
+        # below the prior's σ their centres differ by less than the bias of a nearly frontal view.
+        c_p, cov_p = np.zeros((len(wins), 2)), np.full((len(wins), 2, 2), np.inf)
+    else:
+        c_p, L_p, ok_p = pencil_centres_jacobian(fits.params[0::2], fits.params[1::2])
+        for i in np.flatnonzero(~ok_p):
+            reason[i] = reason[i] or "fit"
+        cov_p = _edge_covariances(wins, reason, fits, L_p, starts, counts)
     c_n, L, mix = _cone_choice(p_in, origin, unit, c_p, cov_p, reason, prior)
     if not np.all(done):
         rest = [r if not d else "skip" for r, d in zip(reason, done)]  # windows left to the gradient fits
@@ -855,8 +860,11 @@ def _cone_choice(p_in, origin, unit, c_pencil, cov_pencil, reason, prior=None):
     for i in np.flatnonzero(~ok):
         reason[i] = reason[i] or "fit"
     d = c_pencil[:, None] - cc  # (n, 2, 2)
-    S = cov_pencil + 1e-18 * np.eye(2)
-    m2 = np.einsum("nsi,nij,nsj->ns", d, np.linalg.inv(S), d)
+    if np.all(np.isinf(cov_pencil)):  # no pencil (a prior alone decides)
+        m2 = np.zeros(d.shape[:2])
+    else:
+        S = cov_pencil + 1e-18 * np.eye(2)
+        m2 = np.einsum("nsi,nij,nsj->ns", d, np.linalg.inv(S), d)
     if prior is not None:
         pn, sig = prior
         pn = pn / np.linalg.norm(pn, axis=1, keepdims=True)
