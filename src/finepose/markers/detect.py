@@ -529,6 +529,7 @@ def _window_half(cand: dict, cfg: DetectorConfig) -> tuple[float, float]:
 
 
 _NORMAL_PRIOR_SIGMA_RAD = np.deg2rad(10.0)  # predicted marker normals: a pose known to a few degrees
+_BAND_SIGMAS, _BAND_PAD_PX = 2.0, 1.5  # half-width of the intensity-fit band: 2 σ of the edge blur + 1.5 px (wider: same σ, slower)
 _MAX_BAND_PIXELS = 8000  # per window, for the intensity fit (a ±6 px band of a 200 px disk)
 
 
@@ -647,10 +648,10 @@ def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrin
     noise = _noise_model(win, rho2, k, dot, ring, s)
     bands = None
     if s == 1 and cfg.intensity_fit:
-        # Pixels of a band of ±(2.5 σ + 2) px about the inner edge for the intensity fit (:mod:`.edgefit`),
+        # Pixels of a band of ±(2 σ + 1.5) px about the inner edge for the intensity fit (:mod:`.edgefit`),
         # inside the middle of the ring. (The outer edge borders the textured metal: fitted by intensity
         # its reflectance slopes move the edge more than they move the gradient fit, so it keeps that.)
-        hw = (2.5 * spread / np.sqrt(2.0 * np.pi) + 2.0) / r_in_px
+        hw = (_BAND_SIGMAS * spread / np.sqrt(2.0 * np.pi) + _BAND_PAD_PX) / r_in_px
         m = 0.5 * (1.0 + k)
         bands = []
         for lo, hi in ((max(0.35, 1.0 - hw), min(m, 1.0 + hw)),):
