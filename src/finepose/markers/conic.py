@@ -45,12 +45,12 @@ __all__ = [
     "ellipses_from_conics",
     "pencil_centre",
     "pencil_centre_jacobian",
-    "pencil_centres",
     "pencil_centres_jacobian",
     "r2_extrapolated_centre",
     "solve_dual_conics",
     "cone_centres",
     "cone_normals",
+    "duals_from_params",
 ]
 
 
@@ -445,11 +445,7 @@ def solve_dual_conics(x, y, nx, ny, w, starts) -> DualConicBatch:
     ok &= np.all(np.isfinite(p), axis=1)
     p[~ok] = 0.0
     e = np.sum(np.repeat(p.T, counts, axis=1) * m, axis=0) - b  # algebraic residual lᵀ C* l
-    F = np.empty((S, 3, 3))
-    F[:, 0, 0], F[:, 1, 1], F[:, 2, 2] = p[:, 0], p[:, 2], 1.0
-    F[:, 0, 1] = F[:, 1, 0] = p[:, 1] / 2
-    F[:, 0, 2] = F[:, 2, 0] = p[:, 3] / 2
-    F[:, 1, 2] = F[:, 2, 1] = p[:, 4] / 2
+    F = duals_from_params(p)
     detF = np.linalg.det(F)
     ok &= np.abs(detF) > 1e-300
     F[~ok] = np.eye(3)
@@ -524,13 +520,7 @@ def pencil_centres_jacobian(p1, p2, *, step: float = 1e-7) -> tuple[np.ndarray, 
     Q = np.repeat(q0[:, None], 21, axis=1)  # (k, 21, 10)
     Q[:, 1:11][:, np.arange(10), np.arange(10)] += h
     Q[:, 11:][:, np.arange(10), np.arange(10)] -= h
-    F1 = np.zeros((k, 21, 3, 3))
-    F2 = np.zeros((k, 21, 3, 3))
-    for F, q in ((F1, Q[..., :5]), (F2, Q[..., 5:])):
-        F[..., 0, 0], F[..., 1, 1], F[..., 2, 2] = q[..., 0], q[..., 2], 1.0
-        F[..., 0, 1] = F[..., 1, 0] = q[..., 1] / 2
-        F[..., 0, 2] = F[..., 2, 0] = q[..., 3] / 2
-        F[..., 1, 2] = F[..., 2, 1] = q[..., 4] / 2
+    F1, F2 = duals_from_params(Q[..., :5]), duals_from_params(Q[..., 5:])
     good = (np.abs(np.linalg.det(F1)) > 1e-300) & (np.abs(np.linalg.det(F2)) > 1e-300)  # (k, 21)
     F1[~good] = F2[~good] = np.eye(3)
     C1, C2 = np.linalg.inv(F1), np.linalg.inv(F2)
@@ -541,17 +531,6 @@ def pencil_centres_jacobian(p1, p2, *, step: float = 1e-7) -> tuple[np.ndarray, 
     c = v[..., :2] / np.where(ok[:, None], v[..., 2], 1.0)[..., None]
     J = np.swapaxes((c[:, 1:11] - c[:, 11:]) / (2 * h[..., None]), 1, 2)
     return c[:, 0], J, ok
-
-
-def pencil_centres(p1, p2) -> tuple[np.ndarray, np.ndarray]:
-    """Batched :func:`pencil_centre` of dual-conic parameter vectors ``(k, 5)`` twice -> ``(k, 2)`` and ok ``(k,)``."""
-    F1 = _dual_from_params_batch(np.asarray(p1, dtype=np.float64))
-    F2 = _dual_from_params_batch(np.asarray(p2, dtype=np.float64))
-    good = (np.abs(np.linalg.det(F1)) > 1e-300) & (np.abs(np.linalg.det(F2)) > 1e-300)
-    F1[~good] = F2[~good] = np.eye(3)
-    v = _pencil_centres(np.linalg.inv(F1), np.linalg.inv(F2))
-    ok = good & np.all(np.isfinite(v), axis=-1)
-    return v[:, :2] / np.where(ok, v[:, 2], 1.0)[:, None], ok
 
 
 def r2_extrapolated_centre(c1, c2, r1, r2) -> np.ndarray:
@@ -576,8 +555,8 @@ def r2_extrapolated_centre(c1, c2, r1, r2) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- calibrated cone
-def _dual_from_params_batch(p: np.ndarray) -> np.ndarray:
-    """``(..., 5)`` dual-conic parameters -> ``(..., 3, 3)`` dual conics (``C*_33 = 1``)."""
+def duals_from_params(p: np.ndarray) -> np.ndarray:
+    """``(..., 5)`` dual-conic parameters -> ``(..., 3, 3)`` dual conics (``C*_33 = 1``); batched :func:`dual_from_params`."""
     F = np.empty(p.shape[:-1] + (3, 3))
     F[..., 0, 0], F[..., 1, 1], F[..., 2, 2] = p[..., 0], p[..., 2], 1.0
     F[..., 0, 1] = F[..., 1, 0] = p[..., 1] / 2
@@ -630,7 +609,7 @@ def cone_normals(C_ray) -> tuple[np.ndarray, np.ndarray]:
 
 def _cone_centres(p: np.ndarray, origin: np.ndarray, unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Core of :func:`cone_centres` without derivatives: ``(..., 5)`` -> centres ``(..., 2, 2)``, ok ``(...)``, normals ``(..., 2, 3)``."""
-    F = _dual_from_params_batch(p)
+    F = duals_from_params(p)
     ok = np.abs(np.linalg.det(F)) > 1e-300
     F = np.where(ok[..., None, None], F, np.eye(3))
     C_q = np.linalg.inv(F)

@@ -549,7 +549,7 @@ class _Window:
     scale: int  # pyramid reduction of ``win`` (1: full resolution)
     full: np.ndarray  # the full-resolution window (float32)
     levels: tuple  # (dot, ring, background) medians
-    bands: list | None  # [(qx, qy, value)] of the inner-edge band for the intensity fit, or None
+    band: tuple | None  # (qx, qy, value) of the inner-edge band for the intensity fit, or None
 
 
 def _refine_scale(r_in_px: float, cfg: DetectorConfig) -> int:
@@ -646,23 +646,21 @@ def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrin
             qx, qy, nx, ny = du / r_in_px, dv / r_in_px, gu, gv
         lines.append((rows, cols, qx, qy, nx, ny))
     noise = _noise_model(win, rho2, k, dot, ring, s)
-    bands = None
+    band = None
     if s == 1 and cfg.intensity_fit:
         # Pixels of a band of ±(2 σ + 1.5) px about the inner edge for the intensity fit (:mod:`.edgefit`),
         # inside the middle of the ring. (The outer edge borders the textured metal: fitted by intensity
         # its reflectance slopes move the edge more than they move the gradient fit, so it keeps that.)
         hw = (_BAND_SIGMAS * spread / np.sqrt(2.0 * np.pi) + _BAND_PAD_PX) / r_in_px
-        m = 0.5 * (1.0 + k)
-        bands = []
-        for lo, hi in ((max(0.35, 1.0 - hw), min(m, 1.0 + hw)),):
-            idx = np.flatnonzero(((rho2 > lo * lo) & (rho2 < hi * hi)).reshape(-1))
-            if idx.size > _MAX_BAND_PIXELS:  # very big markers: an even subset (σ grows as 1/√pixels)
-                idx = idx[:: -(-idx.size // _MAX_BAND_PIXELS)]
-            rows, cols = np.divmod(idx, nw)
-            du, dv = du_cols[cols], dv_rows[rows]
-            bq = lens.points(du, dv) if A is not None else (du / r_in_px, dv / r_in_px)
-            bands.append((bq[0], bq[1], win.reshape(-1)[idx].astype(np.float64)))
-    return _Window(c0, r_in_px, unit, origin, A, win, spread, noise, lines, s, full, (dot, ring, bg), bands)
+        lo, hi = max(0.35, 1.0 - hw), min(0.5 * (1.0 + k), 1.0 + hw)
+        idx = np.flatnonzero(((rho2 > lo * lo) & (rho2 < hi * hi)).reshape(-1))
+        if idx.size > _MAX_BAND_PIXELS:  # very big markers: an even subset (σ grows as 1/√pixels)
+            idx = idx[:: -(-idx.size // _MAX_BAND_PIXELS)]
+        rows, cols = np.divmod(idx, nw)
+        du, dv = du_cols[cols], dv_rows[rows]
+        bq = lens.points(du, dv) if A is not None else (du / r_in_px, dv / r_in_px)
+        band = (bq[0], bq[1], win.reshape(-1)[idx].astype(np.float64))
+    return _Window(c0, r_in_px, unit, origin, A, win, spread, noise, lines, s, full, (dot, ring, bg), band)
 
 
 def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normals=None) -> tuple[list, list]:
@@ -741,7 +739,6 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
     return found, rej
 
 
-
 def _edge_covariances(wins, reason, fits, L, starts, counts) -> np.ndarray:
     """Pixel-noise covariances ``(n, 2, 2)`` (fit units) of centres with derivatives ``L`` ``(n, 2, 10)`` w.r.t.
     the (inner, outer) fit parameters of each window (zero for rejected windows)."""
@@ -790,11 +787,11 @@ def _intensity_fits(wins, fits, reason, cfg):
     p = fits.params[0::2].copy()
     cov = np.zeros((n, 2, 2))
     done = np.zeros(n, bool)
-    use = [i for i, w in enumerate(wins) if w.bands is not None and reason[i] is None]
+    use = [i for i, w in enumerate(wins) if w.band is not None and reason[i] is None]
     if not use:
         return p, cov, done
     conic0, ok0 = point_conic_params(p[use])
-    bands = [wins[i].bands[0] for i in use]
+    bands = [wins[i].band for i in use]
     seg = np.repeat(np.arange(len(use)), [b[0].size for b in bands])
     x, y, val = (np.concatenate([b[j] for b in bands]) for j in range(3))
     noise = np.array([wins[i].noise for i in use])

@@ -32,6 +32,7 @@ import numpy as np
 from scipy.special import ndtr
 
 from ..errors import ShapeError
+from .conic import duals_from_params
 
 __all__ = ["EdgeFits", "fit_blurred_ellipses", "point_conic_params"]
 
@@ -81,12 +82,7 @@ def _point_conics(c5: np.ndarray) -> np.ndarray:
 
 def point_conic_params(dual_p) -> tuple[np.ndarray, np.ndarray]:
     """Dual-conic parameters ``(S, 5)`` -> point-conic parameters ``(A, B, C, D, E)`` with ``C_33 = -1``, and ok."""
-    p = np.asarray(dual_p, dtype=np.float64)
-    F = np.empty(p.shape[:-1] + (3, 3))
-    F[..., 0, 0], F[..., 1, 1], F[..., 2, 2] = p[..., 0], p[..., 2], 1.0
-    F[..., 0, 1] = F[..., 1, 0] = p[..., 1] / 2
-    F[..., 0, 2] = F[..., 2, 0] = p[..., 3] / 2
-    F[..., 1, 2] = F[..., 2, 1] = p[..., 4] / 2
+    F = duals_from_params(np.asarray(dual_p, dtype=np.float64))
     ok = np.abs(np.linalg.det(F)) > 1e-300
     C = np.linalg.inv(np.where(ok[..., None, None], F, np.eye(3)))
     ok &= np.abs(C[..., 2, 2]) > 1e-300
