@@ -215,7 +215,6 @@ def fit_blurred_ellipses(x, y, intensity, seg, noise, conic0, level0, step0, sig
     ok &= ok_c & (theta[:, 0] > 0) & (theta[:, 0] * theta[:, 2] - theta[:, 1] ** 2 > 0)
     dof = np.maximum(npix - 8, 1)
     chi2 = cost / dof
-    cov = np.zeros((S, 2, 2))
     Hs = np.where(ok[:, None, None], H, np.eye(8))
     try:
         Hinv = np.linalg.inv(Hs)
