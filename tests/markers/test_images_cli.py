@@ -37,6 +37,26 @@ def test_detect_json_on_a_rendered_image(tmp_path, capsys):
     assert "2 marker(s)" in capsys.readouterr().out
 
 
+def test_detect_with_the_lens_model_of_a_rig_camera(tmp_path, capsys):
+    """--rig/--camera: undistorted fits and the default cone centre, a few thousandths of a pixel off."""
+    from finepose.camera import Camera, CameraRig
+    from finepose.markers.render import render_frame
+
+    intr = crop_camera(900.0, size=500, distorted=True)
+    P, n, D = markers_at(intr, [[150.0, 160.0], [340.0, 320.0]], 30.0, 40.0, rng=3)
+    fr = render_frame(intr, P, n, D, rng=4, optics=OPTICS)
+    path = tmp_path / "frame.png"
+    cv2.imwrite(str(path), fr.image)
+    CameraRig([Camera("c", intr, np.eye(4))], name="one").save(tmp_path / "rig.toml")
+    assert main(["detect", str(path), "--rig", str(tmp_path / "rig.toml"), "--camera", "c", "--json"]) == 0
+    uv = np.array([[m["u"], m["v"]] for m in json.loads(capsys.readouterr().out)["markers"]])
+    assert len(uv) == 2
+    err = [np.min(np.linalg.norm(uv - t, axis=1)) for t in fr.truth.uv]
+    assert max(err) < 0.015, err
+    assert main(["detect", str(path), "--rig", str(tmp_path / "rig.toml")]) == 2
+    assert "go together" in capsys.readouterr().err
+
+
 def test_detect_errors(tmp_path, capsys):
     assert main(["detect", str(tmp_path / "missing.png")]) == 2
     assert "does not exist" in capsys.readouterr().err
