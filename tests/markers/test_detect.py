@@ -168,6 +168,27 @@ def test_default_centre_noise_matches_the_reported_covariance_with_intrinsics():
     assert np.linalg.norm(est.mean(axis=0) - fr.truth.uv[0]) < 3 * emp.max() / np.sqrt(60) + bias
 
 
+def test_tracking_with_normals_skips_the_outer_fit_without_changing_the_result():
+    """With a normal for every window the outer edge is not fitted (its contour feeds the checks): the centres
+    and covariances equal those of the path that fits both edges (forced by one window without a normal),
+    and the rejections are the same, on sharp 20 px markers and on 10 px ones too blurred to measure."""
+    intr = crop_camera(1500.0, size=700)
+    uv = np.array([[130.0 + 145 * i, 130.0 + 145 * j] for i in range(4) for j in range(4)])
+    for size, dz, n_found in ((20.0, 0.0, 16), (10.0, 0.04, 0)):
+        P, n, D = markers_at(intr, uv, size, 40.0, dz=dz, rng=7)
+        fr = render_frame(intr, P, n, D, rng=8, optics=OPTICS)
+        pred = fr.truth.uv + np.random.default_rng(9).normal(0, 1.0, fr.truth.uv.shape)
+        extra = np.vstack([pred, [[20.0, 20.0]]])  # a prediction on bare metal, with no normal: full path
+        fast = track_markers(fr.image, pred, search_px=5.0, diameter_px=size, intrinsics=intr, normals=n)
+        full = track_markers(fr.image, extra, search_px=5.0, diameter_px=size, intrinsics=intr,
+                             normals=np.vstack([n, [[np.nan] * 3]]))
+        assert len(fast) == len(full) == n_found
+        np.testing.assert_allclose(fast.uv, full.uv, atol=1e-9)
+        np.testing.assert_allclose(fast.cov, full.cov, rtol=1e-6, atol=1e-15)
+        assert sorted(full.rejected_reason) == sorted(fast.rejected_reason + ("not found",))  # + the bare-metal one
+        assert fast.rejected_reason == () if n_found else fast.rejected_reason == ("blurred",) * 16
+
+
 def test_predicted_normals_pick_the_plane_solution_in_tracking_mode():
     """40 px, 45°, defocused, textured: the pencil cannot always tell the two plane solutions apart
     (they are 2 × 0.007 px apart); a predicted normal 3° off can. Tracking with it is unbiased."""

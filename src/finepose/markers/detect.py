@@ -42,7 +42,9 @@ Full-frame search (:func:`detect_markers`):
    ``not concentric``, ``fit``.
 
 Tracking mode (:func:`track_markers`) skips step 1: it thresholds small windows
-around predicted positions.
+around predicted positions. With predicted normals for all of them (and the defaults)
+the outer edge is not fitted either: the normals replace the pencil in step 4, and the
+outer contour serves the shape checks.
 
 Steps 2-5 run per window only for the pixel work; the fits, checks, poles and the
 mapping back to pixels are batched over all windows of an image. Large markers can
@@ -52,6 +54,7 @@ be refined on a Gaussian-pyramid reduction of their window
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -239,6 +242,17 @@ def _background(small: np.ndarray, block: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- candidates
+def _moment_ellipse(M: dict) -> tuple[float, float, float]:
+    """Semi-axes ``(a, b)`` and angle (rad, of ``a``) of the ellipse with the area moments ``M`` of a contour
+    (``cv2.moments``): a uniform ellipse of semi-axes a, b has central moments ``m00 a²/4``, ``m00 b²/4``."""
+    m00 = M["m00"]
+    c20, c11, c02 = M["mu20"] / m00, M["mu11"] / m00, M["mu02"] / m00
+    half_diff = 0.5 * np.hypot(c20 - c02, 2.0 * c11)
+    mean = 0.5 * (c20 + c02)
+    return (2.0 * np.sqrt(mean + half_diff), 2.0 * np.sqrt(max(mean - half_diff, 0.0)),
+            0.5 * float(np.arctan2(2.0 * c11, c20 - c02)))
+
+
 def _candidates(mask: np.ndarray, scale: float, cfg: DetectorConfig, offset=(0.0, 0.0), at_edge_ok: bool = False):
     """Ring-with-one-hole regions of a dark mask -> list of (centre_uv, hole ellipse, outer ellipse) or rejections.
 
@@ -308,11 +322,11 @@ def _candidates(mask: np.ndarray, scale: float, cfg: DetectorConfig, offset=(0.0
         filled_out = a_out  # contourArea of the outer contour includes the hole
         ratio2 = filled_out / max(a_in, 1e-9)
         r_in = np.sqrt(a_in / np.pi)
-        # Ellipse fits for the window geometry and shape checks.
-        (ex, ey), (ea, eb), eang = cv2.fitEllipse(c_out)
-        ell_area = np.pi * ea * eb / 4.0
-        fill = filled_out / max(ell_area, 1e-9)
-        if not (0.8 < fill < 1.2):
+        # Moment ellipses for the window geometry and shape checks (an ellipse of the same second moments;
+        # any other shape covers less than it: area / ellipse area <= 1, so "fill" flags merged outlines).
+        ea, eb, eang = _moment_ellipse(M)
+        fill = filled_out / max(np.pi * ea * eb, 1e-9)
+        if not (0.93 < fill < 1.05):  # markers: > 0.99 up to 60° tilt and 10 px
             rej.append((to_full(c_o), "merged"))
             continue
         if np.linalg.norm(c_i - c_o) > 0.25 * r_in + 1.0:
@@ -321,14 +335,17 @@ def _candidates(mask: np.ndarray, scale: float, cfg: DetectorConfig, offset=(0.0
         if not ((0.45 * cfg.ring_ratio) ** 2 < ratio2 < (1.6 * cfg.ring_ratio) ** 2):
             rej.append((to_full(c_o), "ratio"))
             continue
-        (ix, iy), (ia, ib), iang = cv2.fitEllipse(c_in_pts) if len(c_in_pts) >= 5 else ((0, 0), (0, 0), 0)
+        ia, ib, iang = _moment_ellipse(Mi)
+        # The contours run through the centres of the dark pixels at the edges: the hole's ½ px outside
+        # its edge, the outer one ½ px inside (the threshold crossing itself is near the edge's middle).
         out.append(
             dict(
                 centre=to_full(c_i),
-                inner_axes=np.array([ia, ib]) * 0.5 * scale,
-                inner_angle=np.deg2rad(iang),
-                outer_axes=np.array([ea, eb]) * 0.5 * scale,
-                outer_angle=np.deg2rad(eang),
+                outer_centre=to_full(c_o),
+                inner_axes=np.maximum(np.array([ia, ib]) - 0.5, 0.5) * scale,
+                inner_angle=iang,
+                outer_axes=(np.array([ea, eb]) + 0.5) * scale,
+                outer_angle=eang,
             )
         )
     return out, rej
@@ -357,13 +374,14 @@ def _pyramid_laplace_gain(scale: int) -> float:
     return float(np.sum(h**2) ** 2)
 
 
-def _noise_model(win, rho2, k, dot, ring, scale: int = 1) -> tuple[float, float]:
+def _noise_model(win, dot_mask, ring_mask, dot, ring, scale: int = 1) -> tuple[float, float]:
     """Per-pixel noise variance ``a + b I`` of a window, from the dot's and the ring's noise -> ``(a, b)``.
 
     Each region's σ is Immerkær's (1996) estimator, the MAD of the 3×3 Laplacian
     difference filter (Σ N² = 36), which ignores smooth structure. Shot noise
     makes the variance grow linearly with the signal (EMVA 1288), hence the line.
-    ``rho2`` is the squared normalised radius of the pixels. With ``scale > 1`` the window is a
+    ``dot_mask``, ``ring_mask``: the pixels of the two regions (clear of the edges' blur), whose levels are
+    ``dot`` and ``ring``. With ``scale > 1`` the window is a
     Gaussian-pyramid reduction and ``(a, b)`` describe its full-resolution pixels
     (:func:`_pyramid_laplace_gain`).
     """
@@ -376,8 +394,8 @@ def _noise_model(win, rho2, k, dot, ring, scale: int = 1) -> tuple[float, float]
             return np.nan
         return (1.4826 * _median(np.abs(v - _median(v)))) ** 2 / gain
 
-    v_dot = region_var(rho2 < 0.36)
-    v_ring = region_var((rho2 > (1.0 + 0.3 * (k - 1.0)) ** 2) & (rho2 < (1.0 + 0.7 * (k - 1.0)) ** 2))
+    v_dot = region_var(dot_mask)
+    v_ring = region_var(ring_mask)
     if not np.isfinite(v_dot):
         v_dot = v_ring
     if not np.isfinite(v_ring):
@@ -475,17 +493,24 @@ class _LensPatch:
     a window.
     """
 
-    def __init__(self, f: np.ndarray, h: float, unit: float):
-        """``f`` (3, 3, 2): exact undistorted coordinates of the nodes ``c0 + h (j - 1, i - 1)`` at ``[i, j]``."""
-        self.unit = unit
-        self.xy_c = f[1, 1].copy()
-        s = 1.0 / unit
-        self.au = (f[1, 2] - f[1, 0]) / (2 * h) * s
-        self.av = (f[2, 1] - f[0, 1]) / (2 * h) * s
-        self.auu = (f[1, 2] - 2 * f[1, 1] + f[1, 0]) / (2 * h * h) * s
-        self.avv = (f[2, 1] - 2 * f[1, 1] + f[0, 1]) / (2 * h * h) * s
-        self.auv = (f[2, 2] - f[2, 0] - f[0, 2] + f[0, 0]) / (4 * h * h) * s
-        self.A = np.linalg.inv(np.array([[self.au[0], self.av[0]], [self.au[1], self.av[1]]]))  # d uv / d q
+    __slots__ = ("unit", "xy_c", "au", "av", "auu", "avv", "auv", "A")
+
+    def __init__(self, unit, xy_c, au, av, auu, avv, auv, A):
+        self.unit, self.xy_c, self.au, self.av, self.auu, self.avv, self.auv, self.A = unit, xy_c, au, av, auu, avv, auv, A
+
+    @staticmethod
+    def from_nodes(f: np.ndarray, h: np.ndarray, unit: np.ndarray) -> list:
+        """Patches from ``f`` (n, 3, 3, 2): exact undistorted coordinates of the nodes ``c0 + h (j - 1, i - 1)``
+        at ``[:, i, j]``, node spacings ``h`` (n,) and units ``unit`` (n,)."""
+        s = (1.0 / unit)[:, None]
+        h1, h2 = (2.0 * h)[:, None], (2.0 * h * h)[:, None]
+        au = (f[:, 1, 2] - f[:, 1, 0]) / h1 * s
+        av = (f[:, 2, 1] - f[:, 0, 1]) / h1 * s
+        auu = (f[:, 1, 2] - 2 * f[:, 1, 1] + f[:, 1, 0]) / h2 * s
+        avv = (f[:, 2, 1] - 2 * f[:, 1, 1] + f[:, 0, 1]) / h2 * s
+        auv = (f[:, 2, 2] - f[:, 2, 0] - f[:, 0, 2] + f[:, 0, 0]) / (2.0 * h2) * s
+        A = np.linalg.inv(np.stack([au, av], axis=-1))  # d uv / d q; [k, i, 0] = au[k, i], [k, i, 1] = av[k, i]
+        return [_LensPatch(float(unit[k]), f[k, 1, 1].copy(), au[k], av[k], auu[k], avv[k], auv[k], A[k]) for k in range(f.shape[0])]
 
     @staticmethod
     def for_candidates(intr: Intrinsics, cands, cfg: DetectorConfig) -> list:
@@ -502,10 +527,11 @@ class _LensPatch:
             return out
         g = np.array([-1.0, 0.0, 1.0])
         unit_grid = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)  # rows v, columns u
-        nodes = np.concatenate([cands[i]["centre"] + geo[i][1] * unit_grid for i in ok])
+        h = np.array([geo[i][1] for i in ok])
+        nodes = (np.array([cands[i]["centre"] for i in ok])[:, None] + h[:, None, None] * unit_grid).reshape(-1, 2)
         f = unproject(intr, nodes).reshape(len(ok), 3, 3, 2)
-        for j, i in enumerate(ok):
-            out[i] = _LensPatch(f[j], geo[i][1], geo[i][0] / intr.fx)
+        for i, patch in zip(ok, _LensPatch.from_nodes(f, h, np.array([geo[i][0] for i in ok]) / intr.fx)):
+            out[i] = patch
         return out
 
     def points(self, du, dv):
@@ -521,10 +547,10 @@ def _window_half(cand: dict, cfg: DetectorConfig) -> tuple[float, float]:
     """Coarse inner radius and half-size of the refinement window of a candidate, px (``_Reject("size")``)."""
     a_in = cand["inner_axes"]
     a_out = cand["outer_axes"]
-    r_in_px = float(np.sqrt(a_in[0] * a_in[1]))
+    r_in_px = math.sqrt(float(a_in[0]) * float(a_in[1]))
     if 2 * r_in_px < 0.5 * cfg.min_diameter_px or 2 * r_in_px > 1.5 * cfg.max_diameter_px:
         raise _Reject("size")
-    ring_w = max(float(np.sqrt(a_out[0] * a_out[1])) - r_in_px, 1.0, 0.5 * (cfg.ring_ratio - 1.0) * r_in_px)
+    ring_w = max(math.sqrt(float(a_out[0]) * float(a_out[1])) - r_in_px, 1.0, 0.5 * (cfg.ring_ratio - 1.0) * r_in_px)
     return r_in_px, float(max(a_out)) + 0.75 * ring_w + 4.0
 
 
@@ -550,6 +576,7 @@ class _Window:
     full: np.ndarray  # the full-resolution window (float32)
     levels: tuple  # (dot, ring, background) medians
     band: tuple | None  # (qx, qy, value) of the inner-edge band for the intensity fit, or None
+    outer_coarse: tuple | None = None  # (centre (2,), radius) of the outer contour, fit units, where its edge is not fitted
 
 
 def _refine_scale(r_in_px: float, cfg: DetectorConfig) -> int:
@@ -562,8 +589,12 @@ def _refine_scale(r_in_px: float, cfg: DetectorConfig) -> int:
     return s
 
 
-def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics | None, lens) -> _Window:
+def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics | None, lens,
+                  outer: bool = True) -> _Window:
     """Pixel stage of the refinement of one candidate: window, gradients, levels, edge lines and noise model.
+
+    ``outer=False``: lines of the inner edge only; the outer edge is described by its contour
+    (``_Window.outer_coarse``), enough for the shape checks (tracking with predicted normals).
 
     With ``s = _refine_scale(...) > 1`` the window is reduced by ``log2 s`` Gaussian pyramid levels
     (``cv2.pyrDown``: 5×5 binomial, σ = 1 px of its input, then every second pixel; a plain 2×2 area
@@ -581,8 +612,9 @@ def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrin
     s = _refine_scale(r_in_px, cfg)
     if s > 1:
         half += 2.0 * s  # the pyramid's border rows stay outside the edge bands
-    x0, y0 = int(np.floor(c0[0] - half)), int(np.floor(c0[1] - half))
-    x1, y1 = int(np.ceil(c0[0] + half)) + 1, int(np.ceil(c0[1] + half)) + 1
+    cu, cv_ = float(c0[0]), float(c0[1])
+    x0, y0 = math.floor(cu - half), math.floor(cv_ - half)
+    x1, y1 = math.ceil(cu + half) + 1, math.ceil(cv_ + half) + 1
     nw, nh = -(-(x1 - x0) // s), -(-(y1 - y0) // s)
     x1, y1 = x0 + s * nw, y0 + s * nh
     if x0 < 0 or y0 < 0 or x1 > W or y1 > H:
@@ -598,27 +630,31 @@ def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrin
     dx = du_cols.astype(np.float32)[None, :]
     dy = dv_rows.astype(np.float32)[:, None]
     # Squared normalised radius w.r.t. the coarse inner ellipse (1 on it); the outer boundary sits near k.
-    co, si = np.cos(cand["inner_angle"]), np.sin(cand["inner_angle"])
+    co, si = math.cos(cand["inner_angle"]), math.sin(cand["inner_angle"])
     ia, ib = 1.0 / max(a_in[0], 1e-9), 1.0 / max(a_in[1], 1e-9)
     pp = dx * np.float32(co * ia) + dy * np.float32(si * ia)
     qq = dx * np.float32(-si * ib) + dy * np.float32(co * ib)
     rho2 = pp * pp + qq * qq
-    k = float(np.sqrt(a_out[0] * a_out[1])) / max(r_in_px, 1e-9)
+    k = math.sqrt(float(a_out[0]) * float(a_out[1])) / max(r_in_px, 1e-9)
     mid2 = (0.5 * (1.0 + k)) ** 2
     radial = dx * gx + dy * gy  # > 0: gradient points outwards
     gm2 = gx * gx + gy * gy
     # Levels of the three regions (medians), for the contrast and edge-spread checks.
-    dot = _median(win[rho2 < 0.25])
-    ring = _median(win[(rho2 > (1.0 + 0.35 * (k - 1.0)) ** 2) & (rho2 < (1.0 + 0.65 * (k - 1.0)) ** 2)])
-    bg = _median(win[rho2 > (k + 0.5 * (k - 1.0)) ** 2])
+    dot_mask = rho2 < 0.36
+    ring_mask = (rho2 > (1.0 + 0.3 * (k - 1.0)) ** 2) & (rho2 < (1.0 + 0.7 * (k - 1.0)) ** 2)
+    dot, ring = _median(win[dot_mask]), _median(win[ring_mask])
+    bg = _median(win[::2, ::2][rho2[::2, ::2] > (k + 0.5 * (k - 1.0)) ** 2])  # every 4th pixel: only for a check
     if not (np.isfinite(dot) and np.isfinite(ring) and dot > ring and bg > ring):
         raise _Reject("fit")
     g_in = (rho2 > 0.35**2) & (rho2 < mid2) & (radial < 0)
-    g_out = (rho2 > mid2) & (rho2 < (k + (k - 1.0) * 0.75 + 2.0 / r_in_px) ** 2) & (radial > 0)
-    gm_in, gm_out = gm2[g_in], gm2[g_out]
+    gm_in = gm2[g_in]
     gpk_in = float(np.sqrt(_percentile99(gm_in))) if gm_in.size > 10 else 0.0
-    gpk_out = float(np.sqrt(_percentile99(gm_out))) if gm_out.size > 10 else 0.0
-    if gpk_in <= 0 or gpk_out <= 0:
+    edges = [(g_in, gpk_in)]
+    if outer:
+        g_out = (rho2 > mid2) & (rho2 < (k + (k - 1.0) * 0.75 + 2.0 / r_in_px) ** 2) & (radial > 0)
+        gm_out = gm2[g_out]
+        edges.append((g_out, float(np.sqrt(_percentile99(gm_out))) if gm_out.size > 10 else 0.0))
+    if min(gpk for _, gpk in edges) <= 0:
         raise _Reject("fit")
     spread = s * (dot - ring) / gpk_in  # step / peak gradient, full-resolution px
     if s > 1:  # less the pyramid's Gaussian (σ² = (s² - 1)/3 px²), in quadrature (Gaussian edge: spread = √(2π) σ)
@@ -628,39 +664,50 @@ def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrin
     else:
         unit, origin, A = r_in_px, c0, None
     gxf, gyf, gmf = gx.reshape(-1), gy.reshape(-1), gm2.reshape(-1)
-    lines = []
-    for g_sel, gpk in ((g_in, gpk_in), (g_out, gpk_out)):
+    sel = []  # flat pixel indices: the lines of each edge, then the band
+    for g_sel, gpk in edges:
         # Keep gradients above 5 % of the edge peak (drops pure-noise pixels symmetrically about the edge).
         idx = np.flatnonzero(g_sel.reshape(-1) & (gmf > (0.05 * gpk) ** 2))
         if idx.size < 6:
             raise _Reject("fit")
-        rows, cols = np.divmod(idx, nw)
-        gu = gxf[idx].astype(np.float64)
-        gv = gyf[idx].astype(np.float64)
-        du, dv = du_cols[cols], dv_rows[rows]
-        if A is not None:
-            qx, qy = lens.points(du, dv)
-            nx = A[0, 0] * gu + A[1, 0] * gv  # n = Aᵀ g: ∂I/∂q = (∂uv/∂q)ᵀ ∂I/∂uv
-            ny = A[0, 1] * gu + A[1, 1] * gv
-        else:
-            qx, qy, nx, ny = du / r_in_px, dv / r_in_px, gu, gv
-        lines.append((rows, cols, qx, qy, nx, ny))
-    noise = _noise_model(win, rho2, k, dot, ring, s)
-    band = None
-    if s == 1 and cfg.intensity_fit:
+        sel.append(idx)
+    noise = _noise_model(win, dot_mask, ring_mask, dot, ring, s)
+    with_band = s == 1 and cfg.intensity_fit
+    if with_band:
         # Pixels of a band of ±(2 σ + 1.5) px about the inner edge for the intensity fit (:mod:`.edgefit`),
         # inside the middle of the ring. (The outer edge borders the textured metal: fitted by intensity
         # its reflectance slopes move the edge more than they move the gradient fit, so it keeps that.)
-        hw = (_BAND_SIGMAS * spread / np.sqrt(2.0 * np.pi) + _BAND_PAD_PX) / r_in_px
+        hw = (_BAND_SIGMAS * spread / math.sqrt(2.0 * math.pi) + _BAND_PAD_PX) / r_in_px
         lo, hi = max(0.35, 1.0 - hw), min(0.5 * (1.0 + k), 1.0 + hw)
         idx = np.flatnonzero(((rho2 > lo * lo) & (rho2 < hi * hi)).reshape(-1))
         if idx.size > _MAX_BAND_PIXELS:  # very big markers: an even subset (σ grows as 1/√pixels)
             idx = idx[:: -(-idx.size // _MAX_BAND_PIXELS)]
-        rows, cols = np.divmod(idx, nw)
-        du, dv = du_cols[cols], dv_rows[rows]
-        bq = lens.points(du, dv) if A is not None else (du / r_in_px, dv / r_in_px)
-        band = (bq[0], bq[1], win.reshape(-1)[idx].astype(np.float64))
-    return _Window(c0, r_in_px, unit, origin, A, win, spread, noise, lines, s, full, (dot, ring, bg), band)
+        sel.append(idx)
+    # Fit coordinates of all selected pixels in one call.
+    rows, cols = np.divmod(np.concatenate(sel), nw)
+    du, dv = du_cols[cols], dv_rows[rows]
+    qx, qy = lens.points(du, dv) if A is not None else (du / r_in_px, dv / r_in_px)
+    ends = np.cumsum([len(i) for i in sel])
+    lines = []
+    for e in range(len(edges)):
+        sl = slice(ends[e] - len(sel[e]), ends[e])
+        gu = gxf[sel[e]].astype(np.float64)
+        gv = gyf[sel[e]].astype(np.float64)
+        if A is not None:  # n = Aᵀ g: ∂I/∂q = (∂uv/∂q)ᵀ ∂I/∂uv
+            nx, ny = A[0, 0] * gu + A[1, 0] * gv, A[0, 1] * gu + A[1, 1] * gv
+        else:
+            nx, ny = gu, gv
+        lines.append((rows[sl], cols[sl], qx[sl], qy[sl], nx, ny))
+    band = None
+    if with_band:
+        b0 = ends[-1] - len(sel[-1])
+        band = (qx[b0:], qy[b0:], win.reshape(-1)[sel[-1]].astype(np.float64))
+    outer_coarse = None
+    if not outer:
+        d_o = cand["outer_centre"] - c0
+        q_o = lens.points(float(d_o[0]), float(d_o[1])) if A is not None else (d_o[0] / r_in_px, d_o[1] / r_in_px)
+        outer_coarse = (np.array(q_o, dtype=np.float64), k)
+    return _Window(c0, r_in_px, unit, origin, A, win, spread, noise, lines, s, full, (dot, ring, bg), band, outer_coarse)
 
 
 def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normals=None) -> tuple[list, list]:
@@ -669,12 +716,21 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
     The pixel stage runs per window (:func:`_window_edges`); the fits, ellipse checks, poles and the
     mapping back to pixels run once for all windows (batched arrays). ``normals`` ``(len(cands), 3)``:
     predicted plane normals in the camera frame (NaN rows: none), the prior of :func:`_cone_choice`.
+
+    With a normal for every candidate, the default cone centre and the intensity fit, the outer edge is
+    not fitted: the normals choose the cone solution without the pencil, and the shape checks use the
+    outer contour (tracking mode, where time counts).
     """
+    mode = cfg.bias_correction
+    if mode == "cone" and intr is None:
+        mode = "pole"  # the cone needs a calibrated camera
+    prior_all = normals is not None and len(cands) > 0 and bool(np.all(np.isfinite(normals)))
+    inner_only = prior_all and mode == "cone" and cfg.intensity_fit and cfg.max_refine_diameter_px is None
     lenses = _LensPatch.for_candidates(intr, cands, cfg) if intr is not None else [None] * len(cands)
     wins, rej, kept = [], [], []
     for j, (cand, lens) in enumerate(zip(cands, lenses)):
         try:
-            wins.append(_window_edges(img, cand, cfg, intr, lens))
+            wins.append(_window_edges(img, cand, cfg, intr, lens, outer=not inner_only))
             kept.append(j)
         except _Reject as r:
             rej.append((cand["centre"], r.reason))
@@ -682,36 +738,47 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
     if not wins:
         return [], rej
     n = len(wins)
-    lines = [ln for w in wins for ln in w.lines]  # fit 2i: inner edge of window i, 2i + 1: outer
+    per = 1 if inner_only else 2  # fits per window: fit per*i is the inner edge of window i, per*i + 1 the outer
+    lines = [ln for w in wins for ln in w.lines]
     counts = np.array([ln[2].size for ln in lines])
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     qx, qy, nx, ny = (np.concatenate([ln[j] for ln in lines]) for j in range(2, 6))
     fits = solve_dual_conics(qx, qy, nx, ny, nx * nx + ny * ny, starts)
     ce, axe, _, ok_e = ellipses_from_conics(fits.conic)
+    ci = ce[0::per]
+    if inner_only:
+        co_ = np.array([w.outer_coarse[0] for w in wins])
+        r_out = np.array([w.outer_coarse[1] for w in wins])
+    else:
+        co_ = ce[1::2]
+        r_out = np.sqrt(axe[1::2, 0] * axe[1::2, 1])
+    ok_fit = fits.ok & ok_e
     reason = [None] * n
     for i, w in enumerate(wins):
-        a, b = 2 * i, 2 * i + 1
-        if not (fits.ok[a] and fits.ok[b] and ok_e[a] and ok_e[b]):
+        a = per * i
+        r_in = np.sqrt(axe[a, 0] * axe[a, 1])
+        if not (ok_fit[a] and (inner_only or ok_fit[a + 1])):
             reason[i] = "fit"
         elif axe[a, 0] / axe[a, 1] > cfg.max_eccentricity_ratio:
             reason[i] = "fit"
         else:
-            k_fit = float(np.sqrt(axe[b, 0] * axe[b, 1] / (axe[a, 0] * axe[a, 1])))
-            ring_w_fit = (np.sqrt(axe[b, 0] * axe[b, 1]) - np.sqrt(axe[a, 0] * axe[a, 1])) * w.r_in_px
+            k_fit = float(r_out[i] / r_in)
+            ring_w_fit = (r_out[i] - r_in) * w.r_in_px
             if not (0.7 * cfg.ring_ratio < k_fit < 1.4 * cfg.ring_ratio):
                 reason[i] = "ratio"
             elif w.spread > cfg.max_blur_fraction * ring_w_fit:
                 reason[i] = "blurred"
-            elif np.linalg.norm(ce[a] - ce[b]) > 0.05 + 0.02 * k_fit:
+            elif np.linalg.norm(ci[i] - co_[i]) > 0.05 + 0.02 * k_fit + (0.1 if inner_only else 0.0):
+                # (a contour centre is good to ~0.1 px, the fits' to ~0.01 px)
                 reason[i] = "not concentric"
-    ci, co_ = ce[0::2], ce[1::2]
     unit = np.array([w.unit for w in wins])
     origin = np.array([w.origin for w in wins])
-    mode = cfg.bias_correction
-    if mode == "cone" and intr is None:
-        mode = "pole"  # the cone needs a calibrated camera
-    if mode == "cone":
-        c_n, cov_n = _cone_centres(wins, fits, reason, cfg, origin, unit, starts, counts, prior)
+    if inner_only:
+        p_in, cov_in, _ = _intensity_fits(wins, fits.params[0::per], reason)
+        c_n, _, mix = _cone_choice(p_in, origin, unit, np.zeros((n, 2)), np.full((n, 2, 2), np.inf), reason, prior)
+        cov_n = cov_in + mix
+    elif mode == "cone":
+        c_n, cov_n = _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior)
     else:
         c_n, L = _centres_and_derivatives(mode, fits, axe, ci, co_, reason)
         cov_n = _edge_covariances(wins, reason, fits, L, starts, counts)
@@ -733,7 +800,7 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
         if reason[i] is not None:
             rej.append((w.c0, reason[i]))
             continue
-        ax_i = axe[2 * i]
+        ax_i = axe[per * i]
         found.append(_Found(px[i, 0], cov[i], float(np.sqrt(ax_i[0] * ax_i[1]) * scale_px[i]), px[i, 1], px[i, 2],
                             ax_i * scale_px[i], w.spread))
     return found, rej
@@ -776,15 +843,16 @@ def _centres_and_derivatives(mode, fits, axe, ci, co_, reason):
     return c_n, L
 
 
-def _intensity_fits(wins, fits, reason, cfg):
-    """The inner edge of every window with a band, refitted by :func:`.edgefit.fit_blurred_ellipses`.
+def _intensity_fits(wins, params, reason):
+    """The inner edge of every window with a band, refitted by :func:`.edgefit.fit_blurred_ellipses`
+    from its gradient fit ``params`` ``(n, 5)``.
 
     Returns dual-conic parameters ``(n, 5)`` of the inner edges (the gradient fit where there was no
     intensity fit), their ellipse-centre covariances ``(n, 2, 2)`` (fit units; zero where not
     refitted) and ``(n,)`` whether the window was refitted. A failed fit rejects the window (``"fit"``).
     """
     n = len(wins)
-    p = fits.params[0::2].copy()
+    p = params.copy()
     cov = np.zeros((n, 2, 2))
     done = np.zeros(n, bool)
     use = [i for i, w in enumerate(wins) if w.band is not None and reason[i] is None]
@@ -808,7 +876,7 @@ def _intensity_fits(wins, fits, reason, cfg):
     return p, cov, done
 
 
-def _cone_centres(wins, fits, reason, cfg, origin, unit, starts, counts, prior):
+def _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior):
     """Default centres (``bias_correction="cone"``): the inner cone's solutions weighted by the pencil.
 
     The inner conic is the intensity fit where there is one (:func:`_intensity_fits`), else the
@@ -817,7 +885,7 @@ def _cone_centres(wins, fits, reason, cfg, origin, unit, starts, counts, prior):
     is the intensity fit's own, or the propagated one of the gradient fit, plus the solution spread.
     Returns centres ``(n, 2)`` and covariances ``(n, 2, 2)``, fit units.
     """
-    p_in, cov_in, done = _intensity_fits(wins, fits, reason, cfg)
+    p_in, cov_in, done = _intensity_fits(wins, fits.params[0::2], reason)
     if prior is not None and np.all(done) and np.all(np.isfinite(prior[0])):
         # Predicted normals decide alone: the two solutions' normals are 2 × tilt apart, and where that is
         # below the prior's σ their centres differ by less than the bias of a nearly frontal view.
