@@ -561,7 +561,7 @@ _MAX_BAND_PIXELS = 8000  # per window, for the intensity fit (a ±6 px band of a
 
 @dataclass
 class _Window:
-    """Pixel-stage result of one candidate: the analysed window and the lines of its two edges."""
+    """Pixel-stage result of one candidate: the analysed window and the lines of its edges (inner, then outer if fitted)."""
 
     c0: np.ndarray
     r_in_px: float
@@ -571,7 +571,7 @@ class _Window:
     win: np.ndarray  # float32, at the refinement resolution
     spread: float  # px (full resolution)
     noise: tuple
-    lines: list  # [(rows, cols, qx, qy, nx, ny)] for the inner and the outer edge
+    lines: list  # [(rows, cols, qx, qy, nx, ny)] for the inner edge, then the outer one (unless outer=False)
     scale: int  # pyramid reduction of ``win`` (1: full resolution)
     full: np.ndarray  # the full-resolution window (float32)
     levels: tuple  # (dot, ring, background) medians
