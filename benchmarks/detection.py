@@ -78,12 +78,16 @@ def rms(e):
 
 
 def timing(cam, rng) -> int:
-    """Minimum over repeated calls (7 tracking, 3 full-frame) on one frame per size, 45°, defocused; the
-    default detector against the previous default (pencil centre, no intensity fit) and the blob detector."""
+    """Minimum over repeated calls (15 tracking, 3 full-frame) on one frame per size, 45°, defocused: the
+    default detector; tracking on every pixel (``track_sampling_px=None``); the pre-intensity-fit default
+    (pencil centre, no intensity fit, every pixel); the blob detector."""
     intr = cam.intrinsics
-    prev = DetectorConfig(bias_correction="pole", intensity_fit=False)
-    print("# minimum time per call, ms (one core; 20 markers, 45 deg, 40 mm defocus; tracking with predicted normals)")
-    print(f"{'size':>5} | {'track':>7} {'track prev':>10} {'ratio':>6} | {'full':>7} {'full prev':>9} {'ratio':>6} | {'blob':>7}")
+    every = DetectorConfig(track_sampling_px=None)
+    prev = DetectorConfig(bias_correction="pole", intensity_fit=False, track_sampling_px=None)
+    print("# minimum wall-clock time per call, ms (one core: OpenCV on 1 thread, no BLAS; 20 markers, 45 deg, 40 mm defocus;")
+    print("# tracking with predicted normals, its three configurations in turns, 15 rounds; median: the default's median)")
+    print("# track: default; all px: track_sampling_px=None; prev: pencil centre, no intensity fit, every pixel")
+    print(f"{'size':>5} | {'track':>7} {'median':>6} {'all px':>7} {'ratio':>6} {'prev':>7} {'ratio':>6} | {'full':>7} {'prev':>7} {'ratio':>6} | {'blob':>7}")
     for size in SIZES_PX:
         P, nrm, D = scene(cam, size, 45, 0.04 if size > 10 else 0.0, rng)
         fr = render_frame(cam, P, nrm, D, rng=rng)
@@ -99,14 +103,19 @@ def timing(cam, rng) -> int:
                 ts.append(time.perf_counter() - t0)
             return 1e3 * min(ts)
 
-        tr = best(lambda: track_markers(fr.image, pred, search_px=8.0, diameter_px=fr.truth.diameter_px, intrinsics=intr,
-                                        normals=nrm), 7)
-        tp = best(lambda: track_markers(fr.image, pred, search_px=8.0, diameter_px=fr.truth.diameter_px, intrinsics=intr,
-                                        config=prev), 7)
+        # the three tracking configurations in turns (15 rounds), so that load changes hit them alike
+        cfgs, t_tr = (DetectorConfig(), every, prev), [[], [], []]
+        for _ in range(15):
+            for cfg, ts in zip(cfgs, t_tr):
+                ts.append(best(lambda: track_markers(fr.image, pred, search_px=8.0, diameter_px=fr.truth.diameter_px,
+                                                     intrinsics=intr, normals=nrm, config=cfg), 1))
+        tr, ta, tp = (min(ts) for ts in t_tr)
+        t_med = float(np.median(t_tr[0]))
         ff = best(lambda: detect_markers(fr.image, intrinsics=intr), 3)
         fp = best(lambda: detect_markers(fr.image, intrinsics=intr, config=prev), 3)
         tb = best(lambda: bd.detect(img8), 3)
-        print(f"{size:>5} | {tr:7.1f} {tp:10.1f} {tr / tp:6.2f} | {ff:7.1f} {fp:9.1f} {ff / fp:6.2f} | {tb:7.0f}")
+        print(f"{size:>5} | {tr:7.1f} {t_med:6.1f} {ta:7.1f} {tr / ta:6.2f} {tp:7.1f} {tr / tp:6.2f} | {ff:7.1f} {fp:7.1f} "
+              f"{ff / fp:6.2f} | {tb:7.0f}")
     return 0
 
 
@@ -121,6 +130,10 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(args.seed)
     cam = two_camera_rig()[0]
     intr = cam.intrinsics
+    # Compile (or load from numba's disk cache) the detector's kernels before anything is timed.
+    warm = render_frame(cam, *scene(cam, 20, 45, 0.0, np.random.default_rng(123), n=2), rng=np.random.default_rng(124))
+    detect_markers(warm.image, intrinsics=intr)
+    track_markers(warm.image, warm.truth.uv, diameter_px=warm.truth.diameter_px, intrinsics=intr)
     if args.timing:
         return timing(cam, rng)
     frames = 1 if args.quick else 3

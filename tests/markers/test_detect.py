@@ -99,11 +99,20 @@ def test_tracking_mode_agrees_with_full_frame_and_feeds_detections():
     P, n, D = markers_at(intr, uv, 25.0, 30.0, rng=8)
     fr = render_frame(intr, P, n, D, rng=3, optics=OPTICS)
     full = detect_markers(fr.image, intrinsics=intr)
-    tr = track_markers(fr.image, fr.truth.uv + [[2.0, -1.5]], search_px=6.0, diameter_px=25.0, intrinsics=intr)
-    assert len(full) == 3 and len(tr) == 3
-    j, _ = _nearest(full, tr.uv)
-    # Same refinement; only the coarse candidate ellipse (band limits) differs: far below the noise σ.
-    np.testing.assert_allclose(full.uv[j], tr.uv, atol=0.25 * tr.sigma_px.max())
+    pred = fr.truth.uv + [[2.0, -1.5]]
+    every = track_markers(fr.image, pred, search_px=6.0, diameter_px=25.0, intrinsics=intr,
+                          config=DetectorConfig(track_sampling_px=None))
+    assert len(full) == 3 and len(every) == 3
+    j, _ = _nearest(full, every.uv)
+    # Same refinement on every pixel; only the coarse candidate ellipse (band limits) differs: far below σ.
+    np.testing.assert_allclose(full.uv[j], every.uv, atol=0.25 * every.sigma_px.max())
+    # By default these ~24 px disks are measured on every 2nd row and column: an even subset of the
+    # same pixels, so the centre moves by about its (larger) σ at most, and the reported σ grows (up to 2×:
+    # the intensity fit's part doubles, the spread of the two cone solutions does not).
+    tr = track_markers(fr.image, pred, search_px=6.0, diameter_px=25.0, intrinsics=intr)
+    assert len(tr) == 3
+    assert np.all(np.linalg.norm(tr.uv - every.uv, axis=1) < 3 * np.sqrt(2) * tr.sigma_px)
+    assert np.all((1.2 < tr.sigma_px / every.sigma_px) & (tr.sigma_px / every.sigma_px < 2.2))
     assert np.abs(tr.uv - fr.truth.uv).max() < 0.03
     lost = track_markers(fr.image, [[50.0, 50.0]], search_px=5.0, diameter_px=25.0)
     assert len(lost) == 0 and len(lost.rejected_reason) == 1
@@ -195,20 +204,28 @@ def test_predicted_normals_pick_the_plane_solution_in_tracking_mode():
     intr = crop_camera(1500.0, size=700)
     rng = np.random.default_rng(40)
     uv = np.array([[130.0 + 145 * i, 130.0 + 145 * j] for i in range(4) for j in range(4)]) + rng.uniform(-8, 8, (16, 2))
-    e_with, e_without, sig = [], [], []
+    e_with, e_without, sig, e_lat, sig_lat = [], [], [], [], []
     for s in range(3):
         P, n, D = markers_at(intr, uv, 40.0, 45.0, dz=0.04, rng=50 + s)
         fr = render_frame(intr, P, n, D, rng=60 + s, optics=OPTICS)
         pred = fr.truth.uv + rng.normal(0, 1.5, fr.truth.uv.shape)
         off = np.array([matrix_from_rotvec(rng.normal(0, np.deg2rad(3.0) / np.sqrt(2), 3)) @ m for m in n])
-        a = track_markers(fr.image, pred, search_px=5.0, diameter_px=40.0, intrinsics=intr, normals=off)
-        b = track_markers(fr.image, pred, search_px=5.0, diameter_px=40.0, intrinsics=intr)
-        assert len(a) == len(b) == 16
+        every = DetectorConfig(track_sampling_px=None)
+        a = track_markers(fr.image, pred, search_px=5.0, diameter_px=40.0, intrinsics=intr, normals=off, config=every)
+        b = track_markers(fr.image, pred, search_px=5.0, diameter_px=40.0, intrinsics=intr, config=every)
+        c = track_markers(fr.image, pred, search_px=5.0, diameter_px=40.0, intrinsics=intr, normals=off)  # default
+        assert len(a) == len(b) == len(c) == 16
         e_with.append(a.uv - fr.truth.uv), e_without.append(b.uv - fr.truth.uv), sig.append(a.sigma_px)
-    rw, ro = (np.sqrt(np.mean(np.concatenate(e) ** 2)) for e in (e_with, e_without))
-    assert rw < 0.004 and rw < ro, (rw, ro)
-    # reported σ consistent with the error: conservative here (measured 0.65), because the χ² of the Gaussian
+        e_lat.append(c.uv - fr.truth.uv), sig_lat.append(c.sigma_px)
+    rw, ro, rl = (np.sqrt(np.mean(np.concatenate(e) ** 2)) for e in (e_with, e_without, e_lat))
+    assert rw < 0.004 and rw < ro, (rw, ro)  # measured 0.0025 and 0.0070
+    # reported σ consistent with the error: conservative here (measured 0.61), because the χ² of the Gaussian
     # edge model on the pill-box defocus inflates it; never optimistic beyond the 48-sample scatter
     assert 0.5 < rw / np.sqrt(np.mean(np.concatenate(sig) ** 2)) < 1.25
+    # By default these disks (~34 px across) are measured on every 2nd row and column (a quarter of the
+    # pixels): error and σ both about double (measured 0.0050 px, ratio 0.61), still unbiased.
+    assert rl < 0.0065 and 1.5 < rl / rw < 2.6, (rl, rw)
+    assert 0.5 < rl / np.sqrt(np.mean(np.concatenate(sig_lat) ** 2)) < 1.25
+    assert abs(np.mean(np.concatenate(e_lat))) < 3 * rl / np.sqrt(96)
     with pytest.raises(ShapeError, match="normals"):
         track_markers(fr.image, pred, diameter_px=40.0, intrinsics=intr, normals=np.zeros((3, 3)))

@@ -95,3 +95,60 @@ def test_bad_input():
                              np.zeros((2, 5)), np.zeros(2), np.ones(2), np.ones(2))
     p, ok = point_conic_params(np.array([[1.0, 0.0, 1.0, 0.0, 0.0]]))  # dual of x² + y² = -1: no real ellipse
     assert not ok[0]
+
+
+def _numpy_system(theta, x, y, intensity, na, nb, starts, counts, ok):
+    """NumPy reference of the compiled Gauss-Newton system: model, Jacobian rows, weights, normal equations."""
+    S = theta.shape[0]
+    H, g, cost = np.zeros((S, 8, 8)), np.zeros((S, 8)), np.zeros(S)
+    for s in np.flatnonzero(ok):
+        sl = slice(starts[s], starts[s] + counts[s])
+        xs, ys = x[sl], y[sl]
+        A, B, C, D, E, a, b, ls = theta[s]
+        X5 = np.stack([xs * xs, 2 * xs * ys, ys * ys, 2 * xs, 2 * ys])
+        Q = theta[s, :5] @ X5 - 1.0
+        Qx, Qy = 2 * (A * xs + B * ys + D), 2 * (B * xs + C * ys + E)
+        g2 = Qx**2 + Qy**2
+        kap = (A * Qx**2 + 2 * B * Qx * Qy + C * Qy**2) / g2
+        rD = np.sqrt(g2 - 4 * Q * kap)
+        z = -2 * Q / ((np.sqrt(g2) + rD) * np.exp(ls))
+        phi = np.exp(-0.5 * z * z) / np.sqrt(2 * np.pi)
+        f = a + b * ndtr(z)
+        J = np.vstack([X5 * (-b * phi / (rD * np.exp(ls))), np.ones_like(z), ndtr(z), -b * phi * z])
+        w = 1.0 / (na[sl] + nb[sl] * np.maximum(f, 0))
+        r = intensity[sl] - f
+        H[s], g[s], cost[s] = (J * w) @ J.T, (J * w) @ r, np.sum(w * r * r)
+    return H, g, cost
+
+
+def test_compiled_system_matches_the_numpy_formulation():
+    from finepose.markers._kernels import blurred_edge_system
+
+    rng = np.random.default_rng(5)
+    xs, ys, ths, counts = [], [], [], []
+    for centre, axes, angle in [((0.02, -0.01), (1.0, 0.8), 0.3), ((-0.05, 0.03), (1.1, 1.05), 1.2), ((0.0, 0.0), (0.9, 0.6), -0.7)]:
+        x, y = _band(rng, centre, axes, angle)
+        xs.append(x), ys.append(y), counts.append(x.size)
+        ths.append(np.r_[_start(centre, axes, angle, rng), 40.0, 200.0, np.log(0.08)])
+    x, y, theta = np.concatenate(xs), np.concatenate(ys), np.array(ths)
+    counts = np.array(counts)
+    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    intensity = rng.uniform(30, 250, x.size)
+    na, nb = np.full(x.size, 4.0), np.full(x.size, 0.3)
+    ok = np.array([True, False, True])
+    H, g, cost = blurred_edge_system(theta, x, y, intensity, na, nb, starts, counts, ok)
+    H0, g0, c0 = _numpy_system(theta, x, y, intensity, na, nb, starts, counts, ok)
+    # the kernel's Φ is Abramowitz & Stegun 7.1.26 (|error| < 1e-7): agreement to ~1e-7 relative
+    np.testing.assert_allclose(H, H0, rtol=1e-6, atol=1e-7 * np.abs(H0).max())
+    np.testing.assert_allclose(g, g0, rtol=1e-6, atol=1e-6 * np.abs(g0).max())
+    np.testing.assert_allclose(cost, c0, rtol=1e-6)
+    assert np.all(H[1] == 0) and cost[1] == 0  # a fit that is not ok is skipped
+
+
+def test_kernel_normal_cdf_is_within_1e7_of_scipy():
+    from finepose.markers._kernels import _ndtr_from_exp
+
+    z = np.linspace(-12.0, 12.0, 24001)
+    approx = np.array([_ndtr_from_exp(v, np.exp(-0.5 * v * v)) for v in z])
+    assert np.max(np.abs(approx - ndtr(z))) < 1e-7
+    assert approx[0] >= 0 and approx[-1] <= 1 and np.all(np.diff(approx) >= -1e-9)

@@ -46,14 +46,19 @@ around predicted positions. With predicted normals for all of them (and the defa
 the outer edge is not fitted either: the normals replace the pencil in step 4, and the
 outer contour serves the shape checks.
 
-Steps 2-5 run per window only for the pixel work; the fits, checks, poles and the
-mapping back to pixels are batched over all windows of an image. Large markers can
-be refined on a Gaussian-pyramid reduction of their window
+Large markers are searched at the ``coarse`` resolution and measured on a lattice of
+every ``t``-th row and column (``DetectorConfig.track_sampling_px``), so the time per
+marker stays flat with its size.
+
+Steps 2-5 run per window only for the pixel work (compiled loops, :mod:`._kernels`); the
+fits, checks, poles and the mapping back to pixels are batched over all windows of an
+image. Large markers can be refined on a Gaussian-pyramid reduction of their window
 (``DetectorConfig.max_refine_diameter_px``, off by default).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -64,6 +69,7 @@ from ..camera.detections import Detections
 from ..camera.model import Intrinsics, distort_jacobian, project_normalized, unproject
 from ..errors import DegenerateError, InputError, ShapeError
 from .conic import cone_centres, ellipses_from_conics, pencil_centres_jacobian, solve_dual_conics
+from ._kernels import fit_points, window_stage
 from .edgefit import fit_blurred_ellipses, point_conic_params
 
 __all__ = [
@@ -110,6 +116,12 @@ class DetectorConfig:
         With ``bias_correction="cone"``: refine the inner edge by a Gauss-Newton fit of a blurred
         ellipse to the pixel values (:mod:`.edgefit`; near the Cramér-Rao bound on defocused
         edges, where the gradient fit loses ~2×). Full-resolution windows only.
+    track_sampling_px : float or None
+        Tracking mode: a marker whose coarse inner disk is ``d`` px across is measured on every
+        ``t``-th row and column of its window, ``t = ⌊√(d / track_sampling_px)⌋`` (1 below
+        ``4 × track_sampling_px``; None: always 1). Its edge band then holds about as many pixels
+        as a 10-30 px marker's, so tracking time stays flat with size, while the centre's σ grows
+        by ``t`` (an even subset: no bias). Full-frame detection always uses every pixel.
     """
 
     ring_ratio: float = 2.0
@@ -123,6 +135,7 @@ class DetectorConfig:
     max_refine_diameter_px: float | None = None
     intensity_fit: bool = True
     faint_fraction: float | None = 0.7
+    track_sampling_px: float | None = 6.0
 
     def __post_init__(self):
         if self.bias_correction not in ("cone", "pole", "r2", "none"):
@@ -131,6 +144,8 @@ class DetectorConfig:
             raise InputError("DetectorConfig: ring_ratio > 1.05, coarse >= 1 and 0 < dark_fraction < 1 are required")
         if self.faint_fraction is not None and not (self.dark_fraction < self.faint_fraction < 1):
             raise InputError(f"DetectorConfig: faint_fraction must lie between dark_fraction and 1 (or be None), got {self.faint_fraction}")
+        if self.track_sampling_px is not None and not self.track_sampling_px > 0:
+            raise InputError(f"DetectorConfig: track_sampling_px must be > 0 or None, got {self.track_sampling_px}")
         if self.max_refine_diameter_px is not None and not self.max_refine_diameter_px >= 8.0:
             raise InputError(f"DetectorConfig: max_refine_diameter_px must be >= 8 px or None, got {self.max_refine_diameter_px}")
 
@@ -353,7 +368,6 @@ def _candidates(mask: np.ndarray, scale: float, cfg: DetectorConfig, offset=(0.0
 
 # --------------------------------------------------------------------------- refinement
 _SCHARR_X = np.array([[-3.0, 0.0, 3.0], [-10.0, 0.0, 10.0], [-3.0, 0.0, 3.0]], np.float32) / 32.0
-_LAPLACE_N = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]], np.float32)
 
 
 def _pyramid_laplace_gain(scale: int) -> float:
@@ -372,39 +386,6 @@ def _pyramid_laplace_gain(scale: int) -> float:
     n1[[0, scale, 2 * scale]] = [1.0, -2.0, 1.0]
     h = np.convolve(n1, g)  # N = n1 n1ᵀ is separable, so is h
     return float(np.sum(h**2) ** 2)
-
-
-def _noise_model(win, dot_mask, ring_mask, dot, ring, scale: int = 1) -> tuple[float, float]:
-    """Per-pixel noise variance ``a + b I`` of a window, from the dot's and the ring's noise -> ``(a, b)``.
-
-    Each region's σ is Immerkær's (1996) estimator, the MAD of the 3×3 Laplacian
-    difference filter (Σ N² = 36), which ignores smooth structure. Shot noise
-    makes the variance grow linearly with the signal (EMVA 1288), hence the line.
-    ``dot_mask``, ``ring_mask``: the pixels of the two regions (clear of the edges' blur), whose levels are
-    ``dot`` and ``ring``. With ``scale > 1`` the window is a
-    Gaussian-pyramid reduction and ``(a, b)`` describe its full-resolution pixels
-    (:func:`_pyramid_laplace_gain`).
-    """
-    gain = 36.0 if scale == 1 else _pyramid_laplace_gain(scale)
-    lap = cv2.filter2D(win, cv2.CV_32F, _LAPLACE_N, borderType=cv2.BORDER_REPLICATE)
-
-    def region_var(m):
-        v = lap[m]
-        if v.size < 8:
-            return np.nan
-        return (1.4826 * _median(np.abs(v - _median(v)))) ** 2 / gain
-
-    v_dot = region_var(dot_mask)
-    v_ring = region_var(ring_mask)
-    if not np.isfinite(v_dot):
-        v_dot = v_ring
-    if not np.isfinite(v_ring):
-        v_ring = v_dot
-    if not np.isfinite(v_dot):
-        v_dot = v_ring = 1.0 / 12.0
-    b = max((v_dot - v_ring) / max(dot - ring, 1e-6), 0.0)  # the pyramid keeps levels: dot, ring are full-res DN
-    a = max(v_ring - b * ring, 1.0 / 12.0)
-    return a, b
 
 
 def _centre_covariance(sens, edges, A, win, noise, scale=1, full=None) -> np.ndarray:
@@ -467,15 +448,6 @@ def _median(v: np.ndarray) -> float:
     return float((part[k - 1] + part[k]) / 2)
 
 
-def _percentile99(v: np.ndarray) -> float:
-    """``np.percentile(v, 99)`` (linear interpolation) by partial sorting."""
-    pos = 0.99 * (v.size - 1)
-    lo = int(np.floor(pos))
-    hi = min(lo + 1, v.size - 1)
-    part = np.partition(v, (lo, hi))
-    return float(part[lo] + (part[hi] - part[lo]) * (pos - lo))
-
-
 class _LensPatch:
     """Pixel offsets around a window centre -> fit coordinates in undistorted normalised space.
 
@@ -493,10 +465,11 @@ class _LensPatch:
     a window.
     """
 
-    __slots__ = ("unit", "xy_c", "au", "av", "auu", "avv", "auv", "A")
+    __slots__ = ("unit", "xy_c", "au", "av", "auu", "avv", "auv", "A", "poly")
 
-    def __init__(self, unit, xy_c, au, av, auu, avv, auv, A):
+    def __init__(self, unit, xy_c, au, av, auu, avv, auv, A, poly):
         self.unit, self.xy_c, self.au, self.av, self.auu, self.avv, self.auv, self.A = unit, xy_c, au, av, auu, avv, auv, A
+        self.poly = poly  # (2, 5): fit coordinate i = poly[i] · (du, dv, du², du dv, dv²)
 
     @staticmethod
     def from_nodes(f: np.ndarray, h: np.ndarray, unit: np.ndarray) -> list:
@@ -510,7 +483,9 @@ class _LensPatch:
         avv = (f[:, 2, 1] - 2 * f[:, 1, 1] + f[:, 0, 1]) / h2 * s
         auv = (f[:, 2, 2] - f[:, 2, 0] - f[:, 0, 2] + f[:, 0, 0]) / (2.0 * h2) * s
         A = np.linalg.inv(np.stack([au, av], axis=-1))  # d uv / d q; [k, i, 0] = au[k, i], [k, i, 1] = av[k, i]
-        return [_LensPatch(float(unit[k]), f[k, 1, 1].copy(), au[k], av[k], auu[k], avv[k], auv[k], A[k]) for k in range(f.shape[0])]
+        poly = np.stack([au, av, auu, auv, avv], axis=-1)
+        return [_LensPatch(float(unit[k]), f[k, 1, 1].copy(), au[k], av[k], auu[k], avv[k], auv[k], A[k], poly[k])
+                for k in range(f.shape[0])]
 
     @staticmethod
     def for_candidates(intr: Intrinsics, cands, cfg: DetectorConfig) -> list:
@@ -568,12 +543,12 @@ class _Window:
     unit: float
     origin: np.ndarray
     A: np.ndarray | None
-    win: np.ndarray  # float32, at the refinement resolution
+    win: np.ndarray | None  # float32, at the refinement resolution (None: not needed, the kernel read the image)
     spread: float  # px (full resolution)
     noise: tuple
     lines: list  # [(rows, cols, qx, qy, nx, ny)] for the inner edge, then the outer one (unless outer=False)
     scale: int  # pyramid reduction of ``win`` (1: full resolution)
-    full: np.ndarray  # the full-resolution window (float32)
+    full: np.ndarray | None  # the full-resolution window (float32; None with ``win``)
     levels: tuple  # (dot, ring, background) medians
     band: tuple | None  # (qx, qy, value) of the inner-edge band for the intensity fit, or None
     outer_coarse: tuple | None = None  # (centre (2,), radius) of the outer contour, fit units, where its edge is not fitted
@@ -589,12 +564,26 @@ def _refine_scale(r_in_px: float, cfg: DetectorConfig) -> int:
     return s
 
 
-def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics | None, lens,
-                  outer: bool = True) -> _Window:
-    """Pixel stage of the refinement of one candidate: window, gradients, levels, edge lines and noise model.
+def _track_step(cand: dict, cfg: DetectorConfig) -> int:
+    """Lattice step of a tracking window: ``⌊√(d / cfg.track_sampling_px)⌋`` for a coarse inner diameter ``d`` px
+    (1 with the option None). The band of an edge ``d`` px across holds ``∝ d / step²`` lattice pixels, so the
+    work per marker stays near that of a ``cfg.track_sampling_px``-to-``4 ×`` that px marker."""
+    if cfg.track_sampling_px is None:
+        return 1
+    d = 2.0 * math.sqrt(float(cand["inner_axes"][0]) * float(cand["inner_axes"][1]))
+    return max(1, int(math.sqrt(d / cfg.track_sampling_px)))
+
+
+def _window_pixels(img: np.ndarray, cand: dict, cfg: DetectorConfig, outer: bool = True, step: int = 1) -> tuple:
+    """Pixel stage of the refinement of one candidate (the compiled :func:`._kernels.window_stage`): levels,
+    edge pixels and their gradients, noise model and band -> a tuple for :func:`_window_edges`
+    (``_Reject`` for a window cut by the border, without usable edges or of the wrong size).
 
     ``outer=False``: lines of the inner edge only; the outer edge is described by its contour
     (``_Window.outer_coarse``), enough for the shape checks (tracking with predicted normals).
+    ``step > 1``: only every ``step``-th row and column of the window is used (tracking large markers:
+    :func:`_track_step`); an even subset of the pixels, so the centre stays unbiased and its σ, which the
+    fits report from the pixels they used, grows by about ``step``.
 
     With ``s = _refine_scale(...) > 1`` the window is reduced by ``log2 s`` Gaussian pyramid levels
     (``cv2.pyrDown``: 5×5 binomial, σ = 1 px of its input, then every second pixel; a plain 2×2 area
@@ -619,80 +608,75 @@ def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrin
     x1, y1 = x0 + s * nw, y0 + s * nh
     if x0 < 0 or y0 < 0 or x1 > W or y1 > H:
         raise _Reject("border")
-    full = img[y0:y1, x0:x1].astype(np.float32)
-    win = full
-    for _ in range(s.bit_length() - 1):
-        win = cv2.pyrDown(win)
-    gx = cv2.Scharr(win, cv2.CV_32F, 1, 0, scale=1.0 / 32.0)
-    gy = cv2.Scharr(win, cv2.CV_32F, 0, 1, scale=1.0 / 32.0)
+    # The float32 window (and its pyramid reduction) only where something besides the kernel reads it:
+    # the edge-noise propagation (:func:`_centre_covariance`) of the outer-edge path.
+    full = win = None
+    if outer or s > 1:
+        full = win = img[y0:y1, x0:x1].astype(np.float32)
+        for _ in range(s.bit_length() - 1):
+            win = cv2.pyrDown(win)
+    src, r0, c0_ = (img, y0, x0) if s == 1 else (win, 0, 0)
     du_cols = x0 + s * np.arange(nw, dtype=np.float64) - c0[0]  # pixel offsets from the coarse centre
     dv_rows = y0 + s * np.arange(nh, dtype=np.float64) - c0[1]
-    dx = du_cols.astype(np.float32)[None, :]
-    dy = dv_rows.astype(np.float32)[:, None]
-    # Squared normalised radius w.r.t. the coarse inner ellipse (1 on it); the outer boundary sits near k.
+    # Regions by the squared normalised radius w.r.t. the coarse inner ellipse (1 on it; the outer boundary
+    # near k): the dot, the ring and the background (levels: medians, for the contrast and spread checks),
+    # the inner edge (inward gradients up to the ring's middle) and the outer one (outward gradients).
     co, si = math.cos(cand["inner_angle"]), math.sin(cand["inner_angle"])
     ia, ib = 1.0 / max(a_in[0], 1e-9), 1.0 / max(a_in[1], 1e-9)
-    pp = dx * np.float32(co * ia) + dy * np.float32(si * ia)
-    qq = dx * np.float32(-si * ib) + dy * np.float32(co * ib)
-    rho2 = pp * pp + qq * qq
     k = math.sqrt(float(a_out[0]) * float(a_out[1])) / max(r_in_px, 1e-9)
-    mid2 = (0.5 * (1.0 + k)) ** 2
-    radial = dx * gx + dy * gy  # > 0: gradient points outwards
-    gm2 = gx * gx + gy * gy
-    # Levels of the three regions (medians), for the contrast and edge-spread checks.
-    dot_mask = rho2 < 0.36
-    ring_mask = (rho2 > (1.0 + 0.3 * (k - 1.0)) ** 2) & (rho2 < (1.0 + 0.7 * (k - 1.0)) ** 2)
-    dot, ring = _median(win[dot_mask]), _median(win[ring_mask])
-    bg = _median(win[::2, ::2][rho2[::2, ::2] > (k + 0.5 * (k - 1.0)) ** 2])  # every 4th pixel: only for a check
-    if not (np.isfinite(dot) and np.isfinite(ring) and dot > ring and bg > ring):
+    thresholds = np.array([0.36, (1.0 + 0.3 * (k - 1.0)) ** 2, (1.0 + 0.7 * (k - 1.0)) ** 2, (k + 0.5 * (k - 1.0)) ** 2,
+                           0.35**2, (0.5 * (1.0 + k)) ** 2, (k + (k - 1.0) * 0.75 + 2.0 / r_in_px) ** 2], np.float32)
+    # Every region but the background lies within the box of its outermost bound (+1 px of rounding).
+    # A lattice (step > 1) has a node on the pixel nearest the coarse centre: nearly symmetric about the
+    # marker's centre, so the residuals of the edge model's profile cancel better between opposite sides
+    # (80 px, defocused, step 3: 0.006 px RMS against 0.008 px with the window's corner as node).
+    extent = math.sqrt(float(thresholds[6] if outer else max(thresholds[2], thresholds[5]))) * float(max(a_in)) + 1.0
+    with_band = s == 1 and cfg.intensity_fit
+    # The band: pixels within ±(2 σ + 1.5) px of the inner edge for the intensity fit (:mod:`.edgefit`),
+    # inside the middle of the ring. (The outer edge borders the textured metal: fitted by intensity
+    # its reflectance slopes move the edge more than they move the gradient fit, so it keeps that.)
+    status, values, idx_in, g_in, idx_out, g_out, idx_band, band_v = window_stage(
+        src, r0, c0_, nh, nw, du_cols.astype(np.float32), dv_rows.astype(np.float32),
+        np.array([co * ia, si * ia, -si * ib, co * ib], np.float32), thresholds, extent, step,
+        np.array([(round(cv_) - y0) % step, (round(cu) - x0) % step]), k, r_in_px, s,
+        36.0 if s == 1 else _pyramid_laplace_gain(s), outer, with_band, _BAND_SIGMAS, _BAND_PAD_PX)
+    if status:
         raise _Reject("fit")
-    g_in = (rho2 > 0.35**2) & (rho2 < mid2) & (radial < 0)
-    gm_in = gm2[g_in]
-    gpk_in = float(np.sqrt(_percentile99(gm_in))) if gm_in.size > 10 else 0.0
-    edges = [(g_in, gpk_in)]
-    if outer:
-        g_out = (rho2 > mid2) & (rho2 < (k + (k - 1.0) * 0.75 + 2.0 / r_in_px) ** 2) & (radial > 0)
-        gm_out = gm2[g_out]
-        edges.append((g_out, float(np.sqrt(_percentile99(gm_out))) if gm_out.size > 10 else 0.0))
-    if min(gpk for _, gpk in edges) <= 0:
-        raise _Reject("fit")
-    spread = s * (dot - ring) / gpk_in  # step / peak gradient, full-resolution px
-    if s > 1:  # less the pyramid's Gaussian (σ² = (s² - 1)/3 px²), in quadrature (Gaussian edge: spread = √(2π) σ)
-        spread = float(np.sqrt(max(spread**2 - 2.0 * np.pi * (s * s - 1) / 3.0, 0.0)))
+    if not with_band:
+        idx_band = band_v = None
+    return (s, r_in_px, k, nw, du_cols, dv_rows, win, full, values, idx_in, g_in, idx_out, g_out,
+            idx_band, band_v)
+
+
+def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics | None, lens,
+                  outer: bool = True, step: int = 1) -> _Window:
+    """Refinement input of one candidate: :func:`_window_pixels`, its edge pixels mapped to fit coordinates
+    with their line normals, and the band."""
+    (s, r_in_px, k, nw, du_cols, dv_rows, win, full, values, idx_in, g_in, idx_out, g_out, idx_band,
+     band_v) = _window_pixels(img, cand, cfg, outer, step)
+    c0 = cand["centre"]
+    with_band = idx_band is not None
+    dot, ring, bg, spread, na, nb = values
+    noise = (float(na), float(nb))
     if intr is not None:
         unit, origin, A = lens.unit, lens.xy_c, lens.A  # normalised units per fit unit (r_in_px / fx ≈ the disk radius)
     else:
         unit, origin, A = r_in_px, c0, None
-    gxf, gyf, gmf = gx.reshape(-1), gy.reshape(-1), gm2.reshape(-1)
-    sel = []  # flat pixel indices: the lines of each edge, then the band
-    for g_sel, gpk in edges:
-        # Keep gradients above 5 % of the edge peak (drops pure-noise pixels symmetrically about the edge).
-        idx = np.flatnonzero(g_sel.reshape(-1) & (gmf > (0.05 * gpk) ** 2))
-        if idx.size < 6:
-            raise _Reject("fit")
-        sel.append(idx)
-    noise = _noise_model(win, dot_mask, ring_mask, dot, ring, s)
-    with_band = s == 1 and cfg.intensity_fit
+    sel = [idx_in, idx_out] if outer else [idx_in]  # flat pixel indices: the lines of each edge, then the band
+    grads = [g_in, g_out] if outer else [g_in]
     if with_band:
-        # Pixels of a band of ±(2 σ + 1.5) px about the inner edge for the intensity fit (:mod:`.edgefit`),
-        # inside the middle of the ring. (The outer edge borders the textured metal: fitted by intensity
-        # its reflectance slopes move the edge more than they move the gradient fit, so it keeps that.)
-        hw = (_BAND_SIGMAS * spread / math.sqrt(2.0 * math.pi) + _BAND_PAD_PX) / r_in_px
-        lo, hi = max(0.35, 1.0 - hw), min(0.5 * (1.0 + k), 1.0 + hw)
-        idx = np.flatnonzero(((rho2 > lo * lo) & (rho2 < hi * hi)).reshape(-1))
-        if idx.size > _MAX_BAND_PIXELS:  # very big markers: an even subset (σ grows as 1/√pixels)
-            idx = idx[:: -(-idx.size // _MAX_BAND_PIXELS)]
-        sel.append(idx)
+        if idx_band.size > _MAX_BAND_PIXELS:  # very big markers: an even subset (σ grows as 1/√pixels)
+            sub = slice(None, None, -(-idx_band.size // _MAX_BAND_PIXELS))
+            idx_band, band_v = idx_band[sub], band_v[sub]
+        sel.append(idx_band)
     # Fit coordinates of all selected pixels in one call.
-    rows, cols = np.divmod(np.concatenate(sel), nw)
-    du, dv = du_cols[cols], dv_rows[rows]
-    qx, qy = lens.points(du, dv) if A is not None else (du / r_in_px, dv / r_in_px)
-    ends = np.cumsum([len(i) for i in sel])
+    poly = lens.poly if A is not None else np.array([[1.0, 0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, 0.0]]) / r_in_px
+    rows, cols, qx, qy = fit_points(np.concatenate(sel), nw, du_cols, dv_rows, poly)
+    ends = list(itertools.accumulate(len(i) for i in sel))
     lines = []
-    for e in range(len(edges)):
+    for e in range(2 if outer else 1):
         sl = slice(ends[e] - len(sel[e]), ends[e])
-        gu = gxf[sel[e]].astype(np.float64)
-        gv = gyf[sel[e]].astype(np.float64)
+        gu, gv = grads[e][:, 0].astype(np.float64), grads[e][:, 1].astype(np.float64)
         if A is not None:  # n = Aᵀ g: ∂I/∂q = (∂uv/∂q)ᵀ ∂I/∂uv
             nx, ny = A[0, 0] * gu + A[1, 0] * gv, A[0, 1] * gu + A[1, 1] * gv
         else:
@@ -701,21 +685,23 @@ def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrin
     band = None
     if with_band:
         b0 = ends[-1] - len(sel[-1])
-        band = (qx[b0:], qy[b0:], win.reshape(-1)[sel[-1]].astype(np.float64))
+        band = (qx[b0:], qy[b0:], band_v)
     outer_coarse = None
     if not outer:
         d_o = cand["outer_centre"] - c0
         q_o = lens.points(float(d_o[0]), float(d_o[1])) if A is not None else (d_o[0] / r_in_px, d_o[1] / r_in_px)
         outer_coarse = (np.array(q_o, dtype=np.float64), k)
-    return _Window(c0, r_in_px, unit, origin, A, win, spread, noise, lines, s, full, (dot, ring, bg), band, outer_coarse)
+    return _Window(c0, r_in_px, unit, origin, A, win, float(spread), noise, lines, s, full, (float(dot), float(ring), float(bg)), band, outer_coarse)
 
 
-def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normals=None) -> tuple[list, list]:
+def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normals=None,
+                tracking: bool = False) -> tuple[list, list]:
     """Sub-pixel ellipses, bias-corrected centres and covariances of candidates -> (found, [(uv, reason)]).
 
     The pixel stage runs per window (:func:`_window_edges`); the fits, ellipse checks, poles and the
     mapping back to pixels run once for all windows (batched arrays). ``normals`` ``(len(cands), 3)``:
     predicted plane normals in the camera frame (NaN rows: none), the prior of :func:`_cone_choice`.
+    ``tracking``: large markers are sampled on a lattice (:func:`_track_step`).
 
     With a normal for every candidate, the default cone centre and the intensity fit, the outer edge is
     not fitted: the normals choose the cone solution without the pencil, and the shape checks use the
@@ -730,7 +716,8 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
     wins, rej, kept = [], [], []
     for j, (cand, lens) in enumerate(zip(cands, lenses)):
         try:
-            wins.append(_window_edges(img, cand, cfg, intr, lens, outer=not inner_only))
+            wins.append(_window_edges(img, cand, cfg, intr, lens, outer=not inner_only,
+                                      step=_track_step(cand, cfg) if tracking else 1))
             kept.append(j)
         except _Reject as r:
             rej.append((cand["centre"], r.reason))
@@ -948,8 +935,8 @@ def _cone_choice(p_in, origin, unit, c_pencil, cov_pencil, reason, prior=None):
     c[bad], L[bad], mix[bad] = c_pencil[bad], 0.0, 0.0
     return c, L, mix
 
-def _collect(img, cands, rej, cfg, intr, normals=None) -> MarkerDetections:
-    found, rej2 = _refine_all(img, cands, cfg, intr, normals)
+def _collect(img, cands, rej, cfg, intr, normals=None, tracking=False) -> MarkerDetections:
+    found, rej2 = _refine_all(img, cands, cfg, intr, normals, tracking)
     rej_uv = [r[0] for r in rej] + [r[0] for r in rej2]
     rej_why = [r[1] for r in rej] + [r[1] for r in rej2]
     # Two detections of one marker (from two thresholds or windows) -> keep the first.
@@ -1023,6 +1010,10 @@ def track_markers(image, predicted_uv, *, search_px: float = 20.0, diameter_px=N
                   config: DetectorConfig = DetectorConfig()) -> MarkerDetections:
     """Tracking mode: look for one marker near each predicted position only.
 
+    Markers of 24 px and more are measured on a lattice of their window's pixels
+    (``config.track_sampling_px``; ``DetectorConfig(track_sampling_px=None)`` uses every pixel,
+    as :func:`detect_markers` does), which keeps the time per marker near a 20 px marker's.
+
     Parameters
     ----------
     image : (H, W) uint8, uint16 or float32
@@ -1065,10 +1056,15 @@ def track_markers(image, predicted_uv, *, search_px: float = 20.0, diameter_px=N
         win = img[y0:y1, x0:x1]
         border = np.concatenate([win[0], win[-1], win[:, 0], win[:, -1]]).astype(np.float32)
         level = np.float32(_median(border))
-        cs, rs = _candidates((win < np.float32(config.dark_fraction) * level).view(np.uint8), 1.0, config, offset=(x0, y0))
+        # Markers whose disk spans >= 20 coarse pixels are searched at the full-frame search's resolution.
+        sc = int(config.coarse) if dd >= 20 * config.coarse else 1
+        if sc > 1:  # (a whole number of sc × sc blocks: OpenCV's fast path)
+            nx, ny = (x1 - x0) // sc, (y1 - y0) // sc
+            win = cv2.resize(win[: ny * sc, : nx * sc], (nx, ny), interpolation=cv2.INTER_AREA)
+        cs, rs = _candidates((win < np.float32(config.dark_fraction) * level).view(np.uint8), sc, config, offset=(x0, y0))
         if not cs and config.faint_fraction is not None:  # a ring blurred above the dark level (detect_markers)
             thr = np.float32(config.faint_fraction) * level
-            faint, _ = _candidates((win < thr).view(np.uint8), 1.0, config, offset=(x0, y0))
+            faint, _ = _candidates((win < thr).view(np.uint8), sc, config, offset=(x0, y0))
             if faint:
                 rs = [(faint[0]["centre"], "blurred")]
         if not cs:
@@ -1081,7 +1077,8 @@ def track_markers(image, predicted_uv, *, search_px: float = 20.0, diameter_px=N
         cands.append(best)
         if normals is not None:
             cand_normals.append(normals[j])
-    return _collect(img, cands, rej, config, intrinsics, None if normals is None else np.reshape(cand_normals, (-1, 3)))
+    return _collect(img, cands, rej, config, intrinsics, None if normals is None else np.reshape(cand_normals, (-1, 3)),
+                    tracking=True)
 
 
 def detections_from_results(camera_names, results) -> Detections:

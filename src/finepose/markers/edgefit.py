@@ -21,7 +21,8 @@ the detector's noise model as weights, and the centre covariance is
 fit, e.g. a pill-box defocus). A symmetric profile mismatch shifts the fitted
 radius, not the centre.
 
-All fits of a frame run together on flat arrays (segment index per pixel).
+All fits of a frame run together on flat arrays (segment index per pixel); the model, its
+Jacobian and the normal equations are one compiled pass (:func:`._kernels.blurred_edge_system`).
 """
 
 from __future__ import annotations
@@ -29,14 +30,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import ndtr
 
 from ..errors import ShapeError
+from ._kernels import blurred_edge_system
 from .conic import duals_from_params
 
 __all__ = ["EdgeFits", "fit_blurred_ellipses", "point_conic_params"]
-
-_SQRT_2PI = np.sqrt(2.0 * np.pi)
 
 
 @dataclass(frozen=True)
@@ -108,50 +107,6 @@ def _centres(c5: np.ndarray):
     return c, J, ok
 
 
-def _monomials(x, y) -> np.ndarray:
-    """``(5, N)`` rows ``x², 2xy, y², 2x, 2y``: ``Q = Σ θ_j row_j - 1`` and ``∂Q/∂θ_j = row_j``."""
-    return np.stack([x * x, 2 * x * y, y * y, 2 * x, 2 * y])
-
-
-def _model(theta, x, y, X5, counts):
-    """Model values ``(N,)`` and ``(9, N)`` rows: the Jacobian's 8 (row 8 left for the residual)."""
-    t = np.repeat(theta.T, counts, axis=1)  # (8, N), pixels grouped by fit
-    A, B, C, D, E, a, b, ls = t
-    Q = np.einsum("jn,jn->n", t[:5], X5) - 1.0
-    Qx = 2 * (A * x + B * y + D)
-    Qy = 2 * (B * x + C * y + E)
-    g2 = Qx * Qx + Qy * Qy
-    # curvature term: Q(x + t n) = Q + t |∇Q| + t² κ exactly, n = ∇Q / |∇Q|, κ = nᵀ [[A, B], [B, C]] n
-    kap = (A * Qx * Qx + 2 * B * Qx * Qy + C * Qy * Qy) / np.maximum(g2, 1e-24)
-    rD = np.sqrt(np.maximum(g2 - 4.0 * Q * kap, 1e-24))
-    sig = np.exp(ls)
-    z = -2.0 * Q / ((np.sqrt(g2) + rD) * sig)  # s / σ, s the root nearest the pixel: exact distance for a circle
-    Phi = ndtr(z)
-    phi = np.exp(-0.5 * z * z) * (1.0 / _SQRT_2PI)
-    f = a + b * Phi
-    J = np.empty((9, x.size))
-    # ds/dθ ≈ -(∂Q/∂θ) / √(|∇Q|² - 4 Q κ) (the changes of ∇Q and κ are second order at the edge)
-    np.multiply(X5, -b * phi / (rD * sig), out=J[:5])
-    J[5] = 1.0
-    J[6] = Phi
-    np.multiply(-b * phi, z, out=J[7])
-    return f, J
-
-
-def _normal_equations(J, r, w, starts, ok):
-    """Per-segment ``Jᵀ W J`` ``(S, 8, 8)``, ``Jᵀ W r`` ``(S, 8)`` and ``rᵀ W r`` ``(S,)`` (pixels grouped by
-    segment); ``J`` is ``(9, N)`` with its last row free, which takes ``r``."""
-    S = starts.size
-    J[8] = r
-    Jw = J * w
-    ends = np.append(starts[1:], J.shape[1])
-    M = np.zeros((S, 9, 9))
-    for s in np.flatnonzero(ok):  # one small sum of products per fit (einsum: no BLAS threads on "one core")
-        a, b = starts[s], ends[s]
-        np.einsum("in,jn->ij", Jw[:, a:b], J[:, a:b], out=M[s])
-    return M[:, :8, :8], M[:, :8, 8], M[:, 8, 8]
-
-
 def fit_blurred_ellipses(x, y, intensity, seg, noise, conic0, level0, step0, sigma0, *,
                          iterations: int = 2) -> EdgeFits:
     """Weighted Gauss-Newton fits of blurred elliptical edges (module docstring), many at once.
@@ -191,21 +146,14 @@ def fit_blurred_ellipses(x, y, intensity, seg, noise, conic0, level0, step0, sig
         raise ShapeError("fit_blurred_ellipses: seg must be non-decreasing (pixels grouped by fit)")
     starts = np.concatenate([[0], np.cumsum(npix)[:-1]])
     ok = npix > 20
-    X5 = _monomials(x, y)
-    f, J = _model(theta, x, y, X5, npix)
-    w = 1.0 / np.maximum(na + nb * np.maximum(f, 0.0), 1e-12)
-    r = I - f
-    H, g, cost = _normal_equations(J, r, w, starts, ok)
+    H, g, cost = blurred_edge_system(theta, x, y, I, na, nb, starts, npix, ok)
     for _ in range(iterations):
         Hd = H + np.eye(8) * (1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] + 1e-300)
         good = ok & np.all(np.isfinite(Hd), axis=(1, 2)) & (np.abs(np.linalg.det(Hd)) > 0)
         step = np.zeros((S, 8))
         step[good] = np.linalg.solve(Hd[good], g[good][..., None])[..., 0]
         trial = theta + step
-        f, Jt = _model(trial, x, y, X5, npix)
-        wt = 1.0 / np.maximum(na + nb * np.maximum(f, 0.0), 1e-12)
-        rt = I - f
-        Ht, gt, ct = _normal_equations(Jt, rt, wt, starts, ok)
+        Ht, gt, ct = blurred_edge_system(trial, x, y, I, na, nb, starts, npix, good)
         # accept unless the χ² grew by more than the weight change can explain (1 %)
         better = good & np.isfinite(ct) & (ct <= cost * 1.01)
         theta[better] = trial[better]

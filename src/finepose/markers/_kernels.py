@@ -1,0 +1,371 @@
+"""Compiled per-pixel loops of the detector (numba): the pixel stage of a window and the intensity-fit system.
+
+NumPy spends most of a tracking call on call overhead (dozens of small array
+operations per window) and on temporaries (a dozen ``(N,)`` arrays per
+Gauss-Newton step); these loops do the same arithmetic in one pass. They are
+compiled on first use and cached on disk (numba's ``cache=True``: next to this
+file, or in the user's cache directory where that is read-only), so only the
+first call after an install pays the compile time (a few seconds).
+
+The NumPy formulation of each loop is in the tests, as the reference it must match.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+_INV_SQRT_2 = 1.0 / math.sqrt(2.0)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ndtr_from_exp(z, e):
+    """Φ(z) given ``e = exp(-z²/2)``: Abramowitz & Stegun 7.1.26 for erf (|error| ≤ 1.5e-7, i.e. ≤ 7.5e-8
+    in Φ: 2e-4 DN on a 3000 DN edge, far below the pixel noise), sharing the Gaussian's exponential."""
+    t = 1.0 / (1.0 + 0.3275911 * abs(z) * _INV_SQRT_2)
+    tail = 0.5 * e * t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
+    return 1.0 - tail if z > 0 else tail
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def blurred_edge_system(theta, x, y, intensity, na, nb, starts, counts, ok):
+    """Weighted Gauss-Newton system of the blurred-ellipse fits (:mod:`.edgefit`), one pass over the pixels.
+
+    For each fit ``s`` (pixels ``starts[s] : starts[s] + counts[s]``, skipped where not ``ok[s]``) and
+    parameters ``theta[s] = (A, B, C, D, E, a, b, log σ)``: the model ``f = a + b Φ(z)``, ``z`` the
+    signed distance to the ellipse over σ, its Jacobian ``J`` (8 rows), the weights
+    ``w = 1 / max(na + nb max(f, 0), 1e-12)`` and the residuals ``r = I - f``. Returns
+    ``JᵀWJ`` ``(S, 8, 8)``, ``JᵀWr`` ``(S, 8)`` and ``rᵀWr`` ``(S,)``.
+    """
+    S = theta.shape[0]
+    H = np.zeros((S, 8, 8))
+    g = np.zeros((S, 8))
+    cost = np.zeros(S)
+    blk = 128  # pixels per block: the Jacobian rows of a block are formed, then summed in contiguous (SIMD) loops
+    J = np.empty((9, blk))  # row 8: the residual
+    Jw = np.empty((9, blk))
+    for s in range(S):
+        if not ok[s]:
+            continue
+        A, B, C, D, E = theta[s, 0], theta[s, 1], theta[s, 2], theta[s, 3], theta[s, 4]
+        a, b, sig = theta[s, 5], theta[s, 6], math.exp(theta[s, 7])
+        h = np.zeros((9, 9))
+        for n0 in range(starts[s], starts[s] + counts[s], blk):
+            m = min(blk, starts[s] + counts[s] - n0)
+            for k in range(m):
+                n = n0 + k
+                xn, yn = x[n], y[n]
+                xx, xy2, yy = xn * xn, 2.0 * xn * yn, yn * yn
+                Q = A * xx + B * xy2 + C * yy + 2.0 * D * xn + 2.0 * E * yn - 1.0
+                Qx = 2.0 * (A * xn + B * yn + D)
+                Qy = 2.0 * (B * xn + C * yn + E)
+                g2 = Qx * Qx + Qy * Qy
+                # Q(q + t n) = Q + t |∇Q| + t² κ exactly; s = the root nearest the pixel
+                kap = (A * Qx * Qx + 2.0 * B * Qx * Qy + C * Qy * Qy) / max(g2, 1e-24)
+                rD = math.sqrt(max(g2 - 4.0 * Q * kap, 1e-24))
+                z = -2.0 * Q / ((math.sqrt(g2) + rD) * sig)
+                e = math.exp(-0.5 * z * z)
+                phi = e * _INV_SQRT_2PI
+                Phi = _ndtr_from_exp(z, e)
+                f = a + b * Phi
+                w = 1.0 / max(na[n] + nb[n] * max(f, 0.0), 1e-12)
+                dq = -b * phi / (rD * sig)
+                J[0, k] = xx * dq
+                J[1, k] = xy2 * dq
+                J[2, k] = yy * dq
+                J[3, k] = 2.0 * xn * dq
+                J[4, k] = 2.0 * yn * dq
+                J[5, k] = 1.0
+                J[6, k] = Phi
+                J[7, k] = -b * phi * z
+                J[8, k] = intensity[n] - f
+                for i in range(9):
+                    Jw[i, k] = w * J[i, k]
+            for i in range(9):
+                for j in range(i + 1):
+                    acc = 0.0
+                    for k in range(m):
+                        acc += Jw[i, k] * J[j, k]
+                    h[i, j] += acc
+        for i in range(8):
+            g[s, i] = h[8, i]
+            for j in range(i + 1):
+                H[s, i, j] = h[i, j]
+                H[s, j, i] = h[i, j]
+        cost[s] = h[8, 8]
+    return H, g, cost
+
+
+_STAT_SAMPLES = 2048  # at most this many values per region statistic (an even subset; all for markers up to ~40 px)
+
+
+@njit(cache=True, nogil=True)
+def _even(v, n):
+    """The first ``n`` values of ``v``, or an even subset of at most ``_STAT_SAMPLES`` of them."""
+    return v[:n:-(-n // _STAT_SAMPLES)] if n > _STAT_SAMPLES else v[:n]
+
+
+@njit(cache=True, nogil=True)
+def _select(a, k):
+    """Rearrange ``a`` (in place) so that ``a[k]`` is its k-th smallest value, smaller ones before it; returns it."""
+    lo, hi = 0, a.size - 1
+    while lo < hi:
+        pivot = a[(lo + hi) // 2]
+        i, j = lo, hi
+        while i <= j:
+            while a[i] < pivot:
+                i += 1
+            while a[j] > pivot:
+                j -= 1
+            if i <= j:
+                a[i], a[j] = a[j], a[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break
+    return a[k]
+
+
+@njit(cache=True, nogil=True)
+def _quantile(v, p):
+    """``np.percentile(v, 100 p)`` (linear interpolation) of a copy of ``v``; NaN if empty."""
+    n = v.size
+    if n == 0:
+        return np.nan
+    a = v.astype(np.float64)
+    pos = p * (n - 1)
+    lo = int(math.floor(pos))
+    x_lo = _select(a, lo)
+    if lo + 1 >= n:
+        return x_lo
+    x_hi = a[lo + 1:].min()  # after the selection, everything past lo is >= a[lo]
+    return x_lo + (x_hi - x_lo) * (pos - lo)
+
+
+@njit(cache=True, nogil=True)
+def _median(v):
+    return _quantile(v, 0.5)
+
+
+@njit(cache=True, nogil=True)
+def _region_var(lap_vals, gain):
+    """Immerkær's noise variance of a region from its Laplacian-difference values (NaN below 8 values)."""
+    if lap_vals.size < 8:  # (the Laplacian of a constant-level region: pure noise)
+        return np.nan
+    m = _median(lap_vals)
+    return (1.4826 * _median(np.abs(lap_vals - m))) ** 2 / gain
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _nbhd(src, R, C):
+    """The 3×3 neighbourhood of ``src[R, C]`` as float32 (row-major), replicated beyond the array's border."""
+    H, W = src.shape
+    if 0 < R < H - 1 and 0 < C < W - 1:
+        return (np.float32(src[R - 1, C - 1]), np.float32(src[R - 1, C]), np.float32(src[R - 1, C + 1]),
+                np.float32(src[R, C - 1]), np.float32(src[R, C]), np.float32(src[R, C + 1]),
+                np.float32(src[R + 1, C - 1]), np.float32(src[R + 1, C]), np.float32(src[R + 1, C + 1]))
+    r0, r1, r2 = max(R - 1, 0), min(max(R, 0), H - 1), min(R + 1, H - 1)
+    c0, c1, c2 = max(C - 1, 0), min(max(C, 0), W - 1), min(C + 1, W - 1)
+    return (np.float32(src[r0, c0]), np.float32(src[r0, c1]), np.float32(src[r0, c2]),
+            np.float32(src[r1, c0]), np.float32(src[r1, c1]), np.float32(src[r1, c2]),
+            np.float32(src[r2, c0]), np.float32(src[r2, c1]), np.float32(src[r2, c2]))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _scharr(src, R, C):
+    """Scharr gradient ``(∂/∂col, ∂/∂row) / 32`` at ``src[R, C]`` (cv2.Scharr with ``scale = 1/32``)."""
+    a, b, c, d, _, f, g, h, i = _nbhd(src, R, C)
+    k3, k10, k32 = np.float32(3.0), np.float32(10.0), np.float32(1.0 / 32.0)
+    gx = (k3 * (c - a) + k10 * (f - d) + k3 * (i - g)) * k32
+    gy = (k3 * (g - a) + k10 * (h - b) + k3 * (i - c)) * k32
+    return gx, gy
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _laplace(src, R, C):
+    """Immerkær's Laplacian difference ``[[1, -2, 1], [-2, 4, -2], [1, -2, 1]]`` at ``src[R, C]``."""
+    a, b, c, d, e, f, g, h, i = _nbhd(src, R, C)
+    two = np.float32(2.0)
+    return (a - two * b + c) - two * (d - two * e + f) + (g - two * h + i)
+
+
+@njit(cache=True, nogil=True)
+def window_stage(src, r0, c0, h, w, dx, dy, ellipse, thresholds, extent, step, phase, k, r_in_px, scale, gain, outer, band,
+                 band_sigmas, band_pad):
+    """Region levels, edge pixels, noise model and intensity-fit band of one window, in two passes.
+
+    The window is ``src[r0 : r0 + h, c0 : c0 + w]`` (the image itself, or a pyramid reduction of the
+    window with ``r0 = c0 = 0``); gradients (Scharr) and the Laplacian difference are computed where
+    needed, from the neighbours in ``src`` (replicated at its border). ``dx`` ``(w,)``, ``dy`` ``(h,)``
+    float32: pixel offsets from the coarse centre (full-resolution px); ``ellipse`` float32
+    ``(cos θ / a, sin θ / a, -sin θ / b, cos θ / b)`` of the coarse inner ellipse (``rho² = 1`` on it);
+    ``thresholds`` float32 on ``rho²``: dot below [0], ring between [1] and [2], background above [3],
+    inner edge between [4] and [5] (= the ring's middle) with inward gradients, outer edge between [5]
+    and [6] with outward ones. ``extent``: every region but the background lies within
+    ``|dx|, |dy| <= extent``. ``step``, ``phase`` ``(2,)``: only the rows ``phase[0] + step i`` and the
+    columns ``phase[1] + step j`` are used (``step`` 1: all); the background takes every 2nd of them. Region statistics (medians, the gradient percentile) use at
+    most ``_STAT_SAMPLES`` values each, an even subset.
+
+    Returns ``(status, values, inner, inner_g, outer, outer_g, band, band_v)``: status 0 (ok) or 1 (no
+    usable edge: reject as ``"fit"``); ``values`` = ``(dot, ring, background, spread px, noise a, noise
+    b)``; flat window indices (row-major) of the inner edge lines with their gradients ``(n, 2)``
+    float32, the same for the outer edge (empty unless ``outer``), and of the band with its pixel values
+    (empty unless ``band``).
+    """
+    npx = h * w
+    e0, e1, e2, e3 = ellipse[0], ellipse[1], ellipse[2], ellipse[3]
+    t_dot, t_r0, t_r1, t_bg, t_in0, t_mid, t_out = (thresholds[0], thresholds[1], thresholds[2], thresholds[3],
+                                                     thresholds[4], thresholds[5], thresholds[6])
+    nlat = ((h + step - 1) // step) * ((w + step - 1) // step)
+    dot_v = np.empty(nlat, np.float32)
+    dot_l = np.empty(nlat, np.float32)
+    ring_v = np.empty(nlat, np.float32)
+    ring_l = np.empty(nlat, np.float32)
+    bg_v = np.empty(nlat, np.float32)
+    in_i = np.empty(nlat, np.int64)
+    in_g = np.empty((nlat, 3), np.float32)  # gx, gy, |g|²
+    out_i = np.empty(nlat if outer else 0, np.int64)
+    out_g = np.empty((nlat if outer else 0, 3), np.float32)
+    nd = nr = nbg = ni = no = 0
+    for i in range(0, (h - phase[0] + step - 1) // step):
+        r = phase[0] + i * step
+        y = dy[r]
+        row_in = abs(y) <= extent
+        if not row_in and i % 2:
+            continue
+        for j in range(0, (w - phase[1] + step - 1) // step):
+            c = phase[1] + j * step
+            x = dx[c]
+            if not (row_in and abs(x) <= extent) and (i % 2 or j % 2):
+                continue  # beyond every region but the background, which takes every 2nd row and column
+            pp = x * e0 + y * e1
+            qq = x * e2 + y * e3
+            q = pp * pp + qq * qq
+            R, C = r0 + r, c0 + c
+            if q < t_dot:
+                dot_v[nd] = np.float32(src[R, C])
+                dot_l[nd] = _laplace(src, R, C)
+                nd += 1
+            elif q > t_r0 and q < t_r1:
+                ring_v[nr] = np.float32(src[R, C])
+                ring_l[nr] = _laplace(src, R, C)
+                nr += 1
+            elif q > t_bg and i % 2 == 0 and j % 2 == 0:
+                bg_v[nbg] = np.float32(src[R, C])
+                nbg += 1
+            if q > t_in0 and q < t_out and (q < t_mid or outer):
+                ux, uy = _scharr(src, R, C)
+                radial = x * ux + y * uy
+                if q < t_mid:
+                    if radial < 0:
+                        in_i[ni] = r * w + c
+                        in_g[ni, 0], in_g[ni, 1], in_g[ni, 2] = ux, uy, ux * ux + uy * uy
+                        ni += 1
+                elif q > t_mid and radial > 0:
+                    out_i[no] = r * w + c
+                    out_g[no, 0], out_g[no, 1], out_g[no, 2] = ux, uy, ux * ux + uy * uy
+                    no += 1
+    values = np.full(6, np.nan)
+    e_i, e_g = np.empty(0, np.int64), np.empty((0, 2), np.float32)
+    e_v = np.empty(0, np.float64)
+    dot, ring, bg = _median(_even(dot_v, nd)), _median(_even(ring_v, nr)), _median(_even(bg_v, nbg))
+    values[0], values[1], values[2] = dot, ring, bg
+    if not (np.isfinite(dot) and np.isfinite(ring) and dot > ring and bg > ring):
+        return 1, values, e_i, e_g, e_i, e_g, e_i, e_v
+    gpk_in = math.sqrt(_quantile(_even(in_g[:, 2], ni), 0.99)) if ni > 10 else 0.0
+    gpk_out = 1.0
+    if outer:
+        gpk_out = math.sqrt(_quantile(_even(out_g[:, 2], no), 0.99)) if no > 10 else 0.0
+    if gpk_in <= 0 or gpk_out <= 0:
+        return 1, values, e_i, e_g, e_i, e_g, e_i, e_v
+    spread = scale * (dot - ring) / gpk_in  # step / peak gradient, full-resolution px
+    if scale > 1:  # less the pyramid's Gaussian (σ² = (s² - 1)/3 px²), in quadrature
+        spread = math.sqrt(max(spread * spread - 2.0 * math.pi * (scale * scale - 1) / 3.0, 0.0))
+    values[3] = spread
+    # edge lines: gradients above 5 % of the edge's peak (drops pure-noise pixels symmetrically about the edge)
+    inner, inner_g = _above(in_i, in_g, ni, (0.05 * gpk_in) ** 2)
+    outer_idx, outer_g = e_i, e_g
+    if outer:
+        outer_idx, outer_g = _above(out_i, out_g, no, (0.05 * gpk_out) ** 2)
+    if inner.size < 6 or (outer and outer_idx.size < 6):
+        return 1, values, e_i, e_g, e_i, e_g, e_i, e_v
+    # noise model a + b I from the dot's and the ring's Laplacian (shot noise: linear in the signal)
+    v_dot, v_ring = _region_var(_even(dot_l, nd), gain), _region_var(_even(ring_l, nr), gain)
+    if not np.isfinite(v_dot):
+        v_dot = v_ring
+    if not np.isfinite(v_ring):
+        v_ring = v_dot
+    if not np.isfinite(v_dot):
+        v_dot = v_ring = 1.0 / 12.0
+    nb = max((v_dot - v_ring) / max(dot - ring, 1e-6), 0.0)
+    values[4], values[5] = max(v_ring - nb * ring, 1.0 / 12.0), nb
+    band_idx, band_v = e_i, e_v
+    if band:
+        hw = (band_sigmas * spread / math.sqrt(2.0 * math.pi) + band_pad) / r_in_px
+        lo, hi = max(0.35, 1.0 - hw), min(0.5 * (1.0 + k), 1.0 + hw)
+        lo2, hi2 = np.float32(lo * lo), np.float32(hi * hi)
+        band_idx = np.empty(nlat, np.int64)
+        band_v = np.empty(nlat, np.float64)
+        m = 0
+        for r in range(phase[0], h, step):
+            y = dy[r]
+            if abs(y) > extent:
+                continue
+            for c in range(phase[1], w, step):
+                x = dx[c]
+                if abs(x) > extent:
+                    continue
+                pp = x * e0 + y * e1
+                qq = x * e2 + y * e3
+                q = pp * pp + qq * qq
+                if q > lo2 and q < hi2:
+                    band_idx[m] = r * w + c
+                    band_v[m] = src[r0 + r, c0 + c]
+                    m += 1
+        band_idx, band_v = band_idx[:m].copy(), band_v[:m].copy()
+    return 0, values, inner, inner_g, outer_idx, outer_g, band_idx, band_v
+
+
+@njit(cache=True, nogil=True)
+def _above(idx, g, n, lim):
+    """The first ``n`` pixels whose squared gradient ``g[:, 2]`` exceeds ``lim`` -> (indices, ``(m, 2)`` gradients)."""
+    m = 0
+    for j in range(n):
+        if g[j, 2] > lim:
+            m += 1
+    out_i = np.empty(m, np.int64)
+    out_g = np.empty((m, 2), np.float32)
+    m = 0
+    for j in range(n):
+        if g[j, 2] > lim:
+            out_i[m] = idx[j]
+            out_g[m, 0], out_g[m, 1] = g[j, 0], g[j, 1]
+            m += 1
+    return out_i, out_g
+
+
+@njit(cache=True, nogil=True)
+def fit_points(idx, w, du_cols, dv_rows, poly):
+    """Rows, columns and fit coordinates of flat window indices ``idx`` (row-major, ``w`` columns).
+
+    ``du_cols`` ``(w,)``, ``dv_rows`` ``(h,)``: the pixels' offsets from the window centre (px);
+    ``poly`` ``(2, 5)``: ``q_i = poly[i] · (du, dv, du², du dv, dv²)`` (the lens patch of the window).
+    """
+    n = idx.size
+    rows, cols = np.empty(n, np.int64), np.empty(n, np.int64)
+    qx, qy = np.empty(n), np.empty(n)
+    for m in range(n):
+        r, c = idx[m] // w, idx[m] % w
+        rows[m], cols[m] = r, c
+        du, dv = du_cols[c], dv_rows[r]
+        uu, uv, vv = du * du, du * dv, dv * dv
+        qx[m] = poly[0, 0] * du + poly[0, 1] * dv + poly[0, 2] * uu + poly[0, 3] * uv + poly[0, 4] * vv
+        qy[m] = poly[1, 0] * du + poly[1, 1] * dv + poly[1, 2] * uu + poly[1, 3] * uv + poly[1, 4] * vv
+    return rows, cols, qx, qy
