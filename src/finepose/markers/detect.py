@@ -344,7 +344,7 @@ def _candidates(mask: np.ndarray, scale: float, cfg: DetectorConfig, offset=(0.0
         if not (0.93 < fill < 1.05):  # markers: > 0.99 up to 60° tilt and 10 px
             rej.append((to_full(c_o), "merged"))
             continue
-        if np.linalg.norm(c_i - c_o) > 0.25 * r_in + 1.0:
+        if math.hypot(c_i[0] - c_o[0], c_i[1] - c_o[1]) > 0.25 * r_in + 1.0:
             rej.append((to_full(c_o), "not concentric"))
             continue
         if not ((0.45 * cfg.ring_ratio) ** 2 < ratio2 < (1.6 * cfg.ring_ratio) ** 2):
@@ -755,7 +755,7 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
                 reason[i] = "ratio"
             elif w.spread > cfg.max_blur_fraction * ring_w_fit:
                 reason[i] = "blurred"
-            elif np.linalg.norm(ci[i] - co_[i]) > 0.05 + 0.02 * k_fit + (0.1 if inner_only else 0.0):
+            elif math.hypot(*(ci[i] - co_[i])) > 0.05 + 0.02 * k_fit + (0.1 if inner_only else 0.0):
                 # (a contour centre is good to ~0.1 px, the fits' to ~0.01 px)
                 reason[i] = "not concentric"
     unit = np.array([w.unit for w in wins])
@@ -780,9 +780,10 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
         px = pts
         cov = (unit**2)[:, None, None] * cov_n
         scale_px = unit
+    finite = np.all(np.isfinite(px[:, 0]), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
     found = []
     for i, w in enumerate(wins):
-        if reason[i] is None and not (np.all(np.isfinite(px[i, 0])) and np.all(np.isfinite(cov[i]))):
+        if reason[i] is None and not finite[i]:
             reason[i] = "fit"
         if reason[i] is not None:
             rej.append((w.c0, reason[i]))
@@ -1070,8 +1071,8 @@ def track_markers(image, predicted_uv, *, search_px: float = 20.0, diameter_px=N
         if not cs:
             rej.append((np.array([u, v]), rs[0][1] if rs else "not found"))
             continue
-        best = min(cs, key=lambda c: np.linalg.norm(c["centre"] - (u, v)))
-        if np.linalg.norm(best["centre"] - (u, v)) > search_px + 2:
+        best = min(cs, key=lambda c: math.hypot(c["centre"][0] - u, c["centre"][1] - v))
+        if math.hypot(best["centre"][0] - u, best["centre"][1] - v) > search_px + 2:
             rej.append((np.array([u, v]), "not found"))
             continue
         cands.append(best)
