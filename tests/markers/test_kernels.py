@@ -58,7 +58,8 @@ def _reference(win, dx, dy, ell, thr, extent, step, phase, k, r_in, band_sigmas=
 
 
 @pytest.mark.parametrize("step", [1, 2, 3])
-def test_window_stage_matches_the_numpy_formulation(step):
+@pytest.mark.parametrize("outer", [True, False])
+def test_window_stage_matches_the_numpy_formulation(step, outer):
     intr = crop_camera(size=200)
     P, n, D = markers_at(intr, [[100.3, 99.6]], 40.0, 35.0, dz=0.02, rng=3)
     img = render_frame(intr, P, n, D, rng=4, optics=OPTICS).image
@@ -73,18 +74,24 @@ def test_window_stage_matches_the_numpy_formulation(step):
     ell = np.array([co / a_in[0], si / a_in[0], -si / a_in[1], co / a_in[1]], np.float32)
     r_in = math.sqrt(a_in[0] * a_in[1])
     thr = np.array([0.36, 1.3**2, 1.7**2, 2.5**2, 0.35**2, 1.5**2, (2.75 + 2 / r_in) ** 2], np.float32)
-    extent = math.sqrt(float(thr[6])) * a_in.max() + 1.0
+    # the detector's box: the regions' bounding box (the reference, which uses no box, checks that it holds them)
+    sq, a2, b2 = math.sqrt(float(thr[6] if outer else max(thr[2], thr[5]))), a_in[0] ** 2, a_in[1] ** 2
+    extent = np.array([sq * math.sqrt(a2 * co * co + b2 * si * si) + 1.0, sq * math.sqrt(a2 * si * si + b2 * co * co) + 1.0])
+    assert extent.min() < np.abs(dx).max() - 3  # the box is smaller than the window
     phase = np.array([1, 2]) % step
-    status, values, inner, g_in, outer, g_out, band, band_v = window_stage(
-        img, y0, x0, size, size, dx, dy, ell, thr, extent, step, phase, k, r_in, 1, 36.0, True, True, 2.0, 1.5)
+    status, values, inner, g_in, outer_idx, g_out, band, band_v = window_stage(
+        img, y0, x0, size, size, dx, dy, ell, thr, extent, step, phase, k, r_in, 1, 36.0, outer, True, 2.0, 1.5)
     assert status == 0
     ref, sel_in, sel_out, ref_band, gx, gy = _reference(win, dx, dy, ell, thr, extent, step, phase, k, r_in)
     np.testing.assert_array_equal(inner, sel_in)
-    np.testing.assert_array_equal(outer, sel_out)
+    if outer:
+        np.testing.assert_array_equal(outer_idx, sel_out)
+        np.testing.assert_array_equal(g_out, np.c_[gx.ravel()[outer_idx], gy.ravel()[outer_idx]])
+    else:
+        assert outer_idx.size == 0
     np.testing.assert_array_equal(band, ref_band)
-    assert inner.size > 400 // step**2 and outer.size > 400 // step**2 and band.size > 600 // step**2
+    assert inner.size > 400 // step**2 and sel_out.size > 400 // step**2 and band.size > 600 // step**2
     np.testing.assert_array_equal(g_in, np.c_[gx.ravel()[inner], gy.ravel()[inner]])  # integer image: exact
-    np.testing.assert_array_equal(g_out, np.c_[gx.ravel()[outer], gy.ravel()[outer]])
     np.testing.assert_array_equal(band_v, win.ravel()[band])
     np.testing.assert_allclose(values, ref, rtol=1e-6)
 
@@ -93,7 +100,8 @@ def test_window_stage_rejects_a_window_without_contrast():
     img = np.full((60, 60), 1000, np.uint16)
     d = (np.arange(60) - 30.0).astype(np.float32)
     thr = np.array([0.36, 1.69, 2.89, 6.25, 0.1225, 2.25, 7.6], np.float32)
-    out = window_stage(img, 0, 0, 60, 60, d, d, np.array([0.1, 0, 0, 0.1], np.float32), thr, 40.0, 1, np.zeros(2, np.int64),
+    out = window_stage(img, 0, 0, 60, 60, d, d, np.array([0.1, 0, 0, 0.1], np.float32), thr, np.full(2, 40.0), 1,
+                       np.zeros(2, np.int64),
                        2.0, 10.0, 1, 36.0, True, True, 2.0, 1.5)
     assert out[0] == 1 and out[2].size == 0
 

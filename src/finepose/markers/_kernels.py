@@ -208,8 +208,8 @@ def window_stage(src, r0, c0, h, w, dx, dy, ellipse, thresholds, extent, step, p
     ``(cos θ / a, sin θ / a, -sin θ / b, cos θ / b)`` of the coarse inner ellipse (``rho² = 1`` on it);
     ``thresholds`` float32 on ``rho²``: dot below [0], ring between [1] and [2], background above [3],
     inner edge between [4] and [5] (= the ring's middle) with inward gradients, outer edge between [5]
-    and [6] with outward ones. ``extent``: every region but the background lies within
-    ``|dx|, |dy| <= extent``. ``step``, ``phase`` ``(2,)``: only the rows ``phase[0] + step i`` and the
+    and [6] with outward ones. ``extent`` ``(2,)``: every region but the background lies within
+    ``|dx| <= extent[0]``, ``|dy| <= extent[1]``. ``step``, ``phase`` ``(2,)``: only the rows ``phase[0] + step i`` and the
     columns ``phase[1] + step j`` are used (``step`` 1: all); the background takes every 2nd of them. Region statistics (medians, the gradient percentile) use at
     most ``_STAT_SAMPLES`` values each, an even subset.
 
@@ -237,13 +237,13 @@ def window_stage(src, r0, c0, h, w, dx, dy, ellipse, thresholds, extent, step, p
     for i in range(0, (h - phase[0] + step - 1) // step):
         r = phase[0] + i * step
         y = dy[r]
-        row_in = abs(y) <= extent
+        row_in = abs(y) <= extent[1]
         if not row_in and i % 2:
             continue
         for j in range(0, (w - phase[1] + step - 1) // step):
             c = phase[1] + j * step
             x = dx[c]
-            if not (row_in and abs(x) <= extent) and (i % 2 or j % 2):
+            if not (row_in and abs(x) <= extent[0]) and (i % 2 or j % 2):
                 continue  # beyond every region but the background, which takes every 2nd row and column
             pp = x * e0 + y * e1
             qq = x * e2 + y * e3
@@ -316,11 +316,11 @@ def window_stage(src, r0, c0, h, w, dx, dy, ellipse, thresholds, extent, step, p
         m = 0
         for r in range(phase[0], h, step):
             y = dy[r]
-            if abs(y) > extent:
+            if abs(y) > extent[1]:
                 continue
             for c in range(phase[1], w, step):
                 x = dx[c]
-                if abs(x) > extent:
+                if abs(x) > extent[0]:
                     continue
                 pp = x * e0 + y * e1
                 qq = x * e2 + y * e3

@@ -630,7 +630,10 @@ def _window_pixels(img: np.ndarray, cand: dict, cfg: DetectorConfig, outer: bool
     # A lattice (step > 1) has a node on the pixel nearest the coarse centre: nearly symmetric about the
     # marker's centre, so the residuals of the edge model's profile cancel better between opposite sides
     # (80 px, defocused, step 3: 0.006 px RMS against 0.008 px with the window's corner as node).
-    extent = math.sqrt(float(thresholds[6] if outer else max(thresholds[2], thresholds[5]))) * float(max(a_in)) + 1.0
+    # (the bounding box of the ellipse rho² = T: half-widths √T √(a² cos² θ + b² sin² θ) and √T √(a² sin² θ + b² cos² θ))
+    sq = math.sqrt(float(thresholds[6] if outer else max(thresholds[2], thresholds[5])))
+    a2, b2 = float(a_in[0]) ** 2, float(a_in[1]) ** 2
+    extent = np.array([sq * math.sqrt(a2 * co * co + b2 * si * si) + 1.0, sq * math.sqrt(a2 * si * si + b2 * co * co) + 1.0])
     with_band = s == 1 and cfg.intensity_fit
     # The band: pixels within ±(2 σ + 1.5) px of the inner edge for the intensity fit (:mod:`.edgefit`),
     # inside the middle of the ring. (The outer edge borders the textured metal: fitted by intensity
@@ -1057,8 +1060,10 @@ def track_markers(image, predicted_uv, *, search_px: float = 20.0, diameter_px=N
         win = img[y0:y1, x0:x1]
         border = np.concatenate([win[0], win[-1], win[:, 0], win[:, -1]]).astype(np.float32)
         level = np.float32(_median(border))
-        # Markers whose disk spans >= 20 coarse pixels are searched at the full-frame search's resolution.
-        sc = int(config.coarse) if dd >= 20 * config.coarse else 1
+        # The window is searched at the lowest resolution (powers of 2) at which the disk still spans >= 20 px.
+        sc = 1
+        while dd >= 40 * sc:
+            sc *= 2
         if sc > 1:  # (a whole number of sc × sc blocks: OpenCV's fast path)
             nx, ny = (x1 - x0) // sc, (y1 - y0) // sc
             win = cv2.resize(win[: ny * sc, : nx * sc], (nx, ny), interpolation=cv2.INTER_AREA)
