@@ -223,7 +223,7 @@ def test_predicted_normals_pick_the_plane_solution_in_tracking_mode():
     # edge model on the pill-box defocus inflates it; never optimistic beyond the 48-sample scatter
     assert 0.5 < rw / np.sqrt(np.mean(np.concatenate(sig) ** 2)) < 1.25
     # By default these disks (~34 px across) are measured on every 2nd row and column (a quarter of the
-    # pixels): error and σ both about double (measured 0.0050 px, ratio 0.61), still unbiased.
+    # pixels): error and σ both about double (measured 0.0046 px, ratio 0.57), still unbiased.
     assert rl < 0.0065 and 1.5 < rl / rw < 2.6, (rl, rw)
     assert 0.5 < rl / np.sqrt(np.mean(np.concatenate(sig_lat) ** 2)) < 1.25
     assert abs(np.mean(np.concatenate(e_lat))) < 3 * rl / np.sqrt(96)

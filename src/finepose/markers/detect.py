@@ -120,8 +120,10 @@ class DetectorConfig:
         Tracking mode: a marker whose coarse inner disk is ``d`` px across is measured on every
         ``t``-th row and column of its window, ``t = ⌊√(d / track_sampling_px)⌋`` (1 below
         ``4 × track_sampling_px``; None: always 1). Its edge band then holds about as many pixels
-        as a 10-30 px marker's, so tracking time stays flat with size, while the centre's σ grows
-        by ``t`` (an even subset: no bias). Full-frame detection always uses every pixel.
+        as a 10-30 px marker's, so tracking time stays flat with size. The centre's error grows by
+        ``t`` or somewhat more: on a sparse lattice the Gaussian edge model's residuals against a
+        defocused edge cancel less well (80 px, defocused, ``t = 3``: 0.006-0.008 px against 0.0016
+        px; docs/images.md §4). The reported σ follows. Full-frame detection always uses every pixel.
     """
 
     ring_ratio: float = 2.0
@@ -582,8 +584,8 @@ def _window_pixels(img: np.ndarray, cand: dict, cfg: DetectorConfig, outer: bool
     ``outer=False``: lines of the inner edge only; the outer edge is described by its contour
     (``_Window.outer_coarse``), enough for the shape checks (tracking with predicted normals).
     ``step > 1``: only every ``step``-th row and column of the window is used (tracking large markers:
-    :func:`_track_step`); an even subset of the pixels, so the centre stays unbiased and its σ, which the
-    fits report from the pixels they used, grows by about ``step``.
+    :func:`_track_step`); an even subset of the pixels, whose σ, which the fits report from the pixels they
+    used, grows by about ``step`` (the error by somewhat more on defocused edges, see ``DetectorConfig``).
 
     With ``s = _refine_scale(...) > 1`` the window is reduced by ``log2 s`` Gaussian pyramid levels
     (``cv2.pyrDown``: 5×5 binomial, σ = 1 px of its input, then every second pixel; a plain 2×2 area
