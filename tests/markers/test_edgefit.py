@@ -72,7 +72,6 @@ def test_reported_centre_covariance_matches_monte_carlo():
     clean = _ellipse_image(c, ax, ang, 450.0, 9000.0, sig, (x, y))
     alpha, beta = 10.0, 1.0  # variance = α + β I (shot noise)
     n = 120
-    est, cov = [], []
     # all trials in one batched call: one segment per trial
     X, Y = np.tile(x, n), np.tile(y, n)
     I = np.concatenate([clean + rng.normal(0, 1, x.size) * np.sqrt(alpha + beta * clean) for _ in range(n)])

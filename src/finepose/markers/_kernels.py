@@ -219,7 +219,6 @@ def window_stage(src, r0, c0, h, w, dx, dy, ellipse, thresholds, extent, step, p
     float32, the same for the outer edge (empty unless ``outer``), and of the band with its pixel values
     (empty unless ``band``).
     """
-    npx = h * w
     e0, e1, e2, e3 = ellipse[0], ellipse[1], ellipse[2], ellipse[3]
     t_dot, t_r0, t_r1, t_bg, t_in0, t_mid, t_out = (thresholds[0], thresholds[1], thresholds[2], thresholds[3],
                                                      thresholds[4], thresholds[5], thresholds[6])

@@ -515,7 +515,6 @@ def pencil_centres_jacobian(p1, p2, *, step: float = 1e-7) -> tuple[np.ndarray, 
     ``ok`` is False where a conic is singular or the pole is not real and finite.
     """
     q0 = np.concatenate([np.asarray(p1, dtype=np.float64), np.asarray(p2, dtype=np.float64)], axis=1)  # (k, 10)
-    k = q0.shape[0]
     h = step * np.maximum(1.0, np.abs(q0))
     Q = np.repeat(q0[:, None], 21, axis=1)  # (k, 21, 10)
     Q[:, 1:11][:, np.arange(10), np.arange(10)] += h
@@ -665,7 +664,6 @@ def cone_centres(p, origin, unit, *, step: float = 1e-7) -> tuple[np.ndarray, np
     p = np.asarray(p, dtype=np.float64)
     origin = np.asarray(origin, dtype=np.float64)
     unit = np.asarray(unit, dtype=np.float64)
-    k = p.shape[0]
     h = step * np.maximum(1.0, np.abs(p))
     Q = np.repeat(p[:, None], 11, axis=1)  # (k, 11, 5): p, p + h e_j, p - h e_j
     Q[:, 1:6][:, np.arange(5), np.arange(5)] += h

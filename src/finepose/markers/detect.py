@@ -67,7 +67,7 @@ import numpy as np
 
 from ..camera.detections import Detections
 from ..camera.model import Intrinsics, distort_jacobian, project_normalized, unproject
-from ..errors import DegenerateError, InputError, ShapeError
+from ..errors import InputError, ShapeError
 from .conic import cone_centres, ellipses_from_conics, pencil_centres_jacobian, solve_dual_conics
 from ._kernels import fit_points, window_stage
 from .edgefit import fit_blurred_ellipses, point_conic_params
