@@ -83,3 +83,28 @@ def test_truth_flags_and_input_checks():
         render_frame(intr, -P, n, D, rng=0)
     with pytest.raises(InputError, match="ring_ratio"):
         CCCMarker(ring_ratio=1.0)
+
+
+def test_the_marker_hides_the_textured_metal_and_is_blurred_with_it():
+    """Defocused marker on textured metal: inside the disk and the ring the image is flat (the marker hides
+    the metal; a sharp background minus the blurred marker would show the texture through it, ~4-6 e⁻ here),
+    and far from the marker the metal is untouched."""
+    intr = crop_camera(size=300)
+    P, n, D = markers_at(intr, [[150.2, 149.7]], 40.0, 0.0, dz=0.04, rng=1)
+    scene = SceneModel(highlights=0.0)
+    bg = background_frame(300, 300, scene=scene, rng=3)
+    sig = bg.copy()
+    truth = render_markers(sig, intr, P, n, D, optics=OPTICS, scene=scene)
+    assert truth.blur_px[0] > 5
+    V, U = np.mgrid[0:300, 0:300]
+    r = np.hypot(U - truth.uv[0, 0], V - truth.uv[0, 1])
+    r1, blur = truth.diameter_px[0] / 2, truth.blur_px[0]
+    dot, ring = sig[r < r1 - blur], sig[(r > r1 + blur) & (r < 2 * r1 - blur)]
+    white = scene.white_level * SensorModel().full_well_e
+    m = CCCMarker()
+    np.testing.assert_allclose(dot, m.dot_reflectance * white, rtol=1e-5)
+    np.testing.assert_allclose(ring, m.ring_reflectance * white, rtol=1e-4)
+    # the texture, for scale: hundreds of e⁻ (a leak of a few e⁻ through the marker fails the checks above)
+    assert np.std(bg) > 200
+    far = r > np.sqrt(2) * (2 * r1 + blur) + 10  # beyond the rendered window (a square about the ring)
+    np.testing.assert_array_equal(sig[far], bg[far])

@@ -15,8 +15,10 @@ Image formation, in the order it is applied (docs/images.md gives the sources):
    intersected with the marker plane (the ray comes from the exact inverse lens
    model, evaluated on a coarse node grid and interpolated bilinearly, which is
    exact for the pinhole part), the plane radius is compared with the two circle
-   radii with an analytic linear-edge coverage, the difference to the background
-   is blurred with the PSF and box-integrated to pixels (100 % fill factor).
+   radii with an analytic linear-edge coverage, and the scene of the window (the
+   metal around the marker, the ring, the disk) is blurred with the PSF and
+   box-integrated to pixels (100 % fill factor): the marker hides the metal, and the
+   metal around it, at the marker's depth, is blurred as much as the marker.
 3. **PSF**: a uniform disk of the thin-lens defocus blur-circle diameter
    (:func:`finepose.camera.simulate.blur_diameter_px`, the same optics as the
    point-level twin) convolved with a Gaussian approximation of the Airy
@@ -473,17 +475,25 @@ def render_markers(frame_e: np.ndarray, camera, P_cam, normals_cam, diameters, *
         grad = np.maximum(np.hypot(gr_u, gr_v), 1e-30)  # metres per sub-pixel
         m_in = np.clip(0.5 - (rho - r1) / grad, 0.0, 1.0)
         m_out = np.clip(0.5 - (rho - r2) / grad, 0.0, 1.0)
-        # Background at sub-pixels (bilinear from pixels), then Δ = bg - marker radiance (0 outside the ring).
-        sub = frame_e[cy0:cy1, cx0:cx1]
-        bg = cv2.resize(sub, ((cx1 - cx0) * ss, (cy1 - cy0) * ss), interpolation=cv2.INTER_LINEAR).astype(np.float64)
-        full_bg = np.empty((h * ss, w * ss))
-        full_bg[:] = float(np.mean(sub))
-        oy, ox = (cy0 - y0) * ss, (cx0 - x0) * ss
-        full_bg[oy : oy + bg.shape[0], ox : ox + bg.shape[1]] = bg
-        delta = (full_bg - L_ring) * m_out - (L_dot - L_ring) * m_in
-        delta = cv2.filter2D(delta.astype(np.float32), -1, K, borderType=cv2.BORDER_CONSTANT)
-        delta_px = delta.reshape(h, ss, w, ss).mean(axis=(1, 3))
-        frame_e[cy0:cy1, cx0:cx1] -= delta_px[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0]
+        # The image is the blurred scene, PSF ∗ scene, scene = metal outside the ring, ring, disk: the marker
+        # hides the metal, and the metal around it lies at its depth, so its texture is blurred too. (A sharp
+        # background minus PSF ∗ (bg - marker) would leave bg - PSF ∗ bg inside the marker: texture seen through
+        # it, 1-2 DN at 40 px with a 5 px blur, which moved centres by ~0.001 px.) The background is taken at
+        # sub-pixels (bilinear from pixels) over the window plus the PSF's reach, so the window's edge sees its
+        # real neighbours; beyond the window the metal stays as it was.
+        e = K.shape[0] // (2 * ss) + 1
+        X0, Y0, X1, Y1 = x0 - e, y0 - e, x1 + e, y1 + e
+        bx0, by0, bx1, by1 = max(X0, 0), max(Y0, 0), min(X1, W), min(Y1, H)
+        sub = frame_e[by0:by1, bx0:bx1]
+        bg = cv2.resize(sub, ((bx1 - bx0) * ss, (by1 - by0) * ss), interpolation=cv2.INTER_LINEAR).astype(np.float64)
+        scene_sub = np.full(((Y1 - Y0) * ss, (X1 - X0) * ss), float(np.mean(sub)))
+        oy, ox = (by0 - Y0) * ss, (bx0 - X0) * ss
+        scene_sub[oy : oy + bg.shape[0], ox : ox + bg.shape[1]] = bg
+        core = scene_sub[e * ss : (e + h) * ss, e * ss : (e + w) * ss]  # the window's sub-pixels (a view)
+        core -= (core - L_ring) * m_out - (L_dot - L_ring) * m_in
+        img_sub = cv2.filter2D(scene_sub.astype(np.float32), -1, K, borderType=cv2.BORDER_REPLICATE)
+        img_px = img_sub.reshape(Y1 - Y0, ss, X1 - X0, ss).mean(axis=(1, 3))[e : e + h, e : e + w]
+        frame_e[cy0:cy1, cx0:cx1] = img_px[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0]
         rendered[i] = True
     return MarkerTruth(uv_true, uv_ell, diam, blur, inside, rendered)
 
