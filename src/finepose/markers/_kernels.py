@@ -5,7 +5,7 @@ operations per window) and on temporaries (a dozen ``(N,)`` arrays per
 Gauss-Newton step); these loops do the same arithmetic in one pass. They are
 compiled on first use and cached on disk (numba's ``cache=True``: next to this
 file, or in the user's cache directory where that is read-only), so only the
-first call after an install pays the compile time (a few seconds).
+first call after an install pays the compile time (≈ 10-20 s; a uint16 frame: ≈ 11 s).
 
 The NumPy formulation of each loop is in the tests, as the reference it must match.
 """
