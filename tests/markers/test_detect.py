@@ -107,12 +107,13 @@ def test_tracking_mode_agrees_with_full_frame_and_feeds_detections():
     # Same refinement on every pixel; only the coarse candidate ellipse (band limits) differs: far below σ.
     np.testing.assert_allclose(full.uv[j], every.uv, atol=0.25 * every.sigma_px.max())
     # By default these ~24 px disks are measured on every 2nd row and column: an even subset of the
-    # same pixels, so the centre moves by about its (larger) σ at most, and the reported σ grows (up to 2×:
-    # the intensity fit's part doubles, the spread of the two cone solutions does not).
+    # same pixels, so the centre moves by about its (larger) σ at most, and the reported σ grows: the
+    # intensity fit's part doubles, and the outer edge, on a quarter of its pixels too, tells the two cone
+    # solutions apart less surely (more of their spread enters).
     tr = track_markers(fr.image, pred, search_px=6.0, diameter_px=25.0, intrinsics=intr)
     assert len(tr) == 3
     assert np.all(np.linalg.norm(tr.uv - every.uv, axis=1) < 3 * np.sqrt(2) * tr.sigma_px)
-    assert np.all((1.2 < tr.sigma_px / every.sigma_px) & (tr.sigma_px / every.sigma_px < 2.2))
+    assert np.all((1.2 < tr.sigma_px / every.sigma_px) & (tr.sigma_px / every.sigma_px < 2.6))
     assert np.abs(tr.uv - fr.truth.uv).max() < 0.03
     lost = track_markers(fr.image, [[50.0, 50.0]], search_px=5.0, diameter_px=25.0)
     assert len(lost) == 0 and len(lost.rejected_reason) == 1
@@ -229,3 +230,32 @@ def test_predicted_normals_pick_the_plane_solution_in_tracking_mode():
     assert abs(np.mean(np.concatenate(e_lat))) < 3 * rl / np.sqrt(96)
     with pytest.raises(ShapeError, match="normals"):
         track_markers(fr.image, pred, diameter_px=40.0, intrinsics=intr, normals=np.zeros((3, 3)))
+
+
+def test_the_textured_outer_fit_chooses_the_plane_solution_in_full_frames():
+    """40 px, 45°, defocused, on textured metal, no predicted normals: the gradient fit of the outer edge is
+    pulled by the texture and picks the wrong plane solution of the inner cone for some markers (errors of
+    ~2 × the 0.007 px bias); the outer intensity fit with the metal modelled (the default) picks the right
+    one for all, as the markers' true normals do."""
+    intr = crop_camera(1500.0, size=700)
+    rng = np.random.default_rng(41)
+    uv = np.array([[130.0 + 145 * i, 130.0 + 145 * j] for i in range(4) for j in range(4)]) + rng.uniform(-8, 8, (16, 2))
+    err = {"default": [], "gradient": [], "normals": []}
+    for s in range(3):
+        P, n, D = markers_at(intr, uv, 40.0, 45.0, dz=0.04, rng=70 + s)
+        fr = render_frame(intr, P, n, D, rng=80 + s, optics=OPTICS)
+        for key, res in (("default", detect_markers(fr.image, intrinsics=intr)),
+                         ("gradient", detect_markers(fr.image, intrinsics=intr, config=DetectorConfig(outer_fit_harmonics=None))),
+                         ("normals", track_markers(fr.image, fr.truth.uv, search_px=3.0, diameter_px=40.0, intrinsics=intr,
+                                                   normals=n, config=DetectorConfig(track_sampling_px=None)))):
+            j, d = _nearest(res, fr.truth.uv)
+            assert len(res) == 16 and np.all(d < 0.5)
+            err[key].append(res.uv[j] - fr.truth.uv)
+    e = {k: np.concatenate(v) for k, v in err.items()}
+    r = {k: float(np.sqrt(np.mean(v**2))) for k, v in e.items()}
+    # the same solution as the true normals (the other one is ~0.014 px away) for all markers but at most one
+    # (measured: 47 of 48 within 2e-4 px, one leaning 0.006 px; the gradient fit: 5 off by more than 0.004
+    # px), RMS 0.0024 px default, 0.0023 normals, 0.0045 gradient with errors up to 0.018 px
+    off = {k: int(np.count_nonzero(np.linalg.norm(e[k] - e["normals"], axis=1) > 0.004)) for k in ("default", "gradient")}
+    assert off["default"] <= 1 and off["gradient"] >= 3, off
+    assert r["default"] < 1.15 * r["normals"] and r["gradient"] > 1.4 * r["default"], r

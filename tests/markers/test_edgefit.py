@@ -1,11 +1,13 @@
-"""Intensity fit of blurred ellipses: exact recovery from the model, covariance by Monte Carlo, a rendered edge."""
+"""Intensity fits of blurred ellipses (inner edge) and of dark rings on textured metal (outer edge): exact recovery,
+covariance by Monte Carlo, the compiled systems against NumPy."""
 
+import cv2
 import numpy as np
 import pytest
 from scipy.special import ndtr
 
 from finepose.errors import ShapeError
-from finepose.markers.edgefit import fit_blurred_ellipses, point_conic_params
+from finepose.markers.edgefit import fit_blurred_ellipses, fit_textured_edges, point_conic_params
 
 
 def _ellipse_image(centre, axes, angle, level, step, sigma, grid):
@@ -151,3 +153,128 @@ def test_kernel_normal_cdf_is_within_1e7_of_scipy():
     approx = np.array([_ndtr_from_exp(v, np.exp(-0.5 * v * v)) for v in z])
     assert np.max(np.abs(approx - ndtr(z))) < 1e-7
     assert approx[0] >= 0 and approx[-1] <= 1 and np.all(np.diff(approx) >= -1e-9)
+
+
+# --------------------------------------------------------------------------- the outer edge on textured metal
+
+
+def _signed_distance_np(c5, x, y):
+    A, B, C, D, E = c5
+    Q = A * x * x + 2 * B * x * y + C * y * y + 2 * D * x + 2 * E * y - 1
+    Qx, Qy = 2 * (A * x + B * y + D), 2 * (B * x + C * y + E)
+    g2 = Qx**2 + Qy**2
+    kap = (A * Qx**2 + 2 * B * Qx * Qy + C * Qy**2) / g2
+    return -2 * Q / (np.sqrt(g2) + np.sqrt(g2 - 4 * Q * kap))
+
+
+def _textured_model(th, ref, x, y, n_amp, n_slope):
+    """NumPy formulation of the outer-edge model of :func:`fit_textured_edges` (module ``_kernels``)."""
+    A0, B0, C0, D0, E0 = ref
+    M = np.array([[A0, B0], [B0, C0]])
+    c = -np.linalg.solve(M, [D0, E0])
+    phi = np.arctan2(y - c[1], x - c[0])
+    F = np.array([np.ones_like(phi)] + [f(k * phi) for k in range(1, max(n_amp, n_slope) // 2 + 1) for f in (np.cos, np.sin)])
+    t = -_signed_distance_np(ref, x, y)
+    slope = th[6 + n_amp:6 + n_amp + n_slope] @ F[:n_slope]
+    sig = np.exp(th[-1])
+    z = _signed_distance_np(th[:5], x, y) / sig
+    return th[5] + (th[6:6 + n_amp] @ F[:n_amp] + t * slope) * ndtr(-z) + slope * sig * np.exp(-0.5 * z * z) / np.sqrt(2 * np.pi)
+
+
+def test_textured_system_matches_the_numpy_formulation_with_numerical_derivatives():
+    from finepose.markers._kernels import textured_edge_system
+
+    rng = np.random.default_rng(6)
+    n_amp, n_slope = 5, 3
+    xs, ys, ths, refs, counts = [], [], [], [], []
+    for centre, axes, angle in [((0.02, -0.01), (2.0, 1.6), 0.3), ((-0.05, 0.03), (2.1, 2.0), 1.2)]:
+        x, y = _band(rng, centre, axes, angle, half=0.3)
+        x, y = 1.5 * x, 1.5 * y  # a ring of radius ~2 fit units (the outer edge of a k = 2 marker)
+        ref = _start(centre, axes, angle, rng)
+        th = np.r_[_start(centre, axes, angle, rng), 40.0, 900.0, rng.normal(0, 30, n_amp - 1), rng.normal(0, 50, n_slope),
+                   np.log(0.1)]
+        xs.append(x), ys.append(y), ths.append(th), refs.append(ref), counts.append(x.size)
+    x, y, theta, ref = np.concatenate(xs), np.concatenate(ys), np.array(ths), np.array(refs)
+    counts = np.array(counts)
+    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    intensity = rng.uniform(30, 1000, x.size)
+    na, nb = np.full(x.size, 4.0), np.full(x.size, 0.3)
+    H, g, cost = textured_edge_system(theta, x, y, intensity, na, nb, starts, counts, np.ones(2, bool), ref, n_amp, n_slope)
+    for s in range(2):
+        sl = slice(starts[s], starts[s] + counts[s])
+        f0 = _textured_model(theta[s], ref[s], x[sl], y[sl], n_amp, n_slope)
+        J = np.empty((theta.shape[1], counts[s]))
+        for j in range(theta.shape[1]):  # central differences: independent of the kernel's analytic Jacobian
+            h = 1e-6 * max(1.0, abs(theta[s, j]))
+            tp, tm = theta[s].copy(), theta[s].copy()
+            tp[j] += h
+            tm[j] -= h
+            J[j] = (_textured_model(tp, ref[s], x[sl], y[sl], n_amp, n_slope)
+                    - _textured_model(tm, ref[s], x[sl], y[sl], n_amp, n_slope)) / (2 * h)
+        w = 1.0 / (na[sl] + nb[sl] * np.maximum(f0, 0))
+        r = intensity[sl] - f0
+        np.testing.assert_allclose(cost[s], np.sum(w * r * r), rtol=1e-6)
+        np.testing.assert_allclose(g[s], (J * w) @ r, rtol=1e-4, atol=1e-5 * np.abs((J * w) @ r).max())
+        H0 = (J * w) @ J.T
+        np.testing.assert_allclose(H[s], H0, rtol=1e-4, atol=1e-6 * np.abs(H0).max())
+
+
+def _ring_on_graded_metal(centre, axes, angle, sigma_px, scale_px, size=121, ss=4):
+    """A dark ellipse (level 40) on metal with a linear gradient and an angular pattern, Gaussian-blurred
+    (on a 4× supersampled grid, then area-averaged): pixel positions (fit units = px / scale_px) and values."""
+    n = size * ss
+    g = (np.arange(n) - (n - 1) / 2) / ss  # px
+    X, Y = np.meshgrid(g, g)
+    R = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    u, v = np.tensordot(R.T, np.stack([X / scale_px - centre[0], Y / scale_px - centre[1]]), axes=1)
+    inside = (u / axes[0]) ** 2 + (v / axes[1]) ** 2 < 1
+    phi = np.arctan2(Y, X)
+    metal = 900.0 * (1 + 0.004 * X + 0.003 * Y + 0.04 * np.cos(3 * phi + 0.5) + 0.03 * np.sin(phi))
+    img = np.where(inside, 40.0, metal)
+    img = cv2.GaussianBlur(img, (0, 0), sigma_px * ss)
+    img = img.reshape(size, ss, size, ss).mean(axis=(1, 3))
+    gp = (np.arange(size) - (size - 1) / 2) / scale_px
+    x, y = (a.ravel() for a in np.meshgrid(gp, gp))
+    return x, y, img.ravel()
+
+
+def test_textured_fit_finds_the_edge_on_graded_metal_where_a_uniform_level_is_pulled():
+    # the outer edge of a 40 px marker (radius 40 px, 20 px per fit unit) at 45°, blurred σ = 1.8 px
+    scale, c, ax, ang, sig = 20.0, np.array([0.013, -0.021]), (2.0, 1.45), 0.4, 1.8
+    x, y, val = _ring_on_graded_metal(c, ax, ang, sig, scale)
+    ref = _start(c, ax, ang, np.random.default_rng(2))
+    band = np.abs(_signed_distance_np(ref, x, y)) * scale < 2.5 * sig + 2.5
+    x, y, val = x[band], y[band], val[band]
+    seg = np.zeros(x.size, int)
+    args = (x, y, val, seg, np.array([[10.0, 0.5]]), ref[None], np.array([40.0]), np.array([860.0]), np.array([sig / scale]))
+    tex = fit_textured_edges(*args)
+    flat = fit_textured_edges(*args, harmonics=0, slope_harmonics=0)
+    assert tex.ok[0] and flat.ok[0]
+    e_tex, e_flat = (np.linalg.norm(f.centre[0] - c) * scale for f in (tex, flat))
+    assert e_flat > 0.02  # px: the gradient of the metal pulls a uniform-level fit
+    assert e_tex < 0.1 * e_flat and e_tex < 0.003
+
+
+def test_textured_fit_covariance_matches_monte_carlo():
+    scale, c, ax, ang, sig = 20.0, np.array([0.013, -0.021]), (2.0, 1.45), 0.4, 1.8
+    x, y, clean = _ring_on_graded_metal(c, ax, ang, sig, scale)
+    ref = _start(c, ax, ang, np.random.default_rng(2))
+    band = np.abs(_signed_distance_np(ref, x, y)) * scale < 2.5 * sig + 2.5
+    x, y, clean = x[band], y[band], clean[band]
+    rng = np.random.default_rng(9)
+    alpha, beta, n = 10.0, 1.0, 100
+    I = np.concatenate([clean + rng.normal(0, 1, x.size) * np.sqrt(alpha + beta * clean) for _ in range(n)])
+    f = fit_textured_edges(np.tile(x, n), np.tile(y, n), I, np.repeat(np.arange(n), x.size), np.tile([alpha, beta], (n, 1)),
+                           np.tile(ref, (n, 1)), np.full(n, 40.0), np.full(n, 860.0), np.full(n, sig / scale))
+    assert np.all(f.ok)
+    emp = np.cov(f.centre.T)
+    ratio = np.sqrt(np.diag(emp) / np.diag(f.centre_cov.mean(axis=0)))
+    assert np.all((ratio > 0.75) & (ratio < 1.33)), ratio  # 100 samples: σ to ±14 % (2σ)
+    assert np.all(np.abs(f.centre.mean(axis=0) - c) < 4 * np.sqrt(np.diag(emp) / n) + 0.002 / scale)
+    assert f.conic_cov.shape == (n, 5, 5)
+
+
+def test_textured_fit_bad_input():
+    with pytest.raises(ShapeError, match="harmonics"):
+        fit_textured_edges(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, int), np.ones((1, 2)), np.zeros((1, 5)),
+                           np.zeros(1), np.ones(1), np.ones(1), harmonics=-1)

@@ -99,6 +99,150 @@ def blurred_edge_system(theta, x, y, intensity, na, nb, starts, counts, ok):
     return H, g, cost
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _signed_distance(A, B, C, D, E, xn, yn):
+    """Signed distance (positive inside) of ``(xn, yn)`` to the ellipse ``A x² + 2B xy + C y² + 2D x + 2E y = 1``
+    along the gradient, and ``rD`` (``-1/rD = ∂s/∂Q``): ``Q(q + t n) = Q + t |∇Q| + t² κ`` exactly, and ``s``
+    is its root nearest the point (exact for a circle)."""
+    Q = A * xn * xn + 2.0 * B * xn * yn + C * yn * yn + 2.0 * D * xn + 2.0 * E * yn - 1.0
+    Qx = 2.0 * (A * xn + B * yn + D)
+    Qy = 2.0 * (B * xn + C * yn + E)
+    g2 = Qx * Qx + Qy * Qy
+    kap = (A * Qx * Qx + 2.0 * B * Qx * Qy + C * Qy * Qy) / max(g2, 1e-24)
+    rD = math.sqrt(max(g2 - 4.0 * Q * kap, 1e-24))
+    return -2.0 * Q / (math.sqrt(g2) + rD), rD
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _signed_distance_grad(A, B, C, D, E, xn, yn, ds):
+    """:func:`_signed_distance` ``s`` of ``(xn, yn)`` and its exact derivatives w.r.t. ``(A, B, C, D, E)``
+    (written to ``ds`` ``(5,)``). ``s = -2Q / (G + R)``, ``G = |∇Q|``, ``R = √(G² - 4Qκ)``, ``κ = N / G²``,
+    ``N = ∇Qᵀ [[A, B], [B, C]] ∇Q``."""
+    Q = A * xn * xn + 2.0 * B * xn * yn + C * yn * yn + 2.0 * D * xn + 2.0 * E * yn - 1.0
+    Qx = 2.0 * (A * xn + B * yn + D)
+    Qy = 2.0 * (B * xn + C * yn + E)
+    g2 = max(Qx * Qx + Qy * Qy, 1e-24)
+    N = A * Qx * Qx + 2.0 * B * Qx * Qy + C * Qy * Qy
+    kap = N / g2
+    G = math.sqrt(g2)
+    R = math.sqrt(max(g2 - 4.0 * Q * kap, 1e-24))
+    GR = G + R
+    sd = -2.0 * Q / GR
+    for j in range(5):
+        # ∂Q, ∂Qx, ∂Qy and the explicit ∂N of parameter j
+        if j == 0:
+            q_, qx_, qy_, n_ = xn * xn, 2.0 * xn, 0.0, Qx * Qx
+        elif j == 1:
+            q_, qx_, qy_, n_ = 2.0 * xn * yn, 2.0 * yn, 2.0 * xn, 2.0 * Qx * Qy
+        elif j == 2:
+            q_, qx_, qy_, n_ = yn * yn, 0.0, 2.0 * yn, Qy * Qy
+        elif j == 3:
+            q_, qx_, qy_, n_ = 2.0 * xn, 2.0, 0.0, 0.0
+        else:
+            q_, qx_, qy_, n_ = 2.0 * yn, 0.0, 2.0, 0.0
+        g2_ = 2.0 * (Qx * qx_ + Qy * qy_)
+        n_ += 2.0 * (A * Qx * qx_ + B * (qx_ * Qy + Qx * qy_) + C * Qy * qy_)
+        k_ = (n_ - kap * g2_) / g2
+        r_ = (g2_ - 4.0 * (q_ * kap + Q * k_)) / (2.0 * R)
+        ds[j] = -2.0 * q_ / GR + 2.0 * Q * (g2_ / (2.0 * G) + r_) / (GR * GR)
+    return sd
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def textured_edge_system(theta, x, y, intensity, na, nb, starts, counts, ok, ref, n_amp, n_slope):
+    """Weighted Gauss-Newton system of the outer-edge fits (:func:`.edgefit.fit_textured_edges`), one pass.
+
+    A dark ring (level ``a``) inside an ellipse, textured metal outside it:
+    ``f = a + M(q) Φ(-z) + G(φ) σ φ_N(z)``, ``z = s / σ`` the signed distance (positive inside) to the
+    ellipse over the blur, the metal ``M = Σ_k β_k F_k(φ) + t G(φ)`` with its radial slope
+    ``G = Σ_j γ_j F_j(φ)``: ``F = (1, cos φ, sin φ, cos 2φ, sin 2φ, …)`` of the pixel's angle ``φ``
+    about the centre of the reference ellipse ``ref[s]`` and ``t`` its distance outside that ellipse
+    (both fixed: the metal is the image's, whatever the edge does), ``n_amp`` terms for the metal's
+    level and ``n_slope`` for its slope. The last term is the blur of the slope: a Gaussian of width
+    σ over a step onto ``M + G t'`` gives ``M Φ(-z) + G σ φ_N(z)`` (``φ_N`` the normal density);
+    without it a slope ``G`` moves the edge by ``σ² G / M``. Parameters per fit:
+    ``theta[s] = (A, B, C, D, E, a, β (n_amp), γ (n_slope), log σ)``; ``n_amp``, ``n_slope`` odd. Weights
+    ``1 / max(na + nb max(f, 0), 1e-12)``. Returns ``JᵀWJ`` ``(S, P, P)``, ``JᵀWr`` ``(S, P)`` and
+    ``rᵀWr`` ``(S,)``, ``P = 7 + n_amp + n_slope``.
+    """
+    S = theta.shape[0]
+    P = 7 + n_amp + n_slope
+    nF = max(n_amp, n_slope)
+    H = np.zeros((S, P, P))
+    g = np.zeros((S, P))
+    cost = np.zeros(S)
+    blk = 128
+    J = np.empty((P + 1, blk))  # row P: the residual
+    Jw = np.empty((P + 1, blk))
+    F = np.empty(nF)
+    ds = np.empty(5)
+    for s in range(S):
+        if not ok[s]:
+            continue
+        A, B, C, D, E = theta[s, 0], theta[s, 1], theta[s, 2], theta[s, 3], theta[s, 4]
+        a, sig = theta[s, 5], math.exp(theta[s, P - 1])
+        A0, B0, C0, D0, E0 = ref[s, 0], ref[s, 1], ref[s, 2], ref[s, 3], ref[s, 4]
+        det = A0 * C0 - B0 * B0
+        cx, cy = (-C0 * D0 + B0 * E0) / det, (B0 * D0 - A0 * E0) / det
+        h = np.zeros((P + 1, P + 1))
+        for n0 in range(starts[s], starts[s] + counts[s], blk):
+            m = min(blk, starts[s] + counts[s] - n0)
+            for k in range(m):
+                n = n0 + k
+                xn, yn = x[n], y[n]
+                sd = _signed_distance_grad(A, B, C, D, E, xn, yn, ds)
+                t = -_signed_distance(A0, B0, C0, D0, E0, xn, yn)[0]
+                z = sd / sig
+                e = math.exp(-0.5 * z * z)
+                phi = e * _INV_SQRT_2PI
+                Pc = 1.0 - _ndtr_from_exp(z, e)  # Φ(-z): 0 in the ring, 1 on the metal
+                # the angular basis by the recurrence of cos kφ, sin kφ
+                ux, uy = xn - cx, yn - cy
+                rr = math.sqrt(ux * ux + uy * uy)
+                c1, s1 = (ux / rr, uy / rr) if rr > 0 else (1.0, 0.0)
+                F[0] = 1.0
+                ck, sk = 1.0, 0.0
+                for q in range(1, (nF + 1) // 2):
+                    ck, sk = ck * c1 - sk * s1, sk * c1 + ck * s1
+                    F[2 * q - 1] = ck
+                    F[2 * q] = sk
+                metal = 0.0
+                for q in range(n_amp):
+                    metal += theta[s, 6 + q] * F[q]
+                slope = 0.0
+                for q in range(n_slope):
+                    slope += theta[s, 6 + n_amp + q] * F[q]
+                metal += slope * t
+                sp = sig * phi
+                f = a + metal * Pc + slope * sp
+                w = 1.0 / max(na[n] + nb[n] * max(f, 0.0), 1e-12)
+                dfs = -metal * phi / sig - slope * z * phi  # ∂f/∂s
+                for q in range(5):
+                    J[q, k] = dfs * ds[q]
+                J[5, k] = 1.0
+                for q in range(n_amp):
+                    J[6 + q, k] = F[q] * Pc
+                for q in range(n_slope):
+                    J[6 + n_amp + q, k] = F[q] * (t * Pc + sp)
+                J[P - 1, k] = metal * phi * z + slope * sp * (1.0 + z * z)
+                J[P, k] = intensity[n] - f
+                for i in range(P + 1):
+                    Jw[i, k] = w * J[i, k]
+            for i in range(P + 1):
+                for j in range(i + 1):
+                    acc = 0.0
+                    for k in range(m):
+                        acc += Jw[i, k] * J[j, k]
+                    h[i, j] += acc
+        for i in range(P):
+            g[s, i] = h[P, i]
+            for j in range(i + 1):
+                H[s, i, j] = h[i, j]
+                H[s, j, i] = h[i, j]
+        cost[s] = h[P, P]
+    return H, g, cost
+
+
 _STAT_SAMPLES = 2048  # at most this many values per region statistic (an even subset; all for markers up to ~40 px)
 
 
@@ -309,27 +453,36 @@ def window_stage(src, r0, c0, h, w, dx, dy, ellipse, thresholds, extent, step, p
     if band:
         hw = (band_sigmas * spread / math.sqrt(2.0 * math.pi) + band_pad) / r_in_px
         lo, hi = max(0.35, 1.0 - hw), min(0.5 * (1.0 + k), 1.0 + hw)
-        lo2, hi2 = np.float32(lo * lo), np.float32(hi * hi)
-        band_idx = np.empty(nlat, np.int64)
-        band_v = np.empty(nlat, np.float64)
-        m = 0
-        for r in range(phase[0], h, step):
-            y = dy[r]
-            if abs(y) > extent[1]:
-                continue
-            for c in range(phase[1], w, step):
-                x = dx[c]
-                if abs(x) > extent[0]:
-                    continue
-                pp = x * e0 + y * e1
-                qq = x * e2 + y * e3
-                q = pp * pp + qq * qq
-                if q > lo2 and q < hi2:
-                    band_idx[m] = r * w + c
-                    band_v[m] = src[r0 + r, c0 + c]
-                    m += 1
-        band_idx, band_v = band_idx[:m].copy(), band_v[:m].copy()
+        band_idx, band_v = annulus_pixels(src, r0, c0, h, w, dx, dy, ellipse, lo, hi, extent, step, phase)
     return 0, values, inner, inner_g, outer_idx, outer_g, band_idx, band_v
+
+
+@njit(cache=True, nogil=True)
+def annulus_pixels(src, r0, c0, h, w, dx, dy, ellipse, lo, hi, extent, step, phase):
+    """Flat window indices (row-major) and values of the lattice pixels with ``lo < rho < hi`` inside ``extent``
+    (arguments as :func:`window_stage`; ``rho`` the normalised radius w.r.t. its coarse inner ellipse)."""
+    e0, e1, e2, e3 = ellipse[0], ellipse[1], ellipse[2], ellipse[3]
+    lo2, hi2 = np.float32(lo * lo), np.float32(hi * hi)
+    nlat = ((h + step - 1) // step) * ((w + step - 1) // step)
+    idx = np.empty(nlat, np.int64)
+    val = np.empty(nlat, np.float64)
+    m = 0
+    for r in range(phase[0], h, step):
+        y = dy[r]
+        if abs(y) > extent[1]:
+            continue
+        for c in range(phase[1], w, step):
+            x = dx[c]
+            if abs(x) > extent[0]:
+                continue
+            pp = x * e0 + y * e1
+            qq = x * e2 + y * e3
+            q = pp * pp + qq * qq
+            if q > lo2 and q < hi2:
+                idx[m] = r * w + c
+                val[m] = src[r0 + r, c0 + c]
+                m += 1
+    return idx[:m].copy(), val[:m].copy()
 
 
 @njit(cache=True, nogil=True)

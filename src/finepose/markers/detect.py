@@ -25,8 +25,11 @@ Full-frame search (:func:`detect_markers`):
    with ``intrinsics``): the inner conic's cone of rays gives the plane normal up to
    two solutions (:func:`.conic.cone_centres`), one of which holds the exact centre;
    the pencil of the two conics (:func:`.conic.pencil_centre`) — or, in tracking
-   mode, a predicted normal — weighs them (:func:`_cone_choice`). The centre then
-   carries the inner edge's noise only, not the texture-prone outer edge's.
+   mode, a predicted normal — weighs them (:func:`_cone_choice`). For the pencil the
+   outer edge is refitted by intensity with the textured metal beyond it modelled
+   (:func:`.edgefit.fit_textured_edges`, ``DetectorConfig.outer_fit_harmonics``): its
+   gradient fit is pulled by the texture. The centre then carries the inner edge's
+   noise only, not the texture-prone outer edge's.
    ``"pole"``: the pencil centre itself. With intrinsics the corrected centre is
    distorted back to pixels.
 5. *Covariance*: the intensity fit's ``(Jᵀ W J)⁻¹`` plus the spread of the two
@@ -69,8 +72,8 @@ from ..camera.detections import Detections
 from ..camera.model import Intrinsics, distort_jacobian, project_normalized, unproject
 from ..errors import InputError, ShapeError
 from .conic import cone_centres, ellipses_from_conics, pencil_centres_jacobian, solve_dual_conics
-from ._kernels import fit_points, window_stage
-from .edgefit import fit_blurred_ellipses, point_conic_params
+from ._kernels import annulus_pixels, fit_points, window_stage
+from .edgefit import dual_conic_params, fit_blurred_ellipses, fit_textured_edges, point_conic_params
 
 __all__ = [
     "DetectorConfig",
@@ -124,6 +127,14 @@ class DetectorConfig:
         ``t`` or somewhat more: on a sparse lattice the Gaussian edge model's residuals against a
         defocused edge cancel less well (80 px, defocused, ``t = 3``: 0.006-0.008 px against 0.0016
         px; docs/images.md §4). The reported σ follows. Full-frame detection always uses every pixel.
+    outer_fit_harmonics : int or None
+        With the cone centre and the intensity fit, where no predicted normal decides: the outer edge
+        that chooses the cone's plane solution is refitted by intensity, the metal beyond it modelled
+        as a level varying along the edge to this Fourier order plus a radial slope
+        (:func:`.edgefit.fit_textured_edges`). The gradient fit of that edge is pulled by the texture
+        (the wrong solution for 11 of 60 markers at 40 px, 45°, defocused; none with this fit).
+        Only where the two solutions differ by more than a quarter of the inner edge's σ.
+        None: the gradient fit chooses.
     """
 
     ring_ratio: float = 2.0
@@ -138,6 +149,7 @@ class DetectorConfig:
     intensity_fit: bool = True
     faint_fraction: float | None = 0.7
     track_sampling_px: float | None = 6.0
+    outer_fit_harmonics: int | None = 4
 
     def __post_init__(self):
         if self.bias_correction not in ("cone", "pole", "r2", "none"):
@@ -148,6 +160,8 @@ class DetectorConfig:
             raise InputError(f"DetectorConfig: faint_fraction must lie between dark_fraction and 1 (or be None), got {self.faint_fraction}")
         if self.track_sampling_px is not None and not self.track_sampling_px > 0:
             raise InputError(f"DetectorConfig: track_sampling_px must be > 0 or None, got {self.track_sampling_px}")
+        if self.outer_fit_harmonics is not None and not (isinstance(self.outer_fit_harmonics, int) and 0 <= self.outer_fit_harmonics <= 16):
+            raise InputError(f"DetectorConfig: outer_fit_harmonics must be an integer 0-16 or None, got {self.outer_fit_harmonics!r}")
         if self.max_refine_diameter_px is not None and not self.max_refine_diameter_px >= 8.0:
             raise InputError(f"DetectorConfig: max_refine_diameter_px must be >= 8 px or None, got {self.max_refine_diameter_px}")
 
@@ -534,6 +548,8 @@ def _window_half(cand: dict, cfg: DetectorConfig) -> tuple[float, float]:
 _NORMAL_PRIOR_SIGMA_RAD = np.deg2rad(10.0)  # predicted marker normals: a pose known to a few degrees
 _BAND_SIGMAS, _BAND_PAD_PX = 2.0, 1.5  # half-width of the intensity-fit band: 2 σ of the edge blur + 1.5 px (wider: same σ, slower)
 _MAX_BAND_PIXELS = 8000  # per window, for the intensity fit (a ±6 px band of a 200 px disk)
+_OUTER_BAND_SIGMAS, _OUTER_BAND_PAD_PX = 2.5, 2.5  # the outer edge's band: its metal side carries the texture model
+_MAX_OUTER_BAND_PIXELS = 1500  # per window (an even subset): the outer fit only chooses between the cone's solutions
 
 
 @dataclass
@@ -554,6 +570,7 @@ class _Window:
     levels: tuple  # (dot, ring, background) medians
     band: tuple | None  # (qx, qy, value) of the inner-edge band for the intensity fit, or None
     outer_coarse: tuple | None = None  # (centre (2,), radius) of the outer contour, fit units, where its edge is not fitted
+    outer_band: tuple | None = None  # (qx, qy, value) of the outer-edge band (:func:`.edgefit.fit_textured_edges`), or None
 
 
 def _refine_scale(r_in_px: float, cfg: DetectorConfig) -> int:
@@ -640,17 +657,23 @@ def _window_pixels(img: np.ndarray, cand: dict, cfg: DetectorConfig, outer: bool
     # The band: pixels within ±(2 σ + 1.5) px of the inner edge for the intensity fit (:mod:`.edgefit`),
     # inside the middle of the ring. (The outer edge borders the textured metal: fitted by intensity
     # its reflectance slopes move the edge more than they move the gradient fit, so it keeps that.)
+    ell = np.array([co * ia, si * ia, -si * ib, co * ib], np.float32)
+    phase = np.array([(round(cv_) - y0) % step, (round(cu) - x0) % step])
     status, values, idx_in, g_in, idx_out, g_out, idx_band, band_v = window_stage(
-        src, r0, c0_, nh, nw, du_cols.astype(np.float32), dv_rows.astype(np.float32),
-        np.array([co * ia, si * ia, -si * ib, co * ib], np.float32), thresholds, extent, step,
-        np.array([(round(cv_) - y0) % step, (round(cu) - x0) % step]), k, r_in_px, s,
-        36.0 if s == 1 else _pyramid_laplace_gain(s), outer, with_band, _BAND_SIGMAS, _BAND_PAD_PX)
+        src, r0, c0_, nh, nw, du_cols.astype(np.float32), dv_rows.astype(np.float32), ell, thresholds, extent, step,
+        phase, k, r_in_px, s, 36.0 if s == 1 else _pyramid_laplace_gain(s), outer, with_band, _BAND_SIGMAS, _BAND_PAD_PX)
     if status:
         raise _Reject("fit")
     if not with_band:
         idx_band = band_v = None
+    idx_ob = ob_v = None
+    if outer and with_band and cfg.bias_correction == "cone" and cfg.outer_fit_harmonics is not None:
+        # the outer edge's band, from the ring's middle to the window's outermost region (:func:`_cone_centres`)
+        hw = (_OUTER_BAND_SIGMAS * float(values[3]) / math.sqrt(2.0 * math.pi) + _OUTER_BAND_PAD_PX) / r_in_px
+        idx_ob, ob_v = annulus_pixels(src, r0, c0_, nh, nw, du_cols.astype(np.float32), dv_rows.astype(np.float32),
+                                      ell, max(0.5 * (1.0 + k), k - hw), min(sq, k + hw), extent, step, phase)
     return (s, r_in_px, k, nw, du_cols, dv_rows, win, full, values, idx_in, g_in, idx_out, g_out,
-            idx_band, band_v)
+            idx_band, band_v, idx_ob, ob_v)
 
 
 def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics | None, lens,
@@ -658,7 +681,7 @@ def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrin
     """Refinement input of one candidate: :func:`_window_pixels`, its edge pixels mapped to fit coordinates
     with their line normals, and the band."""
     (s, r_in_px, k, nw, du_cols, dv_rows, win, full, values, idx_in, g_in, idx_out, g_out, idx_band,
-     band_v) = _window_pixels(img, cand, cfg, outer, step)
+     band_v, idx_ob, ob_v) = _window_pixels(img, cand, cfg, outer, step)
     c0 = cand["centre"]
     with_band = idx_band is not None
     dot, ring, bg, spread, na, nb = values
@@ -674,6 +697,11 @@ def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrin
             sub = slice(None, None, -(-idx_band.size // _MAX_BAND_PIXELS))
             idx_band, band_v = idx_band[sub], band_v[sub]
         sel.append(idx_band)
+    if idx_ob is not None:
+        if idx_ob.size > _MAX_OUTER_BAND_PIXELS:
+            sub = slice(None, None, -(-idx_ob.size // _MAX_OUTER_BAND_PIXELS))
+            idx_ob, ob_v = idx_ob[sub], ob_v[sub]
+        sel.append(idx_ob)
     # Fit coordinates of all selected pixels in one call.
     poly = lens.poly if A is not None else np.array([[1.0, 0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, 0.0]]) / r_in_px
     rows, cols, qx, qy = fit_points(np.concatenate(sel), nw, du_cols, dv_rows, poly)
@@ -687,16 +715,19 @@ def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrin
         else:
             nx, ny = gu, gv
         lines.append((rows[sl], cols[sl], qx[sl], qy[sl], nx, ny))
-    band = None
+    band = outer_band = None
     if with_band:
-        b0 = ends[-1] - len(sel[-1])
-        band = (qx[b0:], qy[b0:], band_v)
+        b = ends[2 if outer else 1]
+        band = (qx[b - len(idx_band):b], qy[b - len(idx_band):b], band_v)
+    if idx_ob is not None:
+        outer_band = (qx[ends[-1] - len(idx_ob):], qy[ends[-1] - len(idx_ob):], ob_v)
     outer_coarse = None
     if not outer:
         d_o = cand["outer_centre"] - c0
         q_o = lens.points(float(d_o[0]), float(d_o[1])) if A is not None else (d_o[0] / r_in_px, d_o[1] / r_in_px)
         outer_coarse = (np.array(q_o, dtype=np.float64), k)
-    return _Window(c0, r_in_px, unit, origin, A, win, float(spread), noise, lines, s, full, (float(dot), float(ring), float(bg)), band, outer_coarse)
+    return _Window(c0, r_in_px, unit, origin, A, win, float(spread), noise, lines, s, full, (float(dot), float(ring), float(bg)),
+                   band, outer_coarse, outer_band)
 
 
 def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normals=None,
@@ -770,7 +801,7 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
         c_n, _, mix = _cone_choice(p_in, origin, unit, np.zeros((n, 2)), np.full((n, 2, 2), np.inf), reason, prior)
         cov_n = cov_in + mix
     elif mode == "cone":
-        c_n, cov_n = _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior)
+        c_n, cov_n = _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior, cfg.outer_fit_harmonics)
     else:
         c_n, L = _centres_and_derivatives(mode, fits, axe, ci, co_, reason)
         cov_n = _edge_covariances(wins, reason, fits, L, starts, counts)
@@ -869,13 +900,13 @@ def _intensity_fits(wins, params, reason):
     return p, cov, done
 
 
-def _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior):
+def _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior, harmonics=None):
     """Default centres (``bias_correction="cone"``): the inner cone's solutions weighted by the pencil.
 
     The inner conic is the intensity fit where there is one (:func:`_intensity_fits`), else the
-    gradient fit. The pencil of the two gradient fits, with its pixel-noise covariance
-    (:func:`_edge_covariances`), weighs the solutions (:func:`_cone_choice`). The centre's covariance
-    is the intensity fit's own, or the propagated one of the gradient fit, plus the solution spread.
+    gradient fit. The pencil of that conic with the outer edge (:func:`_outer_pencils`) weighs the
+    solutions (:func:`_cone_choice`), or the predicted normals alone do. The centre's covariance is the
+    intensity fit's own, or the propagated one of the gradient fit, plus the solution spread.
     Returns centres ``(n, 2)`` and covariances ``(n, 2, 2)``, fit units.
     """
     p_in, cov_in, done = _intensity_fits(wins, fits.params[0::2], reason)
@@ -884,15 +915,74 @@ def _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior):
         # below the prior's σ their centres differ by less than the bias of a nearly frontal view.
         c_p, cov_p = np.zeros((len(wins), 2)), np.full((len(wins), 2, 2), np.inf)
     else:
-        c_p, L_p, ok_p = pencil_centres_jacobian(fits.params[0::2], fits.params[1::2])
-        for i in np.flatnonzero(~ok_p):
-            reason[i] = reason[i] or "fit"
-        cov_p = _edge_covariances(wins, reason, fits, L_p, starts, counts)
+        c_p, cov_p = _outer_pencils(wins, fits, reason, p_in, cov_in, done, origin, unit, starts, counts, harmonics)
     c_n, L, mix = _cone_choice(p_in, origin, unit, c_p, cov_p, reason, prior)
     if not np.all(done):
         rest = [r if not d else "skip" for r, d in zip(reason, done)]  # windows left to the gradient fits
         cov_in = np.where(done[:, None, None], cov_in, _edge_covariances(wins, rest, fits, L, starts, counts))
     return c_n, cov_in + mix
+
+
+def _outer_pencils(wins, fits, reason, p_in, cov_in, done, origin, unit, starts, counts, harmonics):
+    """Pencil centres ``(n, 2)`` of the inner conics ``p_in`` with the outer edges, and the covariances
+    ``(n, 2, 2)`` of the outer edges' part (fit units), for :func:`_cone_choice`.
+
+    The cone solutions are functions of ``p_in`` too, so its noise moves them and the pencil nearly alike
+    (what separates them is ``(inner − outer centre) / (k² − 1)``); the choice is limited by the outer
+    edge. That edge is the intensity fit with the textured-metal model (:func:`.edgefit.fit_textured_edges`)
+    where its window has the band and the two solutions differ by more than a quarter of the inner σ,
+    else its gradient fit (with that fit's propagated pixel noise).
+    """
+    n = len(wins)
+    p_out = fits.params[1::2].copy()
+    c_p, L_p, ok_p = pencil_centres_jacobian(p_in, p_out)
+    L_o = L_p.copy()
+    L_o[:, :, :5] = 0.0
+    cov_p = np.zeros((n, 2, 2))
+    refit = np.zeros(n, bool)
+    has_band = [w.outer_band is not None for w in wins]
+    if any(has_band):
+        cc, _, ok_c, _ = cone_centres(p_in, origin, unit)
+        sep2 = np.sum((cc[:, 0] - cc[:, 1]) ** 2, axis=1)
+        sig2 = np.trace(cov_in, axis1=1, axis2=2) / 2
+        use = [i for i in range(n) if has_band[i] and reason[i] is None and ok_p[i] and ok_c[i] and done[i]
+               and sep2[i] > 0.0625 * sig2[i]]
+        if use:
+            conic0, ok0 = point_conic_params(p_out[use])
+            bands = [wins[i].outer_band for i in use]
+            seg = np.repeat(np.arange(len(use)), [b[0].size for b in bands])
+            x, y, val = (np.concatenate([b[j] for b in bands]) for j in range(3))
+            ring, metal = (np.array([wins[i].levels[j] for i in use]) for j in (1, 2))
+            sigma = np.array([wins[i].spread / np.sqrt(2.0 * np.pi) / wins[i].r_in_px for i in use])
+            ef = fit_textured_edges(x, y, val, seg, np.array([wins[i].noise for i in use]), conic0, ring, metal - ring,
+                                    sigma, harmonics=harmonics)
+            good = ef.ok & ok0
+            if np.any(good):
+                gi = np.asarray(use)[good]
+                dual, Dj = _dual_params_jacobian(ef.params[good, :5])
+                c_g, L_g, ok_g = pencil_centres_jacobian(p_in[gi], dual)
+                Lo = L_g[:, :, 5:] @ Dj  # d pencil / d outer point conic
+                cov_g = Lo @ ef.conic_cov[good] @ np.swapaxes(Lo, 1, 2)
+                fine = ok_g & np.all(np.isfinite(cov_g), axis=(1, 2))
+                gi = gi[fine]
+                c_p[gi], cov_p[gi], refit[gi] = c_g[fine], cov_g[fine], True
+    for i in np.flatnonzero(~ok_p):
+        reason[i] = reason[i] or "fit"
+    rest = [r if not f else "skip" for r, f in zip(reason, refit)]
+    if not np.all(refit):
+        cov_p = np.where(refit[:, None, None], cov_p, _edge_covariances(wins, rest, fits, L_o, starts, counts))
+    return c_p, cov_p
+
+
+def _dual_params_jacobian(c5: np.ndarray, step: float = 1e-7):
+    """Dual-conic parameters ``(n, 5)`` of point conics ``(n, 5)`` and their Jacobian ``(n, 5, 5)`` (central differences)."""
+    n = c5.shape[0]
+    h = step * np.maximum(1.0, np.abs(c5))
+    Q = np.repeat(c5[:, None], 11, axis=1)
+    Q[:, 1:6][:, np.arange(5), np.arange(5)] += h
+    Q[:, 6:][:, np.arange(5), np.arange(5)] -= h
+    d = dual_conic_params(Q.reshape(-1, 5)).reshape(n, 11, 5)
+    return d[:, 0], np.swapaxes((d[:, 1:6] - d[:, 6:]) / (2 * h[..., None]), 1, 2)
 
 
 def _cone_choice(p_in, origin, unit, c_pencil, cov_pencil, reason, prior=None):

@@ -32,10 +32,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ShapeError
-from ._kernels import blurred_edge_system
+from ._kernels import blurred_edge_system, textured_edge_system
 from .conic import duals_from_params
 
-__all__ = ["EdgeFits", "fit_blurred_ellipses", "point_conic_params"]
+__all__ = ["EdgeFits", "dual_conic_params", "fit_blurred_ellipses", "fit_textured_edges", "point_conic_params"]
 
 
 @dataclass(frozen=True)
@@ -54,6 +54,8 @@ class EdgeFits:
         Reduced χ² of the fits.
     ok : (S,) bool
         False where the fit failed (too few pixels, singular, not an ellipse, diverged).
+    conic_cov : (S, 5, 5) float or None
+        Covariance of ``(A, B, C, D, E)`` (χ²-inflated like ``centre_cov``).
     """
 
     params: np.ndarray
@@ -61,13 +63,22 @@ class EdgeFits:
     centre_cov: np.ndarray
     chi2: np.ndarray
     ok: np.ndarray
+    conic_cov: np.ndarray | None = None
 
     def dual_params(self) -> np.ndarray:
         """``(S, 5)`` dual-conic parameters (:func:`.conic.solve_dual_conics` convention, ``C*_33 = 1``)."""
-        C = _point_conics(self.params[:, :5])
-        F = np.linalg.inv(np.where(self.ok[:, None, None], C, np.diag([1.0, 1.0, -1.0])))
-        F = F / F[:, 2:3, 2:3]
-        return np.stack([F[:, 0, 0], 2 * F[:, 0, 1], F[:, 1, 1], 2 * F[:, 0, 2], 2 * F[:, 1, 2]], axis=1)
+        return dual_conic_params(self.params[:, :5], self.ok)
+
+
+def dual_conic_params(c5: np.ndarray, ok=None) -> np.ndarray:
+    """Point-conic parameters ``(A, B, C, D, E)`` ``(S, 5)`` -> dual-conic parameters ``(S, 5)`` (``C*_33 = 1``;
+    the unit circle's where ``ok`` is False)."""
+    C = _point_conics(np.asarray(c5, np.float64))
+    if ok is not None:
+        C = np.where(np.asarray(ok)[:, None, None], C, np.diag([1.0, 1.0, -1.0]))
+    F = np.linalg.inv(C)
+    F = F / F[:, 2:3, 2:3]
+    return np.stack([F[:, 0, 0], 2 * F[:, 0, 1], F[:, 1, 1], 2 * F[:, 0, 2], 2 * F[:, 1, 2]], axis=1)
 
 
 def _point_conics(c5: np.ndarray) -> np.ndarray:
@@ -134,40 +145,115 @@ def fit_blurred_ellipses(x, y, intensity, seg, noise, conic0, level0, step0, sig
     -------
     EdgeFits
     """
+    theta = np.concatenate([np.asarray(conic0, np.float64), np.c_[level0, step0, np.log(np.maximum(sigma0, 1e-6))]], axis=1)
+    x, y, I, na, nb, starts, npix = _flat_inputs("fit_blurred_ellipses", x, y, intensity, seg, noise, theta.shape[0])
+    return _gauss_newton(lambda th, ok_: blurred_edge_system(th, x, y, I, na, nb, starts, npix, ok_), npix, theta,
+                         iterations, min_pixels=20)
+
+
+def fit_textured_edges(x, y, intensity, seg, noise, conic0, level0, metal0, sigma0, *,
+                       harmonics: int = 4, slope_harmonics: int | None = 1, iterations: int = 4) -> EdgeFits:
+    """Weighted Gauss-Newton fits of the blurred outer edge of dark rings on textured metal, many at once.
+
+    The ring (level ``a``) is uniform; the metal beyond it is not. Its level is a Fourier series of
+    the angle ``φ`` about the starting ellipse's centre to order ``harmonics``, its radial slope ``G``
+    one to order ``slope_harmonics``:
+
+        f = a + (Σ β_k F_k(φ) + t G(φ)) Φ(-s/σ) + G(φ) σ φ_N(s/σ),   G = Σ γ_j F_j(φ),
+
+    ``s`` the signed distance to the ellipse (positive inside, as in :func:`fit_blurred_ellipses`),
+    ``t`` the distance outside the *starting* ellipse and ``φ`` fixed per pixel (the metal does not
+    move with the edge), ``φ_N`` the normal density. The last term is the blur of the slope: a
+    Gaussian over a step onto a sloped level. (:func:`._kernels.textured_edge_system`.)
+
+    Why: with a uniform metal level the texture's variation along the edge pulls the ellipse. A linear
+    gradient of the metal across the marker is the first harmonic of the level *and* of the slope, and
+    without the blur term a slope ``G`` moves the edge by ``σ² G / M``. On the benchmark's 40 px, 45°,
+    defocused markers the gradient fit of this edge chose the wrong plane solution of the inner cone
+    for 11 of 60 markers; this fit for none (docs/images.md §4).
+
+    Parameters as :func:`fit_blurred_ellipses`, and ``level0`` the ring's level, ``metal0`` the metal's
+    minus the ring's. The metal's terms are first solved for linearly, then ``iterations``
+    Levenberg-Marquardt steps follow. ``params`` of the result: ``(A, B, C, D, E, a, β (2 harmonics +
+    1), γ (2 slope_harmonics + 1, none for ``slope_harmonics=None``), log σ)``; ``conic_cov`` is filled.
+    """
+    if harmonics < 0 or (slope_harmonics is not None and slope_harmonics < 0):
+        raise ShapeError("fit_textured_edges: harmonics and slope_harmonics must be >= 0 (slope_harmonics None: no slope)")
+    n_amp, n_slope = 2 * int(harmonics) + 1, 0 if slope_harmonics is None else 2 * int(slope_harmonics) + 1
+    S = np.asarray(conic0).shape[0]
+    theta = np.zeros((S, 7 + n_amp + n_slope))
+    theta[:, :5] = conic0
+    theta[:, 5], theta[:, 6] = level0, metal0
+    theta[:, -1] = np.log(np.maximum(sigma0, 1e-6))
+    ref = theta[:, :5].copy()
+    x, y, I, na, nb, starts, npix = _flat_inputs("fit_textured_edges", x, y, intensity, seg, noise, S)
+    return _gauss_newton(lambda th, ok_: textured_edge_system(th, x, y, I, na, nb, starts, npix, ok_, ref, n_amp, n_slope),
+                         npix, theta, iterations, min_pixels=3 * theta.shape[1],
+                         linear=np.arange(5, theta.shape[1] - 1))
+
+
+def _flat_inputs(name, x, y, intensity, seg, noise, S):
+    """Pixel arrays as float64, the per-pixel noise terms, and each fit's first pixel and pixel count."""
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     I = np.asarray(intensity, np.float64)
     seg = np.asarray(seg, np.intp)
     noise = np.asarray(noise, np.float64)
     na, nb = noise[seg, 0], noise[seg, 1]
-    S = conic0.shape[0]
-    theta = np.concatenate([np.asarray(conic0, np.float64), np.c_[level0, step0, np.log(np.maximum(sigma0, 1e-6))]], axis=1)
     npix = np.bincount(seg, minlength=S)
     if seg.size and np.any(np.diff(seg) < 0):
-        raise ShapeError("fit_blurred_ellipses: seg must be non-decreasing (pixels grouped by fit)")
+        raise ShapeError(f"{name}: seg must be non-decreasing (pixels grouped by fit)")
     starts = np.concatenate([[0], np.cumsum(npix)[:-1]])
-    ok = npix > 20
-    H, g, cost = blurred_edge_system(theta, x, y, I, na, nb, starts, npix, ok)
+    return x, y, I, na, nb, starts, npix
+
+
+def _gauss_newton(system, npix, theta, iterations, min_pixels, linear=None) -> EdgeFits:
+    """Gauss-Newton on ``system(theta, ok) -> (JᵀWJ, JᵀWr, rᵀWr)`` of every fit at once (fits with more than
+    ``min_pixels`` pixels); a step is kept unless the χ² grew by more than the weight change can explain (1 %).
+
+    ``linear`` (parameter indices, or None): the model is linear in these; they are first solved for
+    alone (exact for the start's nonlinear parameters), and the steps are then damped à la
+    Levenberg-Marquardt (``H + λ diag H``, λ ×4 on a rejected step, ÷3 on a kept one) instead of repeating
+    a rejected one.
+    """
+    S, P = theta.shape
+    ok = npix > min_pixels
+    H, g, cost = system(theta, ok)
+    lam = np.zeros(S)
+    if linear is not None:
+        li = np.asarray(linear)
+        Hl = H[:, li[:, None], li]
+        Hl = Hl + 1e-12 * np.eye(li.size) * np.diagonal(Hl, axis1=1, axis2=2)[:, None, :] + 1e-300 * np.eye(li.size)
+        good = ok & np.all(np.isfinite(Hl), axis=(1, 2)) & (np.abs(np.linalg.det(Hl)) > 0)
+        theta[np.ix_(np.flatnonzero(good), li)] += np.linalg.solve(Hl[good], g[good][:, li, None])[..., 0]
+        H, g, cost = system(theta, ok)
+        lam[:] = 1e-3
     for _ in range(iterations):
-        Hd = H + np.eye(8) * (1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] + 1e-300)
+        if linear is None:
+            Hd = H + np.eye(P) * (1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] + 1e-300)
+        else:  # the parameters' scales differ by ~1e9 (conic vs levels): a ridge relative to each diagonal
+            Hd = H + (lam + 1e-12)[:, None, None] * (np.eye(P) * np.diagonal(H, axis1=1, axis2=2)[:, None, :]) + 1e-300 * np.eye(P)
         good = ok & np.all(np.isfinite(Hd), axis=(1, 2)) & (np.abs(np.linalg.det(Hd)) > 0)
-        step = np.zeros((S, 8))
+        step = np.zeros((S, P))
         step[good] = np.linalg.solve(Hd[good], g[good][..., None])[..., 0]
         trial = theta + step
-        Ht, gt, ct = blurred_edge_system(trial, x, y, I, na, nb, starts, npix, good)
-        # accept unless the χ² grew by more than the weight change can explain (1 %)
+        Ht, gt, ct = system(trial, good)
         better = good & np.isfinite(ct) & (ct <= cost * 1.01)
         theta[better] = trial[better]
         H[better], g[better], cost[better] = Ht[better], gt[better], ct[better]
+        if linear is not None:
+            lam = np.where(better, lam / 3.0, lam * 4.0)
         ok &= np.isfinite(cost)
     c, Jc, ok_c = _centres(theta[:, :5])
     ok &= ok_c & (theta[:, 0] > 0) & (theta[:, 0] * theta[:, 2] - theta[:, 1] ** 2 > 0)
-    dof = np.maximum(npix - 8, 1)
+    dof = np.maximum(npix - P, 1)
     chi2 = cost / dof
-    Hs = np.where(ok[:, None, None], H, np.eye(8))
+    Hs = np.where(ok[:, None, None], H, np.eye(P))
     try:
         Hinv = np.linalg.inv(Hs)
     except np.linalg.LinAlgError:
         Hinv = np.linalg.pinv(Hs)
-    cov = np.einsum("sij,sjk,slk->sil", Jc, Hinv[:, :5, :5], Jc) * np.maximum(chi2, 1.0)[:, None, None]
+    infl = np.maximum(chi2, 1.0)[:, None, None]
+    conic_cov = Hinv[:, :5, :5] * infl
+    cov = np.einsum("sij,sjk,slk->sil", Jc, conic_cov, Jc)
     ok &= np.all(np.isfinite(cov), axis=(1, 2)) & np.all(np.isfinite(c), axis=1)
-    return EdgeFits(theta, c, cov, chi2, ok)
+    return EdgeFits(theta, c, cov, chi2, ok, conic_cov)
