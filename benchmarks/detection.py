@@ -80,14 +80,18 @@ def rms(e):
 def timing(cam, rng) -> int:
     """Minimum over repeated calls (15 tracking, 3 full-frame) on one frame per size, 45°, defocused: the
     default detector; tracking on every pixel (``track_sampling_px=None``); the pre-intensity-fit default
-    (pencil centre, no intensity fit, every pixel); the blob detector."""
+    (pencil centre, no intensity fit, every pixel); full frame without the outer edge's intensity fit
+    (``outer_fit_harmonics=None``); the blob detector."""
     intr = cam.intrinsics
     every = DetectorConfig(track_sampling_px=None)
     prev = DetectorConfig(bias_correction="pole", intensity_fit=False, track_sampling_px=None)
+    grad = DetectorConfig(outer_fit_harmonics=None)
     print("# minimum wall-clock time per call, ms (one core: OpenCV on 1 thread, no BLAS; 20 markers, 45 deg, 40 mm defocus;")
     print("# tracking with predicted normals, its three configurations in turns, 15 rounds; median: the default's median)")
-    print("# track: default; all px: track_sampling_px=None; prev: pencil centre, no intensity fit, every pixel")
-    print(f"{'size':>5} | {'track':>7} {'median':>6} {'all px':>7} {'ratio':>6} {'prev':>7} {'ratio':>6} | {'full':>7} {'prev':>7} {'ratio':>6} | {'blob':>7}")
+    print("# track: default; all px: track_sampling_px=None; prev: pencil centre, no intensity fit, every pixel;")
+    print("# full grad: full frame with the outer edge's gradient fit choosing the cone solution (outer_fit_harmonics=None)")
+    print(f"{'size':>5} | {'track':>7} {'median':>6} {'all px':>7} {'ratio':>6} {'prev':>7} {'ratio':>6} | {'full':>7} {'prev':>7} {'ratio':>6} "
+          f"{'grad':>7} {'ratio':>6} | {'blob':>7}")
     for size in SIZES_PX:
         P, nrm, D = scene(cam, size, 45, 0.04 if size > 10 else 0.0, rng)
         fr = render_frame(cam, P, nrm, D, rng=rng)
@@ -111,11 +115,15 @@ def timing(cam, rng) -> int:
                                                      intrinsics=intr, normals=nrm, config=cfg), 1))
         tr, ta, tp = (min(ts) for ts in t_tr)
         t_med = float(np.median(t_tr[0]))
-        ff = best(lambda: detect_markers(fr.image, intrinsics=intr), 3)
-        fp = best(lambda: detect_markers(fr.image, intrinsics=intr, config=prev), 3)
+        # the full-frame configurations in turns too (3 rounds)
+        fcfg, t_ff = (DetectorConfig(), prev, grad), [[], [], []]
+        for _ in range(3):
+            for cfg, ts in zip(fcfg, t_ff):
+                ts.append(best(lambda: detect_markers(fr.image, intrinsics=intr, config=cfg), 1))
+        ff, fp, fg = (min(ts) for ts in t_ff)
         tb = best(lambda: bd.detect(img8), 3)
         print(f"{size:>5} | {tr:7.1f} {t_med:6.1f} {ta:7.1f} {tr / ta:6.2f} {tp:7.1f} {tr / tp:6.2f} | {ff:7.1f} {fp:7.1f} "
-              f"{ff / fp:6.2f} | {tb:7.0f}")
+              f"{ff / fp:6.2f} {fg:7.1f} {ff / fg:6.2f} | {tb:7.0f}")
     return 0
 
 

@@ -955,7 +955,7 @@ def _outer_pencils(wins, fits, reason, p_in, cov_in, done, origin, unit, starts,
             ring, metal = (np.array([wins[i].levels[j] for i in use]) for j in (1, 2))
             sigma = np.array([wins[i].spread / np.sqrt(2.0 * np.pi) / wins[i].r_in_px for i in use])
             ef = fit_textured_edges(x, y, val, seg, np.array([wins[i].noise for i in use]), conic0, ring, metal - ring,
-                                    sigma, harmonics=harmonics)
+                                    sigma, harmonics=harmonics, iterations=2)  # 1-6 steps: the same centres to 1e-5 px
             good = ef.ok & ok0
             if np.any(good):
                 gi = np.asarray(use)[good]
