@@ -238,13 +238,22 @@ def _ring_on_graded_metal(centre, axes, angle, sigma_px, scale_px, size=121, ss=
     return x, y, img.ravel()
 
 
-def test_textured_fit_finds_the_edge_on_graded_metal_where_a_uniform_level_is_pulled():
-    # the outer edge of a 40 px marker (radius 40 px, 20 px per fit unit) at 45°, blurred σ = 1.8 px
-    scale, c, ax, ang, sig = 20.0, np.array([0.013, -0.021]), (2.0, 1.45), 0.4, 1.8
+_OUTER = 20.0, np.array([0.013, -0.021]), (2.0, 1.45), 0.4, 1.8  # px per fit unit, centre, axes, angle, blur σ px
+
+
+def _outer_band():
+    """The outer edge of a 40 px marker (radius 40 px, 20 px per fit unit) at 45°, blurred σ = 1.8 px, on graded
+    metal: the band of ±(2.5 σ + 2.5) px about a perturbed starting ellipse -> (x, y, values, start)."""
+    scale, c, ax, ang, sig = _OUTER
     x, y, val = _ring_on_graded_metal(c, ax, ang, sig, scale)
     ref = _start(c, ax, ang, np.random.default_rng(2))
     band = np.abs(_signed_distance_np(ref, x, y)) * scale < 2.5 * sig + 2.5
-    x, y, val = x[band], y[band], val[band]
+    return x[band], y[band], val[band], ref
+
+
+def test_textured_fit_finds_the_edge_on_graded_metal_where_a_uniform_level_is_pulled():
+    scale, c, _, _, sig = _OUTER
+    x, y, val, ref = _outer_band()
     seg = np.zeros(x.size, int)
     args = (x, y, val, seg, np.array([[10.0, 0.5]]), ref[None], np.array([40.0]), np.array([860.0]), np.array([sig / scale]))
     tex = fit_textured_edges(*args)
@@ -256,11 +265,8 @@ def test_textured_fit_finds_the_edge_on_graded_metal_where_a_uniform_level_is_pu
 
 
 def test_textured_fit_covariance_matches_monte_carlo():
-    scale, c, ax, ang, sig = 20.0, np.array([0.013, -0.021]), (2.0, 1.45), 0.4, 1.8
-    x, y, clean = _ring_on_graded_metal(c, ax, ang, sig, scale)
-    ref = _start(c, ax, ang, np.random.default_rng(2))
-    band = np.abs(_signed_distance_np(ref, x, y)) * scale < 2.5 * sig + 2.5
-    x, y, clean = x[band], y[band], clean[band]
+    scale, c, _, _, sig = _OUTER
+    x, y, clean, ref = _outer_band()
     rng = np.random.default_rng(9)
     alpha, beta, n = 10.0, 1.0, 100
     I = np.concatenate([clean + rng.normal(0, 1, x.size) * np.sqrt(alpha + beta * clean) for _ in range(n)])
