@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial.distance import pdist, squareform
 
 from finepose.errors import AmbiguousRegistrationError, RegistrationError
-from finepose.geometry import apply, invert, kabsch, transform_from_rotvec
+from finepose.geometry import apply, kabsch, transform_from_rotvec
 from finepose.registration import register_markers, register_markers_appendix_a
 from finepose.sim.layouts import observe_points, plate_layout
 

@@ -17,7 +17,7 @@ from finepose.compensation import RRBC
 from finepose.experiments import rrbc as ex
 from finepose.experiments.rrbc import TABLE1, default_config, run_rrbc_experiment
 from finepose.geometry import invert, project_to_so3, rotation_angle
-from finepose.metrics import identify_markers, pose_from_markers
+from finepose.metrics import pose_from_markers
 from finepose.sim.sensors import sensor_model
 
 

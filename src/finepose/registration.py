@@ -44,7 +44,6 @@ from .errors import (
     DegenerateError,
     DegenerateRegistrationError,
     InputError,
-    RegistrationError,
     ShapeError,
     TooFewMatchesError,
 )

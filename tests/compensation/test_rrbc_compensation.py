@@ -20,8 +20,6 @@ from finepose.geometry import (
     matrix_from_rotvec,
     project_to_so3,
     rotation_angle,
-    rotvec_from_matrix,
-    transform_from,
     transform_from_rotvec,
 )
 

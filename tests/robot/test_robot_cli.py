@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import pytest
 
 from finepose.cli import main
 from finepose.geometry import rotvec_from_matrix

@@ -15,7 +15,7 @@ from finepose.camera import (
     two_camera_rig,
 )
 from finepose.errors import DegenerateError, TrackingError
-from finepose.geometry import apply, invert, matrix_from_rotvec, rotvec_from_matrix, transform_from_rotvec
+from finepose.geometry import apply, matrix_from_rotvec, rotvec_from_matrix, transform_from_rotvec
 from finepose.tracking import Tracker, fit_pose_weighted
 
 

@@ -44,9 +44,8 @@ from ..geometry import (
     skew,
     transform_from,
 )
-from ..utils import as_rng
 from .model import Intrinsics, project
-from .rig import Camera, CameraRig, Optics
+from .rig import Camera, CameraRig
 
 __all__ = [
     "BOARD_FORMAT",

@@ -35,7 +35,7 @@ from scipy.optimize import linear_sum_assignment
 
 from ..errors import InputError
 from .detections import Detections
-from .model import _from_pixels, _project_unchecked, _undistort_newton
+from .model import _from_pixels, _undistort_newton
 from .rig import CameraRig
 from .triangulation import triangulate
 

@@ -132,7 +132,8 @@ class DetectorConfig:
         that chooses the cone's plane solution is refitted by intensity, the metal beyond it modelled
         as a level varying along the edge to this Fourier order plus a radial slope
         (:func:`.edgefit.fit_textured_edges`). The gradient fit of that edge is pulled by the texture
-        (the wrong solution for 11 of 60 markers at 40 px, 45°, defocused; none with this fit).
+        (40 px, 45°, defocused: 0.0035 px RMS against 0.0024 px with this fit, the result with the true
+        normals; docs/images.md §3.4b).
         Only where the two solutions differ by more than a quarter of the inner edge's σ.
         None: the gradient fit chooses.
     """
@@ -655,23 +656,24 @@ def _window_pixels(img: np.ndarray, cand: dict, cfg: DetectorConfig, outer: bool
     extent = np.array([sq * math.sqrt(a2 * co * co + b2 * si * si) + 1.0, sq * math.sqrt(a2 * si * si + b2 * co * co) + 1.0])
     with_band = s == 1 and cfg.intensity_fit
     # The band: pixels within ±(2 σ + 1.5) px of the inner edge for the intensity fit (:mod:`.edgefit`),
-    # inside the middle of the ring. (The outer edge borders the textured metal: fitted by intensity
-    # its reflectance slopes move the edge more than they move the gradient fit, so it keeps that.)
+    # inside the middle of the ring.
     ell = np.array([co * ia, si * ia, -si * ib, co * ib], np.float32)
     phase = np.array([(round(cv_) - y0) % step, (round(cu) - x0) % step])
+    dx32, dy32 = du_cols.astype(np.float32), dv_rows.astype(np.float32)
     status, values, idx_in, g_in, idx_out, g_out, idx_band, band_v = window_stage(
-        src, r0, c0_, nh, nw, du_cols.astype(np.float32), dv_rows.astype(np.float32), ell, thresholds, extent, step,
-        phase, k, r_in_px, s, 36.0 if s == 1 else _pyramid_laplace_gain(s), outer, with_band, _BAND_SIGMAS, _BAND_PAD_PX)
+        src, r0, c0_, nh, nw, dx32, dy32, ell, thresholds, extent, step, phase, k, r_in_px, s,
+        36.0 if s == 1 else _pyramid_laplace_gain(s), outer, with_band, _BAND_SIGMAS, _BAND_PAD_PX)
     if status:
         raise _Reject("fit")
     if not with_band:
         idx_band = band_v = None
     idx_ob = ob_v = None
     if outer and with_band and cfg.bias_correction == "cone" and cfg.outer_fit_harmonics is not None:
-        # the outer edge's band, from the ring's middle to the window's outermost region (:func:`_cone_centres`)
+        # the outer edge's band, ±(2.5 σ + 2.5) px from the ring's middle to the window's outermost region,
+        # for the intensity fit on the textured metal that chooses the cone solution (:func:`_outer_pencils`)
         hw = (_OUTER_BAND_SIGMAS * float(values[3]) / math.sqrt(2.0 * math.pi) + _OUTER_BAND_PAD_PX) / r_in_px
-        idx_ob, ob_v = annulus_pixels(src, r0, c0_, nh, nw, du_cols.astype(np.float32), dv_rows.astype(np.float32),
-                                      ell, max(0.5 * (1.0 + k), k - hw), min(sq, k + hw), extent, step, phase)
+        idx_ob, ob_v = annulus_pixels(src, r0, c0_, nh, nw, dx32, dy32, ell, max(0.5 * (1.0 + k), k - hw), min(sq, k + hw),
+                                      extent, step, phase)
     return (s, r_in_px, k, nw, du_cols, dv_rows, win, full, values, idx_in, g_in, idx_out, g_out,
             idx_band, band_v, idx_ob, ob_v)
 

@@ -58,7 +58,6 @@ import numpy as np
 
 from .. import __version__
 from ..errors import FileFormatError, InputError, ShapeError
-from ..geometry import as_points
 from .markerset import MarkerSet, MeasurementPoints, _UNIT_TOL
 
 __all__ = [
