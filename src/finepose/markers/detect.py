@@ -912,22 +912,24 @@ def _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior, harmo
     Returns centres ``(n, 2)`` and covariances ``(n, 2, 2)``, fit units.
     """
     p_in, cov_in, done = _intensity_fits(wins, fits.params[0::2], reason)
+    cones = cone_centres(p_in, origin, unit)  # (the weighting and the outer fit's gate both use them)
     if prior is not None and np.all(done) and np.all(np.isfinite(prior[0])):
         # Predicted normals decide alone: the two solutions' normals are 2 × tilt apart, and where that is
         # below the prior's σ their centres differ by less than the bias of a nearly frontal view.
         c_p, cov_p = np.zeros((len(wins), 2)), np.full((len(wins), 2, 2), np.inf)
     else:
-        c_p, cov_p = _outer_pencils(wins, fits, reason, p_in, cov_in, done, origin, unit, starts, counts, harmonics)
-    c_n, L, mix = _cone_choice(p_in, origin, unit, c_p, cov_p, reason, prior)
+        c_p, cov_p = _outer_pencils(wins, fits, reason, p_in, cov_in, done, cones, starts, counts, harmonics)
+    c_n, L, mix = _cone_choice(p_in, origin, unit, c_p, cov_p, reason, prior, cones)
     if not np.all(done):
         rest = [r if not d else "skip" for r, d in zip(reason, done)]  # windows left to the gradient fits
         cov_in = np.where(done[:, None, None], cov_in, _edge_covariances(wins, rest, fits, L, starts, counts))
     return c_n, cov_in + mix
 
 
-def _outer_pencils(wins, fits, reason, p_in, cov_in, done, origin, unit, starts, counts, harmonics):
+def _outer_pencils(wins, fits, reason, p_in, cov_in, done, cones, starts, counts, harmonics):
     """Pencil centres ``(n, 2)`` of the inner conics ``p_in`` with the outer edges, and the covariances
-    ``(n, 2, 2)`` of the outer edges' part (fit units), for :func:`_cone_choice`.
+    ``(n, 2, 2)`` of the outer edges' part (fit units), for :func:`_cone_choice`. ``cones``: the result of
+    :func:`.conic.cone_centres` for ``p_in``.
 
     The cone solutions are functions of ``p_in`` too, so its noise moves them and the pencil nearly alike
     (what separates them is ``(inner − outer centre) / (k² − 1)``); the choice is limited by the outer
@@ -944,7 +946,7 @@ def _outer_pencils(wins, fits, reason, p_in, cov_in, done, origin, unit, starts,
     refit = np.zeros(n, bool)
     has_band = [w.outer_band is not None for w in wins]
     if any(has_band):
-        cc, _, ok_c, _ = cone_centres(p_in, origin, unit)
+        cc, _, ok_c, _ = cones
         sep2 = np.sum((cc[:, 0] - cc[:, 1]) ** 2, axis=1)
         sig2 = np.trace(cov_in, axis1=1, axis2=2) / 2
         use = [i for i in range(n) if has_band[i] and reason[i] is None and ok_p[i] and ok_c[i] and done[i]
@@ -987,7 +989,7 @@ def _dual_params_jacobian(c5: np.ndarray, step: float = 1e-7):
     return d[:, 0], np.swapaxes((d[:, 1:6] - d[:, 6:]) / (2 * h[..., None]), 1, 2)
 
 
-def _cone_choice(p_in, origin, unit, c_pencil, cov_pencil, reason, prior=None):
+def _cone_choice(p_in, origin, unit, c_pencil, cov_pencil, reason, prior=None, cones=None):
     """Centres from the inner conic's calibrated cone, the plane solution weighted by the pencil centre.
 
     Each of the two plane solutions of :func:`.conic.cone_centres` gives a centre
@@ -1001,13 +1003,14 @@ def _cone_choice(p_in, origin, unit, c_pencil, cov_pencil, reason, prior=None):
     ``prior`` ``(normals (n, 3) camera frame or NaN rows, σ rad)``: predicted plane normals (the
     tracker knows the sample's pose); each solution's weight gains ``exp(-½ (angle to the prior / σ)²)``.
     At a 45° tilt the two solutions' normals are ~90° apart, so even a rough prior decides.
+    ``cones``: :func:`.conic.cone_centres` of ``p_in`` where the caller has it already.
 
     Returns
     -------
     centres (n, 2), L (n, 2, 10) derivatives w.r.t. the (inner, outer) parameters, mix (n, 2, 2), all fit units.
     """
     n = p_in.shape[0]
-    cc, Jc, ok, nrm = cone_centres(p_in, origin, unit)
+    cc, Jc, ok, nrm = cone_centres(p_in, origin, unit) if cones is None else cones
     for i in np.flatnonzero(~ok):
         reason[i] = reason[i] or "fit"
     d = c_pencil[:, None] - cc  # (n, 2, 2)
