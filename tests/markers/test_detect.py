@@ -130,6 +130,10 @@ def test_input_errors():
         DetectorConfig(bias_correction="median")
     with pytest.raises(InputError, match="faint_fraction"):
         DetectorConfig(faint_fraction=0.3)  # below dark_fraction
+    for bad in (-1, 2.5, True, 17):
+        with pytest.raises(InputError, match="outer_fit_harmonics"):
+            DetectorConfig(outer_fit_harmonics=bad)
+    assert DetectorConfig(outer_fit_harmonics=np.int64(2)).outer_fit_harmonics == 2
     with pytest.raises(ShapeError, match="grey-scale"):
         detect_markers(np.zeros((4, 4, 4, 4), np.uint8))
     with pytest.raises(ShapeError, match="intrinsics are for"):

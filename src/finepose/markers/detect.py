@@ -161,7 +161,8 @@ class DetectorConfig:
             raise InputError(f"DetectorConfig: faint_fraction must lie between dark_fraction and 1 (or be None), got {self.faint_fraction}")
         if self.track_sampling_px is not None and not self.track_sampling_px > 0:
             raise InputError(f"DetectorConfig: track_sampling_px must be > 0 or None, got {self.track_sampling_px}")
-        if self.outer_fit_harmonics is not None and not (isinstance(self.outer_fit_harmonics, int) and 0 <= self.outer_fit_harmonics <= 16):
+        if self.outer_fit_harmonics is not None and not (isinstance(self.outer_fit_harmonics, (int, np.integer)) and not isinstance(self.outer_fit_harmonics, bool)
+                                                       and 0 <= self.outer_fit_harmonics <= 16):
             raise InputError(f"DetectorConfig: outer_fit_harmonics must be an integer 0-16 or None, got {self.outer_fit_harmonics!r}")
         if self.max_refine_diameter_px is not None and not self.max_refine_diameter_px >= 8.0:
             raise InputError(f"DetectorConfig: max_refine_diameter_px must be >= 8 px or None, got {self.max_refine_diameter_px}")
