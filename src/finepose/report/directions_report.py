@@ -6,13 +6,16 @@ from a saved file.
 
 from __future__ import annotations
 
-import base64
 import html
 from pathlib import Path
 
 import numpy as np
 
 from ..utils import atomic_write
+from ._html import head as page_head
+from ._html import png_bytes
+from ._html import img_tag as _img
+from ._html import pyplot as _plt
 
 __all__ = ["directions_rows", "write_directions_figures", "write_directions_report"]
 
@@ -21,21 +24,8 @@ _LABELS = {"open_loop": "open loop", "paper": "paper (Eq. 3)", "finepose": "fine
 _LOST = ("lost_tracking", "unreachable")
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _save(fig, path: Path) -> None:
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    atomic_write(path, buf.getvalue())
+    atomic_write(path, png_bytes(fig, dpi=110))
 
 
 def _errors_vs_turn(plt, d, path):
@@ -124,11 +114,6 @@ def directions_rows(results: dict) -> list[dict]:
     return rows
 
 
-def _img(path: Path) -> str:
-    data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
-    return f'<img src="data:image/png;base64,{data}" style="max-width:100%">'
-
-
 def write_directions_report(results: dict, directory, figures: dict | None = None) -> Path:
     """Write ``report.html`` (figures embedded) for a ``--directions`` run; returns its path."""
     out = Path(directory)
@@ -154,10 +139,7 @@ def write_directions_report(results: dict, directory, figures: dict | None = Non
                    + f"</tr>{rows}</table>")
     g = d.get("gauge_calibration", {})
     sections = "".join(f"<h3>{e(name)}</h3>{_img(p)}" for name, p in figs.items())
-    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>finepose demo --directions</title>
-<style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}table{{border-collapse:collapse}}
-td,th{{border:1px solid #ccc;padding:2px 6px;text-align:right}}</style></head><body>
-<h1>finepose demo --directions</h1>
+    page = page_head("finepose demo --directions", cell_padding="2px 6px") + f"""<h1>finepose demo --directions</h1>
 <p>finepose {e(str(results.get('finepose_version')))}, scene {e(str(results.get('scene')))},
 rig {e(str(results.get('rig')))}, seed {results.get('seed')}{' (quick)' if results.get('quick') else ''}.
 The target point is held at the gauge-volume centre while the sample turns (ψ tilts from the scattering

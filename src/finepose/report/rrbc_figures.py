@@ -6,16 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ._html import pyplot as _plt
+
 __all__ = ["write_figures"]
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def write_figures(experiments, directory) -> list[Path]:

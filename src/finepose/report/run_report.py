@@ -4,31 +4,17 @@ split, gauge-volume checks — one self-contained HTML page drawn from the run s
 
 from __future__ import annotations
 
-import base64
 import html
-import io
 import json
 
 import numpy as np
 
 from ..utils import atomic_write
+from ._html import head as page_head
+from ._html import img_tag, png_bytes
+from ._html import pyplot as _plt
 
 __all__ = ["write_run_report"]
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _png(fig) -> str:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    return f'<img src="data:image/png;base64,{base64.b64encode(buf.getvalue()).decode()}" style="max-width:100%">'
 
 
 def _figures(summary) -> list[tuple[str, str]]:
@@ -61,7 +47,7 @@ def _figures(summary) -> list[tuple[str, str]]:
     ax[1].set_xlabel("point")
     fig.suptitle("Achieved error of each measured point against the gauge volume")
     fig.tight_layout()
-    out.append(("Achieved errors", _png(fig)))
+    out.append(("Achieved errors", img_tag(png_bytes(fig))))
     plt.close(fig)
 
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.2))
@@ -75,7 +61,7 @@ def _figures(summary) -> list[tuple[str, str]]:
     ax[1].set_xticks(x, labels)
     ax[1].legend(fontsize=8)
     fig.tight_layout()
-    out.append(("Hold drift and the servo's correction", _png(fig)))
+    out.append(("Hold drift and the servo's correction", img_tag(png_bytes(fig))))
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(10, 3.2))
@@ -90,7 +76,7 @@ def _figures(summary) -> list[tuple[str, str]]:
     ax.legend(fontsize=8)
     ax.set_title("Time split per point (motion, servo incl. its tracking, measurement incl. hold tracking)")
     fig.tight_layout()
-    out.append(("Time split", _png(fig)))
+    out.append(("Time split", img_tag(png_bytes(fig))))
     plt.close(fig)
     return out
 
@@ -120,10 +106,7 @@ def write_run_report(summary: dict, directory):
                                              else f"re-referenced by {g['shift_um']:.1f} µm / {g['shift_deg']:.4f}°")
         + f" (world time {g['world_time_s'] / 60:.1f} min)</li>" for g in r["gauge_checks"])
     figs = "".join(f"<h3>{e(name)}</h3>{img}" for name, img in _figures(summary))
-    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>finepose run {e(str(r['run_id']))}</title>
-<style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}table{{border-collapse:collapse}}
-td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}</style></head><body>
-<h1>finepose run {e(str(r['run_id']))}</h1>
+    page = page_head(f"finepose run {r['run_id']}") + f"""<h1>finepose run {e(str(r['run_id']))}</h1>
 <p>Journal {e(r['journal'])}, state <b>{e(str(r['state']))}</b>, {r['sessions']} session(s), finepose
 {e(str(r['finepose_version']))}, world {e(str(r['world']))} (seed {r['seed']}).
 {r['points']} points: {c['done']} done, {c['skipped']} skipped, {c['failed']} failed, {c['pending']} pending.

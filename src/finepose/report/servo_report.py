@@ -6,25 +6,20 @@ a saved file: ``write_demo_report(json.load(open("results.json")), "out/")``.
 
 from __future__ import annotations
 
-import base64
 import html
 from pathlib import Path
 
 import numpy as np
 
+from ..utils import atomic_write
+from ._html import head as page_head
+from ._html import img_tag as _img
+from ._html import pyplot as _plt
+
 __all__ = ["write_demo_figures", "write_demo_report"]
 
 _COLORS = {"open_loop": "#999999", "paper": "#d95f02", "finepose": "#1b9e77"}
 _LABELS = {"open_loop": "open loop", "paper": "paper (Eq. 3)", "finepose": "finepose"}
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _cube(results, controller, edge):
@@ -190,11 +185,6 @@ def summary_rows(results: dict) -> list[dict]:
     return rows
 
 
-def _img(path: Path) -> str:
-    data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
-    return f'<img src="data:image/png;base64,{data}" style="max-width:100%">'
-
-
 def write_demo_report(results: dict, directory, figures: dict | None = None) -> Path:
     """Write ``report.html`` (self-contained: figures embedded) into ``directory``; returns its path."""
     out = Path(directory)
@@ -218,10 +208,7 @@ def write_demo_report(results: dict, directory, figures: dict | None = None) -> 
     cal = results.get("calibration", {})
     cal_txt = ", ".join(f"{e(k)} = {v:.3g}" for k, v in cal.items() if isinstance(v, (int, float)))
     sections = "".join(f"<h3>{e(name)}</h3>{_img(p)}" for name, p in figs.items())
-    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>finepose demo report</title>
-<style>body{{font-family:sans-serif;max-width:1000px;margin:2em auto}}table{{border-collapse:collapse}}
-td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}</style></head><body>
-<h1>finepose demo</h1>
+    page = page_head("finepose demo report", width_px=1000, cell_padding="3px 8px") + f"""<h1>finepose demo</h1>
 <p>finepose {e(str(results.get('finepose_version')))}, scene {e(str(results.get('scene')))},
 rig {e(str(results.get('rig')))}, seed {results.get('seed')}{' (quick)' if results.get('quick') else ''}.
 True errors come from the twin's ground truth; the laser-tracker column is what the simulated tracker
@@ -233,5 +220,5 @@ reports (its readings best-fitted onto the nominal cube).</p>
 <h2>Figures</h2>{sections}
 </body></html>"""
     path = out / "report.html"
-    path.write_text(page, encoding="utf-8")
+    atomic_write(path, page)
     return path
