@@ -510,6 +510,53 @@ class Journal:
                  "message": r[5]} for r in rows]
 
 
+_MOVE_DECISIONS = ("correct", "restart")
+
+
+def _check_steps(c) -> list[str]:
+    """The servo-step part of :func:`check_journal` (see there)."""
+    problems = []
+    attempts = {(r[0], r[1], r[2]) for r in c.execute(
+        "SELECT session, point, attempt FROM events WHERE kind = 'attempt'")}
+    runs: dict = {}
+    for seq, sess, wall, point, attempt, data in c.execute(
+            "SELECT seq, session, wall, point, attempt, data FROM events WHERE kind = 'servo_step' ORDER BY seq"):
+        d = json.loads(data) if data else {}
+        runs.setdefault((sess, point, attempt), []).append((seq, wall, d.get("index"), str(d.get("decision", ""))))
+    for key, steps in runs.items():
+        sess, point, attempt = key
+        if key not in attempts:
+            problems.append(f"servo steps of point {point} attempt {attempt} (session {sess}) belong to no "
+                            "recorded attempt")
+        # one attempt may hold several servo runs (a re-measurement after lost tracking): each starts at 0
+        expect = 0
+        for _, _, index, _ in steps:
+            if index == 0:
+                expect = 0
+            if index != expect:
+                problems.append(f"servo steps of point {point} attempt {attempt} (session {sess}): step {index} "
+                                f"where {expect} was expected (a step is missing)")
+                break
+            expect += 1
+    # corrective moves: commands of phase servo, grouped by the commit that journaled them
+    groups: dict = {}
+    for cid, sess, point, attempt, wall in c.execute(
+            "SELECT id, session, point, attempt, sent_wall FROM commands WHERE phase = 'servo' AND state != 'cancelled' "
+            "ORDER BY id"):
+        g = groups.setdefault((sess, point, attempt), [])
+        if not g or g[-1] != wall:
+            g.append(wall)
+    for key, walls in groups.items():
+        decided = [w for _, w, _, dec in runs.get(key, []) if dec.startswith(_MOVE_DECISIONS)]
+        for k, sent in enumerate(walls[1:], start=1):
+            n = sum(1 for w in decided if w <= sent)
+            if n < k:
+                problems.append(f"point {key[1]} attempt {key[2]} (session {key[0]}): servo move {k} was sent with "
+                                f"only {n} corrective decision(s) journaled before it")
+                break
+    return problems
+
+
 def check_journal(path) -> list[str]:
     """The project's consistency check of a journal; returns the problems found (empty: consistent).
 
@@ -519,7 +566,11 @@ def check_journal(path) -> list[str]:
     * every instrument measurement ended, or is marked partial (same exception);
     * a ``done`` point has exactly one complete measurement and ``completed_measurements == 1``;
       no other point has a complete measurement; attempts ≥ 1 for done and failed points;
-    * every event, command and measurement belongs to a recorded session.
+    * every event, command and measurement belongs to a recorded session;
+    * servo steps: the steps of one servo run (session, point, attempt) are numbered 0, 1, 2, …
+      without gaps and belong to an attempt the journal recorded; every corrective servo move that
+      was sent is preceded in the journal by the step whose decision ordered it (the k-th move after
+      the servo's first has at least k ``correct``/``restart`` decisions journaled before it).
     """
     j = Journal.read(path)
     try:
@@ -552,6 +603,7 @@ def check_journal(path) -> list[str]:
                 problems.append(f"point {p['index']} is {p['status']} but has {n} complete measurement(s)")
             if p["status"] in ("done", "failed") and p["attempts"] < 1:
                 problems.append(f"point {p['index']} is {p['status']} after {p['attempts']} attempts")
+        problems += _check_steps(c)
         ids = {s["id"] for s in sessions}
         for table in ("events", "commands", "instrument"):
             bad = [r[0] for r in c.execute(f"SELECT DISTINCT session FROM {table}") if r[0] is not None and r[0] not in ids]

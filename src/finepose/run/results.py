@@ -17,7 +17,7 @@ from ..errors import InputError
 from ..utils import atomic_write
 from .journal import Journal
 
-__all__ = ["run_summary", "export_csv", "export_hdf5", "COLUMNS"]
+__all__ = ["run_summary", "export_csv", "export_hdf5", "COLUMNS", "TEXT_COLUMNS"]
 
 # (column, unit/description) of the per-point table; T_rig_sample is exported as 16 columns in CSV.
 COLUMNS = (
@@ -28,8 +28,8 @@ COLUMNS = (
     ("reason", "why skipped or failed"),
     ("position_error_um", "measurement point vs gauge centre, as the tracker measured it (hold mean)"),
     ("angle_error_deg", "orientation vs planned, as the tracker measured it"),
-    ("position_uncertainty_k2_um", "expanded uncertainty (k=2) of the position, from the tracker covariance"),
-    ("angle_uncertainty_k2_deg", "expanded uncertainty (k=2) of the orientation"),
+    ("position_uncertainty_k2_um", "expanded uncertainty (k=2) of the position, largest axis, full budget"),
+    ("angle_uncertainty_k2_deg", "expanded uncertainty (k=2) of the orientation, largest axis, full budget"),
     ("servo_steps", "correction steps"),
     ("initial_error_um", "error after the initial move, before any correction"),
     ("initial_angle_error_deg", "angle error after the initial move"),
@@ -43,7 +43,20 @@ COLUMNS = (
     ("time_motion_s", "world time moving between points"),
     ("time_servo_s", "world time servoing"),
     ("time_measurement_s", "world time holding while the instrument measured"),
+    ("position_U95_um", "radius around the measured error vector holding the true one with 95 % (3-D), full budget"),
+    ("angle_U95_deg", "the same for the orientation's rotation vector"),
+    ("position_bound95_um", "95 % upper bound on the length of the position error"),
+    ("angle_bound95_deg", "95 % upper bound on the angle error"),
+    *((f"position_k2_{a}_um", f"expanded uncertainty (k=2) of the position error's {a} component (tracker axes)")
+      for a in "xyz"),
+    *((f"angle_k2_{a}_deg", f"expanded uncertainty (k=2) of the rotation vector's {a} component") for a in "xyz"),
+    ("n_markers", "fewest markers used by a hold sample"),
+    ("marker_ids", "reference markers the hold's measurements used (IDs, space-separated)"),
+    ("true_position_in_U95", "twin only: the true error vector (hold mean) within position_U95_um of the measured"),
+    ("true_angle_in_U95", "twin only: the same for the orientation"),
 )
+# columns held as text (CSV and HDF5 strings)
+TEXT_COLUMNS = ("status", "reason", "measurement_id", "measurement_status", "marker_ids")
 
 
 def _state(sessions) -> str:
@@ -59,15 +72,27 @@ def _flat(p: dict) -> dict:
     r = p.get("result") or {}
     out = {"index": p["index"], "status": p["status"], "attempts": p["attempts"],
            "completed_measurements": p["completed_measurements"], "reason": p["reason"]}
+    u = r.get("uncertainty") or {}
     for key, _ in COLUMNS[5:]:
         if key.startswith("time_"):
             out[key] = (r.get("time_s") or {}).get(key[5:-2])
+        elif key.startswith(("position_k2_", "angle_k2_")):
+            kind, axis = key.split("_k2_")
+            v = u.get(f"{kind}_k2_{'um' if kind == 'position' else 'deg'}")
+            out[key] = v["xyz".index(axis[0])] if v else None
+        elif key == "marker_ids":
+            ids = r.get("marker_ids")
+            out[key] = None if ids is None else " ".join(str(int(i)) for i in ids)
         elif key == "path_length_mm":
             pl = r.get("path_length_mm")
             out[key] = float(sum(v for v in pl.values() if v is not None)) if pl else None
         else:
             out[key] = r.get(key)
     out["T_rig_sample_mm"] = r.get("T_rig_sample_mm")
+    out["uncertainty"] = u or None
+    for key in ("true_error_vector_um", "true_angle_vector_deg"):
+        if key in r:
+            out[key] = r[key]
     return out
 
 
@@ -99,6 +124,11 @@ def run_summary(path) -> dict:
             "max_true_position_error_um": stat("true_position_error_um", np.max),
             "max_true_angle_error_deg": stat("true_angle_error_deg", np.max),
             "max_hold_drift_um": stat("hold_drift_um", np.max),
+            "median_position_U95_um": stat("position_U95_um", np.median),
+            "max_position_U95_um": stat("position_U95_um", np.max),
+            # twin only: the share of done points whose true error lies within U95 of the measured one
+            "true_position_in_U95": stat("true_position_in_U95", np.mean),
+            "true_angle_in_U95": stat("true_angle_in_U95", np.mean),
             "world_time_s": max((d.get("world_time_s") or 0.0) for d in done) if done else 0.0,
             "wall_time_s": float(sum((s["ended_wall"] or s["started_wall"]) - s["started_wall"] for s in sessions)),
             "gauge_checks": [{"point": e["point"], "shift_um": e["data"].get("shift_um"),
@@ -149,7 +179,7 @@ def export_hdf5(path, h5_path) -> Path:
             g = f.create_group("points")
             for c, desc in COLUMNS:
                 vals = [p[c] for p in pts]
-                if c in ("status", "reason", "measurement_id", "measurement_status"):
+                if c in TEXT_COLUMNS:
                     d = g.create_dataset(c, data=np.array(["" if v is None else str(v) for v in vals], dtype=object),
                                          dtype=h5py.string_dtype())
                 else:

@@ -81,6 +81,9 @@ class RunConfig:
     locate_tolerance_deg : float
         How far (largest joint difference) the robot may be from the planned tour to be moved
         along it, and the planned joints from the calibrated IK of the planned pose.
+    arm_sigma_um, arm_sigma_deg : float
+        The arm's repeatability after the accepting measurement (σ per axis), in the per-point
+        uncertainty budget; 0 in the twin (the arm holds still), the robot's datasheet on hardware.
     """
 
     count_s: float = 60.0
@@ -98,11 +101,13 @@ class RunConfig:
     recheck_points: int = 10
     recheck_minutes: float = 30.0
     locate_tolerance_deg: float = 2.0
+    arm_sigma_um: float = 0.0
+    arm_sigma_deg: float = 0.0
 
     def __post_init__(self):
         choose("on_lost_tracking policy", self.on_lost_tracking, ("skip", "stop"))
         choose("on_robot_error policy", self.on_robot_error, ("stop", "skip"))
-        for name in ("count_s", "recheck_minutes"):
+        for name in ("count_s", "recheck_minutes", "arm_sigma_um", "arm_sigma_deg"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise InputError(f"RunConfig.{name} must be a non-negative number, got {v!r}")
@@ -155,6 +160,15 @@ class JournaledRobot:
         # servo's backlash approach), and both are journaled in one commit before the first.
         self.approach: float | None = None
         self._queued: list = []  # (command id, joints) journaled as a sequence, not yet sent
+        # A journal failure or a stop request raised inside a move: the servo loop turns any
+        # exception of a move into a status, so the run re-raises it from here (see fatal()).
+        self.fatal: BaseException | None = None
+
+    def raise_fatal(self) -> None:
+        """Re-raise a journal failure or stop request that a caller (the servo loop) swallowed."""
+        exc, self.fatal = self.fatal, None
+        if exc is not None:
+            raise exc
 
     def __getattr__(self, name):
         return getattr(self._robot, name)
@@ -201,6 +215,13 @@ class JournaledRobot:
         return out
 
     def move_joints(self, q):
+        try:
+            return self._move_joints(q)
+        except (JournalError, StopRequested) as exc:
+            self.fatal = exc
+            raise
+
+    def _move_joints(self, q):
         if self._stop is not None and self._stop.is_set():
             self._cancel_queued()
             raise StopRequested("stop requested")
@@ -219,6 +240,13 @@ class JournaledRobot:
         return self._finish(cid, lambda: self._robot.move_joints(q))
 
     def move_pose(self, T_base_flange, *, near=None):
+        try:
+            return self._move_pose(T_base_flange, near=near)
+        except (JournalError, StopRequested) as exc:
+            self.fatal = exc
+            raise
+
+    def _move_pose(self, T_base_flange, *, near=None):
         if self._stop is not None and self._stop.is_set():
             self._cancel_queued()
             raise StopRequested("stop requested")
@@ -393,8 +421,15 @@ class _Run:
             self.j.event("pose", point=point, attempt=attempt, phase=phase, frames=frames, error=str(exc))
             raise
         self.j.event("pose", point=point, attempt=attempt, phase=phase, T_rig_sample_mm=_mm(m.T_rig_sample),
-                     covariance=m.covariance, n_markers=int(m.n_markers), frames=int(m.frames))
+                     covariance=m.covariance, n_markers=int(m.n_markers), marker_ids=self.w_marker_ids(),
+                     frames=int(m.frames), stamps=_stamps(m))
         return m
+
+    def w_marker_ids(self):
+        """The reference markers (IDs: rows of the sample's marker table) the world's last pose
+        measurement used, in any of its frames, or None if the world does not say."""
+        ids = getattr(self.w, "last_marker_ids", None)
+        return None if ids is None else [int(i) for i in ids]
 
     def targets(self, pp):
         """Desired pose in the tracker frame, in the instrument frame, and the measurement point."""
@@ -452,14 +487,16 @@ class _Run:
     def _replay_model(self):
         """Rebuild the servo's learned error models from the journaled servo runs (resume)."""
         X, Y = self.w.T_flange_sample, self.w.T_base_rig
-        for e in self.j.events("servo")[-200:]:
-            d = e["data"]
+        steps = [(e["point"], e["data"], [e["data"]]) for e in self.j.events("servo_step")[-2000:]]
+        if not steps:  # a journal of an earlier version: the steps are inside the servo events
+            steps = [(e["point"], e["data"], e["data"].get("records", [])) for e in self.j.events("servo")[-200:]]
+        for point, d, records in steps:
             try:
-                model = self.model_for(self.plan.point(e["point"]))
+                model = self.model_for(self.plan.point(point))
             except KeyError:
                 continue
             p = np.asarray(d["p_target_sample_mm"], float) * 1e-3
-            for r in d.get("records", []):
+            for r in records:
                 if r.get("measured_mm") is None:
                     continue
                 A = LocalErrorModel.expected_pose(Y, _from_mm(r["command_mm"]), X)
@@ -597,18 +634,30 @@ class _Run:
             # servo into the gauge volume
             self.phase("servo", idx, attempt)
             self.robot.approach = scfg.approach_joint
+            self.robot.fatal = None
+
+            def on_step(rec):
+                # every step and its decision, queued for the commit of the move it decides (or of
+                # the next physical action): on disk before anything acts on it
+                d = _record(rec)
+                d["step_kind"] = d.pop("kind")  # "initial", "correction", "restart", "remeasure"
+                self.j.event("servo_step", point=idx, attempt=attempt, p_target_sample_mm=p_target * 1e3,
+                             marker_ids=self.w_marker_ids() if rec.measured is not None else None, **d)
+
             try:
                 res = servo_to(self.robot, lambda f: self.measure(f, phase="servo", point=idx, attempt=attempt), T_des,
                                T_base_rig=self.w.T_base_rig, T_flange_sample=self.w.T_flange_sample,
-                               p_target_sample=p_target, config=scfg, error_model=self.model_for(pp))
+                               p_target_sample=p_target, config=scfg, error_model=self.model_for(pp),
+                               on_step=on_step)
             finally:
                 self.robot.approach = None
                 self.robot._cancel_queued()
+            self.robot.raise_fatal()  # a journal failure or a stop inside a servo move
             t2 = self.w.now()
             t_split["servo"] += t2 - t1
             self.j.event("servo", point=idx, attempt=attempt, status=res.status, steps=int(res.steps),
                          restarts=int(res.restarts), message=res.message, p_target_sample_mm=p_target * 1e3,
-                         records=[_record(r) for r in res.records])
+                         n_records=len(res.records))
             if res.status != "converged":
                 last_reason = f"servo: {res.status}" + (f" ({res.message})" if res.message else "")
                 if "tracking" in res.status:
@@ -654,7 +703,9 @@ class _Run:
                 samples = [self.measure(cfg.hold_frames, phase="hold_start", point=idx, attempt=attempt)]
             except TrackingError as exc:
                 return f"lost tracking at the start of the hold: {exc}"
-            truth = [self.w.true_errors(T_inst, p_target)] if hasattr(self.w, "true_errors") else []
+            twin = hasattr(self.w, "true_error_vectors")
+            truth = [self.w.true_error_vectors(T_inst, p_target)] if twin else []
+            markers = [self.w_marker_ids()]
             mid = f"p{idx}-a{attempt}-t{trial + 1}-s{self.j.session}"
             e0 = _pose_stats(samples[0].T_rig_sample, samples[0].covariance, T_des, p_target)
             info = {"index": idx, "attempt": attempt, "T_rig_sample_mm": _mm(pp.T_rig_sample),
@@ -673,15 +724,17 @@ class _Run:
                     break
                 try:
                     samples.append(self.measure(cfg.hold_frames, phase="hold", point=idx, attempt=attempt))
+                    markers.append(self.w_marker_ids())
                     if truth:
-                        truth.append(self.w.true_errors(T_inst, p_target))
+                        truth.append(self.w.true_error_vectors(T_inst, p_target))
                 except TrackingError:
                     pass
             r = self.instr.result()
             try:
                 samples.append(self.measure(cfg.hold_frames, phase="hold_end", point=idx, attempt=attempt))
+                markers.append(self.w_marker_ids())
                 if truth:
-                    truth.append(self.w.true_errors(T_inst, p_target))
+                    truth.append(self.w.true_error_vectors(T_inst, p_target))
             except TrackingError as exc:
                 self.j.instrument_ended(mid, "rejected", {"reason": f"lost tracking after the hold: {exc}"})
                 return f"lost tracking after the hold: {exc}"
@@ -710,7 +763,8 @@ class _Run:
                        f"drift, {cfg.tolerance_um:g} um / {cfg.tolerance_deg:g} deg error)")
                 self.j.instrument_ended(mid, "rejected", {"reason": why, **r.data})
                 return why
-            result = self.result(pp, attempt, res, samples, truth, T_des, p_target, drift_um, drift_deg, mid, r, t_split)
+            result = self.result(pp, attempt, res, samples, truth, T_des, p_target, drift_um, drift_deg, mid, r, t_split,
+                                 markers)
             self.j.finish_point(idx, "done", result=result, measurement_id=mid, attempt=attempt)
             self.since_check += 1
             self.maybe_recheck(pp, attempt, T_inst, p_target)
@@ -719,18 +773,43 @@ class _Run:
                             attempt=attempt)
         return None
 
-    def result(self, pp, attempt, res, samples, truth, T_des, p_target, drift_um, drift_deg, mid, r, t_split):
+    def budget(self, samples, T_des, p_target):
+        """The per-point uncertainty budget of a hold (:class:`~finepose.servo.uncertainty.TargetUncertainty`):
+        the world's own (the twin: tracker random and systematic parts, the gauge-volume measurement,
+        the alignment), or, for a world that gives none, the tracker's reported covariance of the
+        hold mean; both with the arm's repeatability after acceptance (:class:`RunConfig`)."""
+        from ..servo.uncertainty import target_budget
+
+        arm = {"arm_sigma_m": self.cfg.arm_sigma_um * 1e-6, "arm_sigma_rad": float(np.radians(self.cfg.arm_sigma_deg))}
+        if hasattr(self.w, "budget"):
+            return self.w.budget(samples, T_des, p_target, **arm)
         T = np.stack([m.T_rig_sample for m in samples])
         T_ach = transform_from(chordal_mean(T[:, :3, :3]), T[:, :3, 3].mean(axis=0))
         C = np.mean([m.covariance for m in samples], axis=0)
-        e_pos, e_ang, s_pos, s_ang = _pose_stats(T_ach, C, T_des, p_target)
+        return target_budget(T_ach, T_des, p_target, random_cov=C, **arm)
+
+    def result(self, pp, attempt, res, samples, truth, T_des, p_target, drift_um, drift_deg, mid, r, t_split,
+               markers=None):
+        T = np.stack([m.T_rig_sample for m in samples])
+        T_ach = transform_from(chordal_mean(T[:, :3, :3]), T[:, :3, 3].mean(axis=0))
+        e_pos, e_ang = _pose_stats(T_ach, np.zeros((6, 6)), T_des, p_target)[:2]
+        b = self.budget(samples, T_des, p_target)
+        u = b.to_dict()
+        s_pos = float(np.sqrt(max(np.linalg.eigvalsh(b.position_covariance)[-1], 0.0)))
+        s_ang = float(np.sqrt(max(np.linalg.eigvalsh(b.angle_covariance)[-1], 0.0)))
         T_plan = invert(self.T_inst_plan) @ invert(self.w.T_trk_inst) @ T_ach
         rec0 = res.records[0] if res.records else None
+        ids = sorted({i for ms in (markers or []) if ms for i in ms}) or None  # every marker the hold used
         out = {
             "index": pp.index, "attempt": attempt,
             "T_rig_sample_mm": _mm(T_plan),
             "position_error_um": e_pos * 1e6, "angle_error_deg": float(np.degrees(e_ang)),
+            # the full budget (docs/run.md, docs/uncertainty.md): largest axis, k = 2
             "position_uncertainty_k2_um": 2 * s_pos * 1e6, "angle_uncertainty_k2_deg": float(np.degrees(2 * s_ang)),
+            "uncertainty": u,
+            "position_U95_um": u["position_U95_um"], "angle_U95_deg": u["angle_U95_deg"],
+            "position_bound95_um": u["position_bound95_um"], "angle_bound95_deg": u["angle_bound95_deg"],
+            "marker_ids": ids,
             "servo_steps": int(res.steps), "servo_restarts": int(res.restarts),
             "initial_error_um": (rec0.error_pos * 1e6) if rec0 is not None else None,
             "initial_angle_error_deg": float(np.degrees(rec0.error_ang)) if rec0 is not None else None,
@@ -740,8 +819,15 @@ class _Run:
             "n_markers": int(min(m.n_markers for m in samples)),
         }
         if truth:
-            out["true_position_error_um"] = max(t[0] for t in truth) * 1e6
-            out["true_angle_error_deg"] = float(np.degrees(max(t[1] for t in truth)))
+            out["true_position_error_um"] = max(float(np.linalg.norm(t[0])) for t in truth) * 1e6
+            out["true_angle_error_deg"] = float(np.degrees(max(float(np.linalg.norm(t[1])) for t in truth)))
+            # the hold mean of the true error vectors (tracker axes), beside the estimate: coverage
+            ev = np.mean([t[0] for t in truth], axis=0)
+            av = np.mean([t[1] for t in truth], axis=0)
+            out["true_error_vector_um"] = ev * 1e6
+            out["true_angle_vector_deg"] = np.degrees(av)
+            out["true_position_in_U95"] = bool(np.linalg.norm(ev - b.position_estimate) <= u["position_U95_um"] * 1e-6)
+            out["true_angle_in_U95"] = bool(np.linalg.norm(av - b.angle_estimate) <= np.radians(u["angle_U95_deg"]))
         return out
 
     REFERENCE_SHARE_DEG = 10.0
@@ -806,6 +892,16 @@ def _densify(arm, q_from, q_to, *, max_step_m: float = 0.1, max_joint: float = f
             break
         n *= 2
     return [a + (b - a) * k / n for k in range(1, n)] + [b]
+
+
+def _stamps(m) -> dict | None:
+    """Frame stamps of a measurement, compactly: per camera the first and last frame id and time."""
+    out = {}
+    for st in getattr(m, "stamps", ()) or ():
+        c = out.setdefault(str(st.camera), [st.frame_id, st.frame_id, st.time_s, st.time_s])
+        c[0], c[1] = min(c[0], st.frame_id), max(c[1], st.frame_id)
+        c[2], c[3] = min(c[2], st.time_s), max(c[3], st.time_s)
+    return out or None
 
 
 def _record(r) -> dict:

@@ -92,6 +92,8 @@ class TwinWorld:
         self.T_trk_inst: np.ndarray | None = None
         self.gauge_inst = np.asarray(self.scene.gauge_volume_rig, dtype=float)
         self._rng = np.random.default_rng([self.seed, 97])
+        self.last_marker_ids: list | None = None  # markers the last measure() used (any frame)
+        self.gauge_measurement: dict | None = None  # the gauge-volume calibration's measurement (budget)
 
     # ------------------------------------------------------------------ physical state
     def load_state(self) -> bool:
@@ -137,9 +139,18 @@ class TwinWorld:
 
     # ------------------------------------------------------------------ measurement
     def measure(self, frames: int):
+        """Measure the pose (``frames`` frames); :attr:`last_marker_ids` says which reference
+        markers the tracker used in them (sorted, the union over the frames)."""
+        used: set = set()
+        tracker = self.scene.tracker
+        self.scene.tracker = _RecordingTracker(tracker, used)
+        self.last_marker_ids = None
         try:
-            return self.scene.measure(frames)
+            m = self.scene.measure(frames)
+            self.last_marker_ids = sorted(used)
+            return m
         finally:
+            self.scene.tracker = tracker
             self.advance(FRAME_TIME_S * max(1, int(frames)))
 
     @property
@@ -159,14 +170,22 @@ class TwinWorld:
         R = s.R_rig_sample_des_true
         T_inst_gauge = transform_from(R, self.gauge_inst - R @ s.p_target_sample)
         self.T_trk_inst = s.T_rig_sample_gauge @ invert(T_inst_gauge)
+        g = s.gauge_measurement
+        self.gauge_measurement = {"T_rig_sample": g.T_rig_sample, "covariance_image": _image_cov(g),
+                                  "calibration_jacobian": g.calibration_jacobian,
+                                  "reference_jacobian": g.reference_jacobian}
         return self.calibration()
 
     def calibration(self) -> dict:
         s = self.scene
+        g = self.gauge_measurement or {}
         return {"T_base_rig_mm": _mm(s.T_base_rig_est), "T_flange_sample_mm": _mm(s.T_flange_sample_est),
                 "T_rig_sample_gauge_mm": _mm(s.T_rig_sample_gauge), "T_trk_inst_mm": _mm(self.T_trk_inst),
                 "home_joints_deg": np.degrees(s.robot.joints()).tolist(),
-                "R_inst_sample_reference": np.asarray(s.R_rig_sample_des_true).tolist()}
+                "R_inst_sample_reference": np.asarray(s.R_rig_sample_des_true).tolist(),
+                # the gauge-volume calibration's measurement, for the per-point uncertainty budget
+                # (SI: m, rad; Jacobians as the tracker returns them)
+                "gauge_measurement": {k: (None if v is None else np.asarray(v, float).tolist()) for k, v in g.items()}}
 
     def restore_calibration(self, d: dict) -> None:
         s = self.scene
@@ -174,6 +193,42 @@ class TwinWorld:
         s.T_flange_sample_est = _from_mm(d["T_flange_sample_mm"])
         s.T_rig_sample_gauge = _from_mm(d["T_rig_sample_gauge_mm"])
         self.T_trk_inst = _from_mm(d["T_trk_inst_mm"])
+        g = d.get("gauge_measurement")
+        self.gauge_measurement = None if not g else {k: (None if v is None else np.asarray(v, float))
+                                                     for k, v in g.items()}
+
+    # ------------------------------------------------------------------ uncertainty budget
+    def budget(self, samples, T_des, p_target_sample, *, arm_sigma_m: float = 0.0, arm_sigma_rad: float = 0.0):
+        """The per-point uncertainty budget (:func:`finepose.servo.uncertainty.target_budget`) of the
+        hold: ``samples`` the hold's pose measurements (their mean is the estimate), ``T_des`` the
+        desired pose (tracker frame). Random parts: the image noise of the hold samples (independent
+        between samples: their mean's covariance is the mean over n) and of the gauge-volume
+        measurement; systematic: the rig calibration and the reference scan, through the difference of
+        their Jacobians between the point and the gauge-volume measurement (what both share cancels);
+        the gauge alignment (``alignment_uncertainty_m``) and the arm after acceptance."""
+        from ..geometry import chordal_mean
+        from ..servo.uncertainty import target_budget
+
+        T = np.stack([m.T_rig_sample for m in samples])
+        T_mean = transform_from(chordal_mean(T[:, :3, :3]) if len(samples) > 1 else T[0, :3, :3], T[:, :3, 3].mean(axis=0))
+        n = len(samples)
+        rand = sum(_image_cov(m) for m in samples) / n ** 2
+
+        def mean_of(name):
+            v = [getattr(m, name, None) for m in samples]
+            return None if any(x is None for x in v) else np.mean(v, axis=0)
+
+        g = self.gauge_measurement or {}
+        s = self.scene
+        return target_budget(
+            T_mean, T_des, p_target_sample, random_cov=rand,
+            systematic_jacobian=mean_of("calibration_jacobian"),
+            gauge_T_meas=g.get("T_rig_sample"), gauge_random_cov=g.get("covariance_image"),
+            gauge_systematic_jacobian=g.get("calibration_jacobian"),
+            calibration_covariance=s.rig_covariance.covariance,
+            gauge_alignment_sigma_m=self.alignment_uncertainty_m, arm_sigma_m=arm_sigma_m, arm_sigma_rad=arm_sigma_rad,
+            reference_jacobian=mean_of("reference_jacobian"), gauge_reference_jacobian=g.get("reference_jacobian"),
+            reference_sigma_m=s.tracker.reference_sigma_m)
 
     def reference(self, T_inst_sample_des, p_target_sample, *, frames: int = 8) -> dict:
         """A reference measurement of the tracker against the gauge volume with the sample at a
@@ -195,14 +250,46 @@ class TwinWorld:
     def true_errors(self, T_inst_sample_des, p_target_sample):
         """True position error (m) of the measurement point against where the plan wants it and
         the true angle error (rad) of the sample's orientation."""
+        e, a = self.true_error_vectors(T_inst_sample_des, p_target_sample)
+        return float(np.linalg.norm(e)), float(np.linalg.norm(a))
+
+    def true_error_vectors(self, T_inst_sample_des, p_target_sample):
+        """The true errors as vectors in the tracker's axes (as the budget's estimate): position
+        error (3,) m of the measurement point and rotation vector (3,) rad of ``R_true R_desᵀ``, turned
+        by the tracker-to-instrument rotation in force."""
+        from ..geometry import rotvec_from_matrix
+
         T = self.scene.true_T_rig_sample()
         p = np.asarray(p_target_sample, dtype=float)
-        e = float(np.linalg.norm(apply(T, p) - apply(T_inst_sample_des, p)))
-        return e, float(rotation_angle_between(T, T_inst_sample_des))
+        e = apply(T, p) - apply(T_inst_sample_des, p)
+        a = rotvec_from_matrix(T[:3, :3] @ np.asarray(T_inst_sample_des, float)[:3, :3].T)
+        R = self.T_trk_inst[:3, :3] if self.T_trk_inst is not None else np.eye(3)
+        return R @ e, R @ a
 
     def describe(self) -> dict:
         return {"kind": "twin", "seed": self.seed, "scene_file": self.config.source, "scene": self.config.data,
                 "alignment_uncertainty_m": self.alignment_uncertainty_m}
+
+
+class _RecordingTracker:
+    """The scene's tracker, noting which reference markers each of its measurements used."""
+
+    def __init__(self, tracker, used: set):
+        self._tracker, self._used = tracker, used
+
+    def __getattr__(self, name):
+        return getattr(self._tracker, name)
+
+    def measure(self, *args, **kwargs):
+        m = self._tracker.measure(*args, **kwargs)
+        self._used.update(int(i) for i in np.asarray(m.marker_ids).ravel())
+        return m
+
+
+def _image_cov(m) -> np.ndarray:
+    """The image-noise part of a measurement's covariance (the whole covariance if it does not say)."""
+    c = getattr(m, "covariance_image", None)
+    return np.asarray(m.covariance if c is None else c, dtype=float)
 
 
 def make_twin_plan(scene, n_points: int = 6, *, rng=None, disabled=(), infeasible=(), waypoint_every: int = 3,

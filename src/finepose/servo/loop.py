@@ -529,6 +529,7 @@ def servo_to(
     config: ServoConfig | None = None,
     error_model: LocalErrorModel | None = None,
     clock: Callable[[], float] | None = None,
+    on_step: Callable[[StepRecord], None] | None = None,
 ) -> ServoResult:
     """Drive the sample to ``T_rig_sample_des`` with camera feedback.
 
@@ -555,6 +556,10 @@ def servo_to(
     clock : callable, optional
         ``clock() -> s`` on the cameras' timestamp clock, read after every move when the robot
         has no ``still_since_s``.
+    on_step : callable, optional
+        ``on_step(record)`` with every :class:`StepRecord` as soon as its decision is made, before
+        the move it decides is sent (a run journals the steps there); an exception it raises ends
+        the call.
 
     Returns
     -------
@@ -601,6 +606,8 @@ def servo_to(
     def stop_record(decision, T=None):
         records.append(StepRecord(len(records), kind, T_cmd if T is None else T, np.asarray(q, dtype=float),
                                   None, None, 0, frames, np.nan, np.nan, np.nan, np.nan, decision))
+        if on_step is not None:
+            on_step(records[-1])
 
     # Freshness state: the robot's "still" time after the current move, every frame used so far.
     moves = 0
@@ -714,6 +721,8 @@ def servo_to(
             decision = decision + fit_note
             records.append(StepRecord(len(records), kind, T_cmd, np.asarray(q, dtype=float), m.T_rig_sample,
                                       m.covariance, m.n_markers, m.frames, e_pos, e_ang, s_pos, s_ang, decision))
+            if on_step is not None:
+                on_step(records[-1])
 
         # ------------------------------------------------------------ fresh?
         why = stale_reason(m)
