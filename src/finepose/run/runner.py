@@ -623,7 +623,7 @@ class _Run:
                     raise SafetyError(f"point {idx}: the planned joints are {np.degrees(dq):.2f} deg from the "
                                       "calibrated inverse kinematics of the planned pose (is the plan for this set-up?)")
             except FineposeError as exc:
-                if isinstance(exc, RunHalted):
+                if isinstance(exc, (RunHalted, JournalError)):
                     raise
                 self.j.event("error", point=idx, attempt=attempt, phase="transition", message=str(exc))
                 if self.robot_policy(idx, f"robot: {exc}"):
