@@ -50,7 +50,7 @@ def watched_run(tmp_path_factory, scene_file, plan_dict):
     mp = pytest.MonkeyPatch()
     mp.setattr(SimulatedRobot, "move_joints", watched)
     try:
-        out, j = start_run(plan, db, scene_path=scene_file, config=RunConfig(count_s=60.0),
+        out, j = start_run(plan, db, scene_path=scene_file, config=RunConfig(count_s=60.0, recheck_points=2),
                            twin_state_path=str(tmp / "twin.json"))
         j.close()
     finally:

@@ -26,7 +26,7 @@ until ``max_attempts`` positioning attempts, then the point fails.
 from __future__ import annotations
 
 import threading
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
@@ -84,6 +84,12 @@ class RunConfig:
     arm_sigma_um, arm_sigma_deg : float
         The arm's repeatability after the accepting measurement (σ per axis), in the per-point
         uncertainty budget; 0 in the twin (the arm holds still), the robot's datasheet on hardware.
+    rig_drift_um_per_h, rig_drift_deg_per_h : float
+        The camera stand's drift rate as far as known beforehand (its stability); the budget's
+        rig-drift term uses the larger of this and the fastest drift the gauge re-checks measured.
+    accept_on_bound95 : bool
+        Uncertainty gate before the count: a point whose 95 % bound on the error (full budget) is
+        beyond the tolerance is servoed again to the tolerance less its U95 (once per point).
     """
 
     count_s: float = 60.0
@@ -103,11 +109,15 @@ class RunConfig:
     locate_tolerance_deg: float = 2.0
     arm_sigma_um: float = 0.0
     arm_sigma_deg: float = 0.0
+    accept_on_bound95: bool = True
+    rig_drift_um_per_h: float = 0.0
+    rig_drift_deg_per_h: float = 0.0
 
     def __post_init__(self):
         choose("on_lost_tracking policy", self.on_lost_tracking, ("skip", "stop"))
         choose("on_robot_error policy", self.on_robot_error, ("stop", "skip"))
-        for name in ("count_s", "recheck_minutes", "arm_sigma_um", "arm_sigma_deg"):
+        for name in ("count_s", "recheck_minutes", "arm_sigma_um", "arm_sigma_deg", "rig_drift_um_per_h",
+                     "rig_drift_deg_per_h"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise InputError(f"RunConfig.{name} must be a non-negative number, got {v!r}")
@@ -450,15 +460,20 @@ class _Run:
             self.w.restore_calibration(cal)
         # gauge-check baselines: the calibration's reference, then the journaled checks (see recheck)
         T0 = self.w.T_trk_inst
-        self.baselines = [{"R": np.asarray(cal["R_inst_sample_reference"], float), "T_ref": T0, "T_at": T0}]
+        done = self.j.events("calibration_done")
+        t_cal = done[-1]["world"] if done and done[-1]["world"] is not None else self.w.now()
+        self.baselines = [{"R": np.asarray(cal["R_inst_sample_reference"], float), "T_ref": T0, "T_at": T0,
+                           "t": t_cal}]
+        self.drift_rates: list = []  # (m/s, rad/s) of the rig drift each re-reference measured
+        self.last_reref_world = t_cal  # when the tracker-to-instrument transform was last corrected
         refs = self.j.events("gauge_check")
         for e in refs:
             d = e["data"]
-            self._use_reference(np.asarray(d["R_inst_sample"], float), _from_mm(d["T_ref_mm"]))
+            self._use_reference(np.asarray(d["R_inst_sample"], float), _from_mm(d["T_ref_mm"]),
+                                e["world"] if e["world"] is not None else t_cal)
         self.last_check_world = refs[-1]["world"] if refs else None
         if self.last_check_world is None:
-            done = self.j.events("calibration_done")
-            self.last_check_world = done[-1]["world"] if done else self.w.now()
+            self.last_check_world = t_cal
         self.since_check = sum(1 for e in self.j.events() if e["kind"] == "point_done"
                                and (not refs or e["seq"] > refs[-1]["seq"]))
         self.tour = _Tour(self.plan, np.radians(cal["home_joints_deg"]))
@@ -603,6 +618,11 @@ class _Run:
         # attempts that ended in a positioning failure (an attempt cut short by a kill or a stop
         # does not count against max_attempts)
         failed = len(self.j.events("attempt_failed", point=idx))
+        # (m, rad): the servo tolerance after the uncertainty gate (hold), also after a resume
+        gates = self.j.events("uncertainty_gate", point=idx)
+        tightened = None if not gates else (gates[-1]["data"]["tolerance_um"] * 1e-6,
+                                            float(np.radians(gates[-1]["data"]["tolerance_deg"])))
+        self._tighten = None
         while True:
             if failed >= cfg.max_attempts:
                 self.j.finish_point(idx, "failed", reason=f"{last_reason or 'not positioned'} "
@@ -612,6 +632,8 @@ class _Run:
             T_des, T_inst, p_target = self.targets(pp)
             t0 = self.w.now()
             scfg = cfg.servo(frames)
+            if tightened is not None:  # the uncertainty gate asked for a tighter servo goal (see hold)
+                scfg = replace(scfg, tolerance_pos=tightened[0], tolerance_ang=tightened[1])
             try:
                 self.move_to_point(pp, attempt, then=lambda q_end: self.servo_first_moves(pp, T_des, p_target, scfg,
                                                                                           q_end))
@@ -679,9 +701,11 @@ class _Run:
                 failed += 1
                 self.j.event("attempt_failed", point=idx, attempt=attempt, reason=last_reason)
                 continue
-            outcome = self.hold(pp, attempt, res, T_des, T_inst, p_target, t_split)
+            outcome = self.hold(pp, attempt, res, T_des, T_inst, p_target, t_split, gate=tightened is None)
             if outcome is None:
                 return
+            if self._tighten is not None:
+                tightened, self._tighten = self._tighten, None
             last_reason = outcome
             failed += 1
             self.j.event("attempt_failed", point=idx, attempt=attempt, reason=last_reason)
@@ -693,9 +717,28 @@ class _Run:
         self.j.finish_point(idx, "skipped", reason=reason)
         return True
 
-    def hold(self, pp, attempt, res, T_des, T_inst, p_target, t_split):
+    def uncertainty_gate(self, sample, T_des, p_target):
+        """Before the count: is the point within the tolerance with 95 % confidence by the full
+        budget (``bound95``), not only by the measured error? Returns None if so (or if the gate is
+        off), else ``(reason, (tolerance m, tolerance rad))``: the servo goal that would make it so,
+        the tolerance less the U95 radius (at least a quarter of the tolerance)."""
+        cfg = self.cfg
+        if not cfg.accept_on_bound95:
+            return None
+        u = self.budget([sample], T_des, p_target).to_dict()
+        tol_um, tol_deg = cfg.tolerance_um, cfg.tolerance_deg
+        if u["position_bound95_um"] <= tol_um and u["angle_bound95_deg"] <= tol_deg:
+            return None
+        new = (max(tol_um - u["position_U95_um"], 0.25 * tol_um), max(tol_deg - u["angle_U95_deg"], 0.25 * tol_deg))
+        why = (f"95 % bound {u['position_bound95_um']:.1f} um / {u['angle_bound95_deg']:.4f} deg beyond the tolerance "
+               f"(measured {np.linalg.norm(u['position_estimate_um']):.1f} um, U95 {u['position_U95_um']:.1f} um): "
+               f"servo again to {new[0]:.1f} um / {new[1]:.4f} deg")
+        return why, (new[0] * 1e-6, float(np.radians(new[1])))
+
+    def hold(self, pp, attempt, res, T_des, T_inst, p_target, t_split, gate=True):
         """Hold while the instrument measures; returns None when the point is finished, or the
-        reason for re-positioning."""
+        reason for re-positioning (with :attr:`_tighten` set when the uncertainty gate asks for a
+        tighter servo goal)."""
         cfg, idx = self.cfg, pp.index
         for trial in range(cfg.instrument_retries + 1):
             t0 = self.w.now()
@@ -703,6 +746,13 @@ class _Run:
                 samples = [self.measure(cfg.hold_frames, phase="hold_start", point=idx, attempt=attempt)]
             except TrackingError as exc:
                 return f"lost tracking at the start of the hold: {exc}"
+            if gate and trial == 0:
+                g = self.uncertainty_gate(samples[0], T_des, p_target)
+                if g is not None:
+                    self.j.event("uncertainty_gate", point=idx, attempt=attempt, reason=g[0],
+                                 tolerance_um=g[1][0] * 1e6, tolerance_deg=float(np.degrees(g[1][1])))
+                    self._tighten = g[1]
+                    return f"uncertainty gate: {g[0]}"
             twin = hasattr(self.w, "true_error_vectors")
             truth = [self.w.true_error_vectors(T_inst, p_target)] if twin else []
             markers = [self.w_marker_ids()]
@@ -780,13 +830,25 @@ class _Run:
         hold mean; both with the arm's repeatability after acceptance (:class:`RunConfig`)."""
         from ..servo.uncertainty import target_budget
 
+        from ..servo.uncertainty import TargetUncertainty
+
         arm = {"arm_sigma_m": self.cfg.arm_sigma_um * 1e-6, "arm_sigma_rad": float(np.radians(self.cfg.arm_sigma_deg))}
         if hasattr(self.w, "budget"):
-            return self.w.budget(samples, T_des, p_target, **arm)
-        T = np.stack([m.T_rig_sample for m in samples])
-        T_ach = transform_from(chordal_mean(T[:, :3, :3]), T[:, :3, 3].mean(axis=0))
-        C = np.mean([m.covariance for m in samples], axis=0)
-        return target_budget(T_ach, T_des, p_target, random_cov=C, **arm)
+            b = self.w.budget(samples, T_des, p_target, **arm)
+        else:
+            T = np.stack([m.T_rig_sample for m in samples])
+            T_ach = transform_from(chordal_mean(T[:, :3, :3]), T[:, :3, 3].mean(axis=0))
+            C = np.mean([m.covariance for m in samples], axis=0)
+            b = target_budget(T_ach, T_des, p_target, random_cov=C, **arm)
+        # the rig's drift since the transform was last corrected, at the fastest rate measured so
+        # far (or the configured one), in an unknown direction: σ per axis = rate · Δt / √3
+        rate_m = max([self.cfg.rig_drift_um_per_h * 1e-6 / 3600.0] + [r[0] for r in self.drift_rates])
+        rate_rad = max([np.radians(self.cfg.rig_drift_deg_per_h) / 3600.0] + [r[1] for r in self.drift_rates])
+        dt = max(self.w.now() - self.last_reref_world, 0.0)
+        Sp = (rate_m * dt) ** 2 / 3.0 * np.eye(3)
+        Sa = (rate_rad * dt) ** 2 / 3.0 * np.eye(3)
+        return TargetUncertainty(b.position_estimate, b.position_covariance + Sp, b.angle_estimate,
+                                 b.angle_covariance + Sa, {**b.parts, "position/rig_drift": Sp, "angle/rig_drift": Sa})
 
     def result(self, pp, attempt, res, samples, truth, T_des, p_target, drift_um, drift_deg, mid, r, t_split,
                markers=None):
@@ -832,7 +894,7 @@ class _Run:
 
     REFERENCE_SHARE_DEG = 10.0
 
-    def _use_reference(self, R, T_ref) -> dict:
+    def _use_reference(self, R, T_ref, t=None) -> dict:
         """Fold a reference measurement into the tracker-to-instrument transform.
 
         The tracker's systematic error depends on how the sample is turned (which markers, seen how),
@@ -840,7 +902,10 @@ class _Run:
         taken at another. A reference is therefore compared with the last one taken within
         :attr:`REFERENCE_SHARE_DEG` of the same orientation (the calibration's, at first): their
         difference is the drift since then, applied to the transform in force at that time. A
-        reference at a new orientation becomes that orientation's baseline and changes nothing."""
+        reference at a new orientation becomes that orientation's baseline and changes nothing.
+        A re-reference also measures the rig's drift rate (its shift over the time since the
+        reference it is compared with), for the drift term of the per-point budget."""
+        t = self.w.now() if t is None else float(t)
         best, best_a = None, np.radians(self.REFERENCE_SHARE_DEG)
         for b in self.baselines:
             a = float(rotation_angle_between(R, b["R"]))
@@ -848,13 +913,18 @@ class _Run:
                 best, best_a = b, a
         old = self.w.T_trk_inst
         if best is None:
-            self.baselines.append({"R": R, "T_ref": T_ref, "T_at": old})
+            self.baselines.append({"R": R, "T_ref": T_ref, "T_at": old, "t": t})
             return {"action": "baseline", "shift_um": None, "shift_deg": None}
         D = T_ref @ invert(best["T_ref"])  # the drift since that reference
         new = D @ best["T_at"]
-        best.update(T_ref=T_ref, T_at=new)
-        self.w.T_trk_inst = new
         g = self.w.gauge_inst
+        dt = t - best["t"]
+        if dt > 0:
+            self.drift_rates.append((float(np.linalg.norm(apply(D, g) - g)) / dt,
+                                     float(rotation_angle_between(D, np.eye(4))) / dt))
+        best.update(T_ref=T_ref, T_at=new, t=t)
+        self.w.T_trk_inst = new
+        self.last_reref_world = t
         return {"action": "re-referenced",
                 "shift_um": float(np.linalg.norm(apply(new, g) - apply(old, g))) * 1e6,
                 "shift_deg": float(np.degrees(rotation_angle_between(new, old)))}

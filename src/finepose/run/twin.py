@@ -228,7 +228,8 @@ class TwinWorld:
             calibration_covariance=s.rig_covariance.covariance,
             gauge_alignment_sigma_m=self.alignment_uncertainty_m, arm_sigma_m=arm_sigma_m, arm_sigma_rad=arm_sigma_rad,
             reference_jacobian=mean_of("reference_jacobian"), gauge_reference_jacobian=g.get("reference_jacobian"),
-            reference_sigma_m=s.tracker.reference_sigma_m)
+            reference_sigma_m=s.tracker.reference_sigma_m,
+            gauge_p_target_sample=s.p_target_sample)  # the calibration's point at the gauge centre
 
     def reference(self, T_inst_sample_des, p_target_sample, *, frames: int = 8) -> dict:
         """A reference measurement of the tracker against the gauge volume with the sample at a

@@ -190,6 +190,7 @@ def target_budget(
     reference_jacobian=None,
     gauge_reference_jacobian=None,
     reference_sigma_m: float = 0.0,
+    gauge_p_target_sample=None,
 ) -> TargetUncertainty:
     """Covariance of the achieved error at a target defined against the gauge volume.
 
@@ -228,6 +229,9 @@ def target_budget(
         ``∂δ/∂p`` of the two measurements with respect to the reference markers.
     reference_sigma_m : float
         σ per axis of each reference marker (scan error).
+    gauge_p_target_sample : (3,) float, optional
+        The sample point the gauge-volume measurement put at the gauge centre, if not
+        ``p_target_sample`` (a run's points are other points of the sample than the calibration's).
     """
     from ..geometry import rotvec_from_matrix
 
@@ -235,7 +239,8 @@ def target_budget(
     T_des = np.asarray(T_des, dtype=float)
     p = np.asarray(p_target_sample, dtype=float).reshape(3)
     Jt = _point_jacobian(T_meas, p)
-    Jg = _point_jacobian(T_meas if gauge_T_meas is None else np.asarray(gauge_T_meas, float), p)
+    pg = p if gauge_p_target_sample is None else np.asarray(gauge_p_target_sample, dtype=float).reshape(3)
+    Jg = _point_jacobian(T_meas if gauge_T_meas is None else np.asarray(gauge_T_meas, float), pg)
     e_pos = T_meas[:3, :3] @ p + T_meas[:3, 3] - (T_des[:3, :3] @ p + T_des[:3, 3])
     e_ang = rotvec_from_matrix(T_meas[:3, :3] @ T_des[:3, :3].T)
     parts = {}
