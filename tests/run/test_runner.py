@@ -62,7 +62,8 @@ def test_run_measures_every_point_within_tolerance_and_rechecks_the_drifting_rig
             # the truth of the twin, worst sample during the 10-minute hold
             assert r["true_position_error_um"] <= 50.0 and r["true_angle_error_deg"] <= 0.05
             assert r["position_error_um"] <= 50.0 and r["hold_drift_um"] <= 25.0
-            assert 0 < r["position_uncertainty_k2_um"] < 20.0
+            # the full budget, with the rig-drift term (up to 60 um/h x 20 min here)
+            assert 0 < r["position_uncertainty_k2_um"] < 60.0
     assert check_journal(tmp_path / "run.db") == []
     j = Journal.read(tmp_path / "run.db")
     checks = j.events("gauge_check")
@@ -78,6 +79,19 @@ def test_run_measures_every_point_within_tolerance_and_rechecks_the_drifting_rig
         assert expected > 10.0
         assert c["data"]["shift_um"] == pytest.approx(expected, abs=6.0)
         prev = c["world"]
+    # the budget's rig-drift term: the drift rate the re-references measured, over the time since
+    # the last one (none before the first check: nothing was known of the stand then)
+    for p in pts:
+        if p["status"] != "done":
+            continue
+        r = p["result"]
+        before = [c["world"] for c in checks if c["world"] <= r["world_time_s"]]
+        drift = r["uncertainty"]["budget_sigma_um"]["rig_drift"]
+        if not before:
+            assert drift == 0.0
+        else:
+            expected = DRIFT_UM_PER_H * (r["world_time_s"] - before[-1]) / 3600.0
+            assert drift == pytest.approx(expected, rel=0.5)
 
 
 def test_without_gauge_checks_the_rig_drift_escapes_the_tracker(tmp_path, plan_file):

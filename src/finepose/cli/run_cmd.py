@@ -41,6 +41,8 @@ def add_parser(sub) -> None:
     p.add_argument("--max-attempts", type=int, default=None, help="positioning attempts per point (3)")
     p.add_argument("--recheck-points", type=int, default=None, help="gauge-volume re-check every N points (10; 0 off)")
     p.add_argument("--recheck-minutes", type=float, default=None, help="... or every M minutes (30; 0 off)")
+    p.add_argument("--no-uncertainty-gate", action="store_true", help="accept a point on its measured error alone, "
+                   "not on the 95 %% bound of its full uncertainty budget (docs/run.md)")
     p.add_argument("--no-report", action="store_true", help="do not write the HTML report")
     p.add_argument("--json", action="store_true", help="print the run summary as JSON (as `runs show --json`)")
     p.set_defaults(func=_run)
@@ -120,6 +122,8 @@ def _config(args, base=None):
         v = getattr(args, flag)
         if v is not None:
             d[key] = v
+    if getattr(args, "no_uncertainty_gate", False):
+        d["accept_on_bound95"] = False
     return RunConfig.from_dict(d)
 
 
@@ -213,12 +217,12 @@ def _print_table(s) -> None:
     c = r["counts"]
     print(f"run {r['run_id']}  {r['state']}  {r['points']} points: {c['done']} done, {c['skipped']} skipped, "
           f"{c['failed']} failed, {c['pending']} pending ({100 * r['progress']:.0f} %), {r['sessions']} session(s)")
-    print(f"{'point':>5} {'status':<8} {'att':>3} {'meas':>4} {'err um':>7} {'U95 um':>6} {'ang deg':>8} "
-          f"{'true um':>7} {'true deg':>8} {'steps':>5} {'drift um':>8}  reason")
+    print(f"{'point':>5} {'status':<8} {'att':>3} {'meas':>4} {'err um':>7} {'U95 um':>6} {'b95 um':>6} "
+          f"{'ang deg':>8} {'true um':>7} {'true deg':>8} {'steps':>5} {'drift um':>8}  reason")
     for p in s["points"]:
         print(f"{p['index']:>5} {p['status']:<8} {p['attempts']:>3} {p['completed_measurements']:>4} "
-              f"{_fmt(p['position_error_um'], '7.1f')} {_fmt(p['position_uncertainty_k2_um'], '6.1f')} "
-              f"{_fmt(p['angle_error_deg'], '8.4f')} {_fmt(p['true_position_error_um'], '7.1f')} "
+              f"{_fmt(p['position_error_um'], '7.1f')} {_fmt(p['position_U95_um'], '6.1f')} "
+              f"{_fmt(p['position_bound95_um'], '6.1f')} {_fmt(p['angle_error_deg'], '8.4f')} {_fmt(p['true_position_error_um'], '7.1f')} "
               f"{_fmt(p['true_angle_error_deg'], '8.4f')} {_fmt(p['servo_steps'], '5d')} "
               f"{_fmt(p['hold_drift_um'], '8.1f')}  {p['reason'] or ''}")
     if r["gauge_checks"]:
@@ -228,6 +232,13 @@ def _print_table(s) -> None:
     print(f"world time {r['world_time_s'] / 60:.1f} min, wall time {r['wall_time_s']:.1f} s; "
           f"max error {_fmt(r['max_position_error_um'], '.1f')} um measured, "
           f"{_fmt(r['max_true_position_error_um'], '.1f')} um true")
+    if r.get("median_position_U95_um") is not None:
+        line = (f"U95 (full budget) {r['median_position_U95_um']:.1f} um median, {r['max_position_U95_um']:.1f} um "
+                "largest")
+        if r.get("true_position_in_U95") is not None:
+            line += (f"; true error within U95: {100 * r['true_position_in_U95']:.1f} % (position), "
+                     f"{100 * r['true_angle_in_U95']:.1f} % (angle)")
+        print(line)
 
 
 def _show(args) -> int:

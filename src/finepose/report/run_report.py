@@ -108,7 +108,7 @@ def write_run_report(summary: dict, directory):
 
     rows = "".join(
         f"<tr><td>{p['index']}</td><td>{e(p['status'])}</td><td>{p['attempts']}</td><td>{p['completed_measurements']}</td>"
-        f"<td>{f(p['position_error_um'], '.1f')}</td><td>{f(p['position_uncertainty_k2_um'], '.1f')}</td>"
+        f"<td>{f(p['position_error_um'], '.1f')}</td><td>{f(p['position_U95_um'], '.1f')}</td>"
         f"<td>{f(p['angle_error_deg'], '.4f')}</td><td>{f(p['true_position_error_um'], '.1f')}</td>"
         f"<td>{f(p['true_angle_error_deg'], '.4f')}</td><td>{f(p['servo_steps'], 'd')}</td>"
         f"<td>{f(p['initial_error_um'], '.1f')}</td><td>{f(p['hold_drift_um'], '.1f')}</td>"
@@ -130,8 +130,10 @@ td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}</style></head><b
 {r['commands']} robot commands ({r['interrupted_commands']} interrupted), {r['partial_measurements']} partial
 instrument measurement(s).</p>
 <p>Errors are those of the measurement point against the gauge volume as the tracker measured them
-(mean of the hold samples); their uncertainty (k = 2) propagates the pose covariance the tracker reports.
-In the twin the true errors (worst during the hold) are shown beside them.</p>
+(mean of the hold samples); U95 is the radius around the measured error vector that holds the true one
+with 95 % by the full budget (tracker random and systematic parts, the gauge-volume measurement, the
+rig's drift since the last re-reference, the arm after acceptance; docs/run.md); the error bars are
+k = 2 along the largest axis. In the twin the true errors (worst during the hold) are shown beside them.</p>
 <h2>Time split (world time)</h2><p>motion {tot['time_motion_s'] / 60:.1f} min, servo {tot['time_servo_s'] / 60:.1f} min,
 measurement {tot['time_measurement_s'] / 60:.1f} min; wall time {r['wall_time_s']:.1f} s.</p>
 <h2>Gauge-volume checks</h2><ul>{checks or '<li>none</li>'}</ul>
