@@ -139,9 +139,10 @@ def test_markers_used_and_frame_stamps_are_journaled_and_exported(watched_run, t
 
 
 def test_the_per_point_budget_holds_the_true_error(watched_run):
-    """The full budget against the twin's truth, and against an independent recomputation: the
-    per-component k=2 is twice the root of the diagonal of the budget's covariance, which is the sum
-    of its parts; U95 lies between the largest-axis 2.80 σ of a 1-D... and the 3-D isotropic values."""
+    """The full budget against the twin's truth, and its internal arithmetic: the per-component k=2
+    are twice the roots of the diagonal of the covariance whose trace is the sum of the parts' traces;
+    U95 lies between the 95 % radius of the largest axis alone (1.96 σ) and that of three such axes
+    (2.796 σ)."""
     from finepose.run.results import run_summary
 
     _, db, _ = watched_run

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry import apply, invert, matrix_from_rotvec, rotation_angle_between, transform_from
+from ..geometry import apply, invert, matrix_from_rotvec, transform_from
 
 __all__ = ["TwinWorld", "make_twin_plan", "RUN_TWIN_DRIFT", "FRAME_TIME_S", "twin_scene_config"]
 
