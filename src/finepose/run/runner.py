@@ -828,9 +828,7 @@ class _Run:
         the world's own (the twin: tracker random and systematic parts, the gauge-volume measurement,
         the alignment), or, for a world that gives none, the tracker's reported covariance of the
         hold mean; both with the arm's repeatability after acceptance (:class:`RunConfig`)."""
-        from ..servo.uncertainty import target_budget
-
-        from ..servo.uncertainty import TargetUncertainty
+        from ..servo.uncertainty import TargetUncertainty, target_budget
 
         arm = {"arm_sigma_m": self.cfg.arm_sigma_um * 1e-6, "arm_sigma_rad": float(np.radians(self.cfg.arm_sigma_deg))}
         if hasattr(self.w, "budget"):
