@@ -239,3 +239,17 @@ def test_journal_unwritable_mid_run_stops_before_the_next_motion(tmp_path, twin_
     j.close()
     assert out.state == "completed" and pts == {0: "done", 1: "done", 2: "done", 3: "skipped"}
     assert check_journal(db) == []
+
+
+def test_the_gate_shortcut_never_passes_a_point_the_exact_bound_would_not():
+    """The uncertainty gate passes a point without the exact 95 % bound when |ê| + 2.7955 σ_max is
+    within the tolerance; that must be an upper bound of ``bound95`` for any covariance."""
+    from finepose.servo.uncertainty import bound95
+
+    rng = np.random.default_rng(7)
+    for _ in range(30):
+        A = rng.normal(size=(3, 3)) * rng.uniform(0.1, 3.0, size=3)
+        S = A @ A.T
+        e = rng.normal(size=3) * rng.uniform(0.0, 5.0)
+        quick = np.linalg.norm(e) + 2.7955 * np.sqrt(np.linalg.eigvalsh(S)[-1])
+        assert bound95(e, S) <= quick * (1 + 1e-6)

@@ -725,8 +725,15 @@ class _Run:
         cfg = self.cfg
         if not cfg.accept_on_bound95:
             return None
-        u = self.budget([sample], T_des, p_target).to_dict()
+        b = self.budget([sample], T_des, p_target)
         tol_um, tol_deg = cfg.tolerance_um, cfg.tolerance_deg
+        # bound95 <= |estimate| + U95 <= |estimate| + 2.7955 σ_max (the 95 % radius of three axes as
+        # large as the largest): most points pass on that without the (slower) exact radii
+        quick = [np.linalg.norm(e) + 2.7955 * np.sqrt(max(np.linalg.eigvalsh(S)[-1], 0.0))
+                 for e, S in ((b.position_estimate, b.position_covariance), (b.angle_estimate, b.angle_covariance))]
+        if quick[0] * 1e6 <= tol_um and np.degrees(quick[1]) <= tol_deg:
+            return None
+        u = b.to_dict()
         if u["position_bound95_um"] <= tol_um and u["angle_bound95_deg"] <= tol_deg:
             return None
         new = (max(tol_um - u["position_U95_um"], 0.25 * tol_um), max(tol_deg - u["angle_U95_deg"], 0.25 * tol_deg))
