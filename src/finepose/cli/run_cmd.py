@@ -165,6 +165,8 @@ def _run(args) -> int:
                 changes = {k: getattr(args, k) for k in ("on_lost_tracking", "on_robot_error", "instrument_retries",
                                                          "max_attempts", "recheck_points", "recheck_minutes")
                            if getattr(args, k) is not None}
+                if args.no_uncertainty_gate:
+                    changes["accept_on_bound95"] = False
                 outcome, journal = resume_run(journal_path, stop=intr.stop, progress=progress, argv=argv,
                                               changes=changes)
             else:
