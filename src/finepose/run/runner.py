@@ -16,8 +16,11 @@ For each runnable point of the plan, in plan order:
 4. **record** the outcome and the per-point result.
 
 Every robot command is journaled before it is sent (through :class:`JournaledRobot`), every pose
-measurement, servo run, instrument start/stop, gauge check, outcome and error is appended as it
-happens. Policies (:class:`RunConfig`): lost tracking → re-measure with more frames, then skip
+measurement (with the markers it used and its frame stamps), servo step and decision (through
+``servo_to``'s ``on_step``, committed with the move it decides), instrument start/stop, gauge check,
+outcome and error is appended as it happens. Each done point carries its full uncertainty budget
+(:meth:`_Run.budget`); a point whose 95 % bound is beyond the tolerance is servoed again before its
+count (the uncertainty gate). Policies (:class:`RunConfig`): lost tracking → re-measure with more frames, then skip
 (default) or stop; robot refusal or error → stop (default) or skip; instrument failure → retry
 ``instrument_retries`` times, then the point fails; a servo that does not converge is retried
 until ``max_attempts`` positioning attempts, then the point fails.
