@@ -16,8 +16,11 @@ For each runnable point of the plan, in plan order:
 4. **record** the outcome and the per-point result.
 
 Every robot command is journaled before it is sent (through :class:`JournaledRobot`), every pose
-measurement, servo run, instrument start/stop, gauge check, outcome and error is appended as it
-happens. Policies (:class:`RunConfig`): lost tracking → re-measure with more frames, then skip
+measurement (with the markers it used and its frame stamps), servo step and decision (through
+``servo_to``'s ``on_step``, committed with the move it decides), instrument start/stop, gauge check,
+outcome and error is appended as it happens. Each done point carries its full uncertainty budget
+(:meth:`_Run.budget`); a point whose 95 % bound is beyond the tolerance is servoed again before its
+count (the uncertainty gate). Policies (:class:`RunConfig`): lost tracking → re-measure with more frames, then skip
 (default) or stop; robot refusal or error → stop (default) or skip; instrument failure → retry
 ``instrument_retries`` times, then the point fails; a servo that does not converge is retried
 until ``max_attempts`` positioning attempts, then the point fails.
@@ -26,7 +29,7 @@ until ``max_attempts`` positioning attempts, then the point fails.
 from __future__ import annotations
 
 import threading
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
@@ -81,6 +84,15 @@ class RunConfig:
     locate_tolerance_deg : float
         How far (largest joint difference) the robot may be from the planned tour to be moved
         along it, and the planned joints from the calibrated IK of the planned pose.
+    arm_sigma_um, arm_sigma_deg : float
+        The arm's repeatability after the accepting measurement (σ per axis), in the per-point
+        uncertainty budget; 0 in the twin (the arm holds still), the robot's datasheet on hardware.
+    rig_drift_um_per_h, rig_drift_deg_per_h : float
+        The camera stand's drift rate as far as known beforehand (its stability); the budget's
+        rig-drift term uses the larger of this and the fastest drift the gauge re-checks measured.
+    accept_on_bound95 : bool
+        Uncertainty gate before the count: a point whose 95 % bound on the error (full budget) is
+        beyond the tolerance is servoed again to the tolerance less its U95 (once per point).
     """
 
     count_s: float = 60.0
@@ -98,11 +110,17 @@ class RunConfig:
     recheck_points: int = 10
     recheck_minutes: float = 30.0
     locate_tolerance_deg: float = 2.0
+    arm_sigma_um: float = 0.0
+    arm_sigma_deg: float = 0.0
+    accept_on_bound95: bool = True
+    rig_drift_um_per_h: float = 0.0
+    rig_drift_deg_per_h: float = 0.0
 
     def __post_init__(self):
         choose("on_lost_tracking policy", self.on_lost_tracking, ("skip", "stop"))
         choose("on_robot_error policy", self.on_robot_error, ("stop", "skip"))
-        for name in ("count_s", "recheck_minutes"):
+        for name in ("count_s", "recheck_minutes", "arm_sigma_um", "arm_sigma_deg", "rig_drift_um_per_h",
+                     "rig_drift_deg_per_h"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise InputError(f"RunConfig.{name} must be a non-negative number, got {v!r}")
@@ -155,6 +173,15 @@ class JournaledRobot:
         # servo's backlash approach), and both are journaled in one commit before the first.
         self.approach: float | None = None
         self._queued: list = []  # (command id, joints) journaled as a sequence, not yet sent
+        # A journal failure or a stop request raised inside a move: the servo loop turns any
+        # exception of a move into a status, so the run re-raises it from here (see fatal()).
+        self.fatal: BaseException | None = None
+
+    def raise_fatal(self) -> None:
+        """Re-raise a journal failure or stop request that a caller (the servo loop) swallowed."""
+        exc, self.fatal = self.fatal, None
+        if exc is not None:
+            raise exc
 
     def __getattr__(self, name):
         return getattr(self._robot, name)
@@ -201,6 +228,13 @@ class JournaledRobot:
         return out
 
     def move_joints(self, q):
+        try:
+            return self._move_joints(q)
+        except (JournalError, StopRequested) as exc:
+            self.fatal = exc
+            raise
+
+    def _move_joints(self, q):
         if self._stop is not None and self._stop.is_set():
             self._cancel_queued()
             raise StopRequested("stop requested")
@@ -219,6 +253,13 @@ class JournaledRobot:
         return self._finish(cid, lambda: self._robot.move_joints(q))
 
     def move_pose(self, T_base_flange, *, near=None):
+        try:
+            return self._move_pose(T_base_flange, near=near)
+        except (JournalError, StopRequested) as exc:
+            self.fatal = exc
+            raise
+
+    def _move_pose(self, T_base_flange, *, near=None):
         if self._stop is not None and self._stop.is_set():
             self._cancel_queued()
             raise StopRequested("stop requested")
@@ -393,8 +434,15 @@ class _Run:
             self.j.event("pose", point=point, attempt=attempt, phase=phase, frames=frames, error=str(exc))
             raise
         self.j.event("pose", point=point, attempt=attempt, phase=phase, T_rig_sample_mm=_mm(m.T_rig_sample),
-                     covariance=m.covariance, n_markers=int(m.n_markers), frames=int(m.frames))
+                     covariance=m.covariance, n_markers=int(m.n_markers), marker_ids=self.w_marker_ids(),
+                     frames=int(m.frames), stamps=_stamps(m))
         return m
+
+    def w_marker_ids(self):
+        """The reference markers (IDs: rows of the sample's marker table) the world's last pose
+        measurement used, in any of its frames, or None if the world does not say."""
+        ids = getattr(self.w, "last_marker_ids", None)
+        return None if ids is None else [int(i) for i in ids]
 
     def targets(self, pp):
         """Desired pose in the tracker frame, in the instrument frame, and the measurement point."""
@@ -415,15 +463,20 @@ class _Run:
             self.w.restore_calibration(cal)
         # gauge-check baselines: the calibration's reference, then the journaled checks (see recheck)
         T0 = self.w.T_trk_inst
-        self.baselines = [{"R": np.asarray(cal["R_inst_sample_reference"], float), "T_ref": T0, "T_at": T0}]
+        done = self.j.events("calibration_done")
+        t_cal = done[-1]["world"] if done and done[-1]["world"] is not None else self.w.now()
+        self.baselines = [{"R": np.asarray(cal["R_inst_sample_reference"], float), "T_ref": T0, "T_at": T0,
+                           "t": t_cal}]
+        self.drift_rates: list = []  # (m/s, rad/s) of the rig drift each re-reference measured
+        self.last_reref_world = t_cal  # when the tracker-to-instrument transform was last corrected
         refs = self.j.events("gauge_check")
         for e in refs:
             d = e["data"]
-            self._use_reference(np.asarray(d["R_inst_sample"], float), _from_mm(d["T_ref_mm"]))
+            self._use_reference(np.asarray(d["R_inst_sample"], float), _from_mm(d["T_ref_mm"]),
+                                e["world"] if e["world"] is not None else t_cal)
         self.last_check_world = refs[-1]["world"] if refs else None
         if self.last_check_world is None:
-            done = self.j.events("calibration_done")
-            self.last_check_world = done[-1]["world"] if done else self.w.now()
+            self.last_check_world = t_cal
         self.since_check = sum(1 for e in self.j.events() if e["kind"] == "point_done"
                                and (not refs or e["seq"] > refs[-1]["seq"]))
         self.tour = _Tour(self.plan, np.radians(cal["home_joints_deg"]))
@@ -452,14 +505,16 @@ class _Run:
     def _replay_model(self):
         """Rebuild the servo's learned error models from the journaled servo runs (resume)."""
         X, Y = self.w.T_flange_sample, self.w.T_base_rig
-        for e in self.j.events("servo")[-200:]:
-            d = e["data"]
+        steps = [(e["point"], e["data"], [e["data"]]) for e in self.j.events("servo_step")[-2000:]]
+        if not steps:  # a journal of an earlier version: the steps are inside the servo events
+            steps = [(e["point"], e["data"], e["data"].get("records", [])) for e in self.j.events("servo")[-200:]]
+        for point, d, records in steps:
             try:
-                model = self.model_for(self.plan.point(e["point"]))
+                model = self.model_for(self.plan.point(point))
             except KeyError:
                 continue
             p = np.asarray(d["p_target_sample_mm"], float) * 1e-3
-            for r in d.get("records", []):
+            for r in records:
                 if r.get("measured_mm") is None:
                     continue
                 A = LocalErrorModel.expected_pose(Y, _from_mm(r["command_mm"]), X)
@@ -566,6 +621,11 @@ class _Run:
         # attempts that ended in a positioning failure (an attempt cut short by a kill or a stop
         # does not count against max_attempts)
         failed = len(self.j.events("attempt_failed", point=idx))
+        # (m, rad): the servo tolerance after the uncertainty gate (hold), also after a resume
+        gates = self.j.events("uncertainty_gate", point=idx)
+        tightened = None if not gates else (gates[-1]["data"]["tolerance_um"] * 1e-6,
+                                            float(np.radians(gates[-1]["data"]["tolerance_deg"])))
+        self._tighten = None
         while True:
             if failed >= cfg.max_attempts:
                 self.j.finish_point(idx, "failed", reason=f"{last_reason or 'not positioned'} "
@@ -575,6 +635,8 @@ class _Run:
             T_des, T_inst, p_target = self.targets(pp)
             t0 = self.w.now()
             scfg = cfg.servo(frames)
+            if tightened is not None:  # the uncertainty gate asked for a tighter servo goal (see hold)
+                scfg = replace(scfg, tolerance_pos=tightened[0], tolerance_ang=tightened[1])
             try:
                 self.move_to_point(pp, attempt, then=lambda q_end: self.servo_first_moves(pp, T_des, p_target, scfg,
                                                                                           q_end))
@@ -586,7 +648,7 @@ class _Run:
                     raise SafetyError(f"point {idx}: the planned joints are {np.degrees(dq):.2f} deg from the "
                                       "calibrated inverse kinematics of the planned pose (is the plan for this set-up?)")
             except FineposeError as exc:
-                if isinstance(exc, RunHalted):
+                if isinstance(exc, (RunHalted, JournalError)):
                     raise
                 self.j.event("error", point=idx, attempt=attempt, phase="transition", message=str(exc))
                 if self.robot_policy(idx, f"robot: {exc}"):
@@ -597,18 +659,30 @@ class _Run:
             # servo into the gauge volume
             self.phase("servo", idx, attempt)
             self.robot.approach = scfg.approach_joint
+            self.robot.fatal = None
+
+            def on_step(rec):
+                # every step and its decision, queued for the commit of the move it decides (or of
+                # the next physical action): on disk before anything acts on it
+                d = _record(rec)
+                d["step_kind"] = d.pop("kind")  # "initial", "correction", "restart", "remeasure"
+                self.j.event("servo_step", point=idx, attempt=attempt, p_target_sample_mm=p_target * 1e3,
+                             marker_ids=self.w_marker_ids() if rec.measured is not None else None, **d)
+
             try:
                 res = servo_to(self.robot, lambda f: self.measure(f, phase="servo", point=idx, attempt=attempt), T_des,
                                T_base_rig=self.w.T_base_rig, T_flange_sample=self.w.T_flange_sample,
-                               p_target_sample=p_target, config=scfg, error_model=self.model_for(pp))
+                               p_target_sample=p_target, config=scfg, error_model=self.model_for(pp),
+                               on_step=on_step)
             finally:
                 self.robot.approach = None
                 self.robot._cancel_queued()
+            self.robot.raise_fatal()  # a journal failure or a stop inside a servo move
             t2 = self.w.now()
             t_split["servo"] += t2 - t1
             self.j.event("servo", point=idx, attempt=attempt, status=res.status, steps=int(res.steps),
                          restarts=int(res.restarts), message=res.message, p_target_sample_mm=p_target * 1e3,
-                         records=[_record(r) for r in res.records])
+                         n_records=len(res.records))
             if res.status != "converged":
                 last_reason = f"servo: {res.status}" + (f" ({res.message})" if res.message else "")
                 if "tracking" in res.status:
@@ -630,9 +704,11 @@ class _Run:
                 failed += 1
                 self.j.event("attempt_failed", point=idx, attempt=attempt, reason=last_reason)
                 continue
-            outcome = self.hold(pp, attempt, res, T_des, T_inst, p_target, t_split)
+            outcome = self.hold(pp, attempt, res, T_des, T_inst, p_target, t_split, gate=tightened is None)
             if outcome is None:
                 return
+            if self._tighten is not None:
+                tightened, self._tighten = self._tighten, None
             last_reason = outcome
             failed += 1
             self.j.event("attempt_failed", point=idx, attempt=attempt, reason=last_reason)
@@ -644,9 +720,35 @@ class _Run:
         self.j.finish_point(idx, "skipped", reason=reason)
         return True
 
-    def hold(self, pp, attempt, res, T_des, T_inst, p_target, t_split):
+    def uncertainty_gate(self, sample, T_des, p_target):
+        """Before the count: is the point within the tolerance with 95 % confidence by the full
+        budget (``bound95``), not only by the measured error? Returns None if so (or if the gate is
+        off), else ``(reason, (tolerance m, tolerance rad))``: the servo goal that would make it so,
+        the tolerance less the U95 radius (at least a quarter of the tolerance)."""
+        cfg = self.cfg
+        if not cfg.accept_on_bound95:
+            return None
+        b = self.budget([sample], T_des, p_target)
+        tol_um, tol_deg = cfg.tolerance_um, cfg.tolerance_deg
+        # bound95 <= |estimate| + U95 <= |estimate| + 2.7955 σ_max (the 95 % radius of three axes as
+        # large as the largest): most points pass on that without the (slower) exact radii
+        quick = [np.linalg.norm(e) + 2.7955 * np.sqrt(max(np.linalg.eigvalsh(S)[-1], 0.0))
+                 for e, S in ((b.position_estimate, b.position_covariance), (b.angle_estimate, b.angle_covariance))]
+        if quick[0] * 1e6 <= tol_um and np.degrees(quick[1]) <= tol_deg:
+            return None
+        u = b.to_dict()
+        if u["position_bound95_um"] <= tol_um and u["angle_bound95_deg"] <= tol_deg:
+            return None
+        new = (max(tol_um - u["position_U95_um"], 0.25 * tol_um), max(tol_deg - u["angle_U95_deg"], 0.25 * tol_deg))
+        why = (f"95 % bound {u['position_bound95_um']:.1f} um / {u['angle_bound95_deg']:.4f} deg beyond the tolerance "
+               f"(measured {np.linalg.norm(u['position_estimate_um']):.1f} um, U95 {u['position_U95_um']:.1f} um): "
+               f"servo again to {new[0]:.1f} um / {new[1]:.4f} deg")
+        return why, (new[0] * 1e-6, float(np.radians(new[1])))
+
+    def hold(self, pp, attempt, res, T_des, T_inst, p_target, t_split, gate=True):
         """Hold while the instrument measures; returns None when the point is finished, or the
-        reason for re-positioning."""
+        reason for re-positioning (with :attr:`_tighten` set when the uncertainty gate asks for a
+        tighter servo goal)."""
         cfg, idx = self.cfg, pp.index
         for trial in range(cfg.instrument_retries + 1):
             t0 = self.w.now()
@@ -654,7 +756,16 @@ class _Run:
                 samples = [self.measure(cfg.hold_frames, phase="hold_start", point=idx, attempt=attempt)]
             except TrackingError as exc:
                 return f"lost tracking at the start of the hold: {exc}"
-            truth = [self.w.true_errors(T_inst, p_target)] if hasattr(self.w, "true_errors") else []
+            if gate and trial == 0:
+                g = self.uncertainty_gate(samples[0], T_des, p_target)
+                if g is not None:
+                    self.j.event("uncertainty_gate", point=idx, attempt=attempt, reason=g[0],
+                                 tolerance_um=g[1][0] * 1e6, tolerance_deg=float(np.degrees(g[1][1])))
+                    self._tighten = g[1]
+                    return f"uncertainty gate: {g[0]}"
+            twin = hasattr(self.w, "true_error_vectors")
+            truth = [self.w.true_error_vectors(T_inst, p_target)] if twin else []
+            markers = [self.w_marker_ids()]
             mid = f"p{idx}-a{attempt}-t{trial + 1}-s{self.j.session}"
             e0 = _pose_stats(samples[0].T_rig_sample, samples[0].covariance, T_des, p_target)
             info = {"index": idx, "attempt": attempt, "T_rig_sample_mm": _mm(pp.T_rig_sample),
@@ -673,15 +784,17 @@ class _Run:
                     break
                 try:
                     samples.append(self.measure(cfg.hold_frames, phase="hold", point=idx, attempt=attempt))
+                    markers.append(self.w_marker_ids())
                     if truth:
-                        truth.append(self.w.true_errors(T_inst, p_target))
+                        truth.append(self.w.true_error_vectors(T_inst, p_target))
                 except TrackingError:
                     pass
             r = self.instr.result()
             try:
                 samples.append(self.measure(cfg.hold_frames, phase="hold_end", point=idx, attempt=attempt))
+                markers.append(self.w_marker_ids())
                 if truth:
-                    truth.append(self.w.true_errors(T_inst, p_target))
+                    truth.append(self.w.true_error_vectors(T_inst, p_target))
             except TrackingError as exc:
                 self.j.instrument_ended(mid, "rejected", {"reason": f"lost tracking after the hold: {exc}"})
                 return f"lost tracking after the hold: {exc}"
@@ -710,7 +823,8 @@ class _Run:
                        f"drift, {cfg.tolerance_um:g} um / {cfg.tolerance_deg:g} deg error)")
                 self.j.instrument_ended(mid, "rejected", {"reason": why, **r.data})
                 return why
-            result = self.result(pp, attempt, res, samples, truth, T_des, p_target, drift_um, drift_deg, mid, r, t_split)
+            result = self.result(pp, attempt, res, samples, truth, T_des, p_target, drift_um, drift_deg, mid, r, t_split,
+                                 markers)
             self.j.finish_point(idx, "done", result=result, measurement_id=mid, attempt=attempt)
             self.since_check += 1
             self.maybe_recheck(pp, attempt, T_inst, p_target)
@@ -719,18 +833,53 @@ class _Run:
                             attempt=attempt)
         return None
 
-    def result(self, pp, attempt, res, samples, truth, T_des, p_target, drift_um, drift_deg, mid, r, t_split):
+    def budget(self, samples, T_des, p_target):
+        """The per-point uncertainty budget of a hold (:class:`~finepose.servo.uncertainty.TargetUncertainty`):
+        the world's own (the twin: tracker random and systematic parts, the gauge-volume measurement,
+        the alignment), or, for a world that gives none, the tracker's reported covariance of the
+        hold mean; both with the arm's repeatability after acceptance (:class:`RunConfig`)."""
+        from ..servo.uncertainty import TargetUncertainty, target_budget
+
+        arm = {"arm_sigma_m": self.cfg.arm_sigma_um * 1e-6, "arm_sigma_rad": float(np.radians(self.cfg.arm_sigma_deg))}
+        if hasattr(self.w, "budget"):
+            b = self.w.budget(samples, T_des, p_target, **arm)
+        else:
+            T = np.stack([m.T_rig_sample for m in samples])
+            T_ach = transform_from(chordal_mean(T[:, :3, :3]), T[:, :3, 3].mean(axis=0))
+            C = np.mean([m.covariance for m in samples], axis=0)
+            b = target_budget(T_ach, T_des, p_target, random_cov=C, **arm)
+        # the rig's drift since the transform was last corrected, at the fastest rate measured so
+        # far (or the configured one), in an unknown direction: σ per axis = rate · Δt / √3
+        rate_m = max([self.cfg.rig_drift_um_per_h * 1e-6 / 3600.0] + [r[0] for r in self.drift_rates])
+        rate_rad = max([np.radians(self.cfg.rig_drift_deg_per_h) / 3600.0] + [r[1] for r in self.drift_rates])
+        dt = max(self.w.now() - self.last_reref_world, 0.0)
+        Sp = (rate_m * dt) ** 2 / 3.0 * np.eye(3)
+        Sa = (rate_rad * dt) ** 2 / 3.0 * np.eye(3)
+        return TargetUncertainty(b.position_estimate, b.position_covariance + Sp, b.angle_estimate,
+                                 b.angle_covariance + Sa, {**b.parts, "position/rig_drift": Sp, "angle/rig_drift": Sa})
+
+    def result(self, pp, attempt, res, samples, truth, T_des, p_target, drift_um, drift_deg, mid, r, t_split,
+               markers=None):
         T = np.stack([m.T_rig_sample for m in samples])
         T_ach = transform_from(chordal_mean(T[:, :3, :3]), T[:, :3, 3].mean(axis=0))
-        C = np.mean([m.covariance for m in samples], axis=0)
-        e_pos, e_ang, s_pos, s_ang = _pose_stats(T_ach, C, T_des, p_target)
+        e_pos, e_ang = _pose_stats(T_ach, np.zeros((6, 6)), T_des, p_target)[:2]
+        b = self.budget(samples, T_des, p_target)
+        u = b.to_dict()
+        s_pos = float(np.sqrt(max(np.linalg.eigvalsh(b.position_covariance)[-1], 0.0)))
+        s_ang = float(np.sqrt(max(np.linalg.eigvalsh(b.angle_covariance)[-1], 0.0)))
         T_plan = invert(self.T_inst_plan) @ invert(self.w.T_trk_inst) @ T_ach
         rec0 = res.records[0] if res.records else None
+        ids = sorted({i for ms in (markers or []) if ms for i in ms}) or None  # every marker the hold used
         out = {
             "index": pp.index, "attempt": attempt,
             "T_rig_sample_mm": _mm(T_plan),
             "position_error_um": e_pos * 1e6, "angle_error_deg": float(np.degrees(e_ang)),
+            # the full budget (docs/run.md, docs/uncertainty.md): largest axis, k = 2
             "position_uncertainty_k2_um": 2 * s_pos * 1e6, "angle_uncertainty_k2_deg": float(np.degrees(2 * s_ang)),
+            "uncertainty": u,
+            "position_U95_um": u["position_U95_um"], "angle_U95_deg": u["angle_U95_deg"],
+            "position_bound95_um": u["position_bound95_um"], "angle_bound95_deg": u["angle_bound95_deg"],
+            "marker_ids": ids,
             "servo_steps": int(res.steps), "servo_restarts": int(res.restarts),
             "initial_error_um": (rec0.error_pos * 1e6) if rec0 is not None else None,
             "initial_angle_error_deg": float(np.degrees(rec0.error_ang)) if rec0 is not None else None,
@@ -740,13 +889,20 @@ class _Run:
             "n_markers": int(min(m.n_markers for m in samples)),
         }
         if truth:
-            out["true_position_error_um"] = max(t[0] for t in truth) * 1e6
-            out["true_angle_error_deg"] = float(np.degrees(max(t[1] for t in truth)))
+            out["true_position_error_um"] = max(float(np.linalg.norm(t[0])) for t in truth) * 1e6
+            out["true_angle_error_deg"] = float(np.degrees(max(float(np.linalg.norm(t[1])) for t in truth)))
+            # the hold mean of the true error vectors (tracker axes), beside the estimate: coverage
+            ev = np.mean([t[0] for t in truth], axis=0)
+            av = np.mean([t[1] for t in truth], axis=0)
+            out["true_error_vector_um"] = ev * 1e6
+            out["true_angle_vector_deg"] = np.degrees(av)
+            out["true_position_in_U95"] = bool(np.linalg.norm(ev - b.position_estimate) <= u["position_U95_um"] * 1e-6)
+            out["true_angle_in_U95"] = bool(np.linalg.norm(av - b.angle_estimate) <= np.radians(u["angle_U95_deg"]))
         return out
 
     REFERENCE_SHARE_DEG = 10.0
 
-    def _use_reference(self, R, T_ref) -> dict:
+    def _use_reference(self, R, T_ref, t=None) -> dict:
         """Fold a reference measurement into the tracker-to-instrument transform.
 
         The tracker's systematic error depends on how the sample is turned (which markers, seen how),
@@ -754,7 +910,10 @@ class _Run:
         taken at another. A reference is therefore compared with the last one taken within
         :attr:`REFERENCE_SHARE_DEG` of the same orientation (the calibration's, at first): their
         difference is the drift since then, applied to the transform in force at that time. A
-        reference at a new orientation becomes that orientation's baseline and changes nothing."""
+        reference at a new orientation becomes that orientation's baseline and changes nothing.
+        A re-reference also measures the rig's drift rate (its shift over the time since the
+        reference it is compared with), for the drift term of the per-point budget."""
+        t = self.w.now() if t is None else float(t)
         best, best_a = None, np.radians(self.REFERENCE_SHARE_DEG)
         for b in self.baselines:
             a = float(rotation_angle_between(R, b["R"]))
@@ -762,13 +921,18 @@ class _Run:
                 best, best_a = b, a
         old = self.w.T_trk_inst
         if best is None:
-            self.baselines.append({"R": R, "T_ref": T_ref, "T_at": old})
+            self.baselines.append({"R": R, "T_ref": T_ref, "T_at": old, "t": t})
             return {"action": "baseline", "shift_um": None, "shift_deg": None}
         D = T_ref @ invert(best["T_ref"])  # the drift since that reference
         new = D @ best["T_at"]
-        best.update(T_ref=T_ref, T_at=new)
-        self.w.T_trk_inst = new
         g = self.w.gauge_inst
+        dt = t - best["t"]
+        if dt > 0:
+            self.drift_rates.append((float(np.linalg.norm(apply(D, g) - g)) / dt,
+                                     float(rotation_angle_between(D, np.eye(4))) / dt))
+        best.update(T_ref=T_ref, T_at=new, t=t)
+        self.w.T_trk_inst = new
+        self.last_reref_world = t
         return {"action": "re-referenced",
                 "shift_um": float(np.linalg.norm(apply(new, g) - apply(old, g))) * 1e6,
                 "shift_deg": float(np.degrees(rotation_angle_between(new, old)))}
@@ -806,6 +970,16 @@ def _densify(arm, q_from, q_to, *, max_step_m: float = 0.1, max_joint: float = f
             break
         n *= 2
     return [a + (b - a) * k / n for k in range(1, n)] + [b]
+
+
+def _stamps(m) -> dict | None:
+    """Frame stamps of a measurement, compactly: per camera the first and last frame id and time."""
+    out = {}
+    for st in getattr(m, "stamps", ()) or ():
+        c = out.setdefault(str(st.camera), [st.frame_id, st.frame_id, st.time_s, st.time_s])
+        c[0], c[1] = min(c[0], st.frame_id), max(c[1], st.frame_id)
+        c[2], c[3] = min(c[2], st.time_s), max(c[3], st.time_s)
+    return out or None
 
 
 def _record(r) -> dict:
