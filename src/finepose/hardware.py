@@ -12,7 +12,7 @@ use ``hw.robot`` as the :class:`~finepose.robot.Robot` and ``hw.measure`` as the
     scene = "stress-spec.toml"         # twin scene: sample, instrument, twin devices (default: shipped)
     seed = 0                           # twin world seed
     sample = "markers.csv"             # reference markers (finepose.sample.load_markers; default: the scene's scan)
-    instrument = "instrument.toml"     # passed on to plan/run
+    instrument = "stress-spec"         # finepose plan --hardware: a preset name or an instrument.json
 
     [robot]
     backend = "simple_message"         # "twin" (default) or "simple_message" (Stäubli VAL3 driver)
@@ -60,8 +60,8 @@ import numpy as np
 
 from .errors import FileFormatError, InputError
 
-__all__ = ["Hardware", "HardwareConfig", "MirroredRobot", "load_hardware_config", "open_hardware",
-           "validate_address"]
+__all__ = ["Hardware", "HardwareConfig", "MirroredRobot", "PlanHardware", "attach_run_hardware", "describe_hardware",
+           "load_hardware_config", "open_hardware", "plan_hardware", "validate_address"]
 
 ROBOT_BACKENDS = ("twin", "simple_message")
 CAMERA_BACKENDS = ("twin", "genicam", "folder")
@@ -412,3 +412,112 @@ def open_hardware(config: HardwareConfig, *, scene=None, mirror_twin: bool = Fal
         tracker = Tracker(rig, t.P_sample, normals=t.normals, tolerance=t.tolerance,
                           reference_sigma_m=t.reference_sigma_m)
     return Hardware(robot, cams, rig, tracker, config, scene, session)
+
+
+# ---------------------------------------------------------------------------------------- plan and run
+def _file_or_data(hardware) -> HardwareConfig:
+    if isinstance(hardware, HardwareConfig):
+        return hardware
+    if isinstance(hardware, dict):  # as journaled by describe_hardware
+        return load_hardware_config(hardware.get("file") or None, data=hardware["data"])
+    return load_hardware_config(hardware)
+
+
+def describe_hardware(path) -> dict:
+    """A hardware file as a run journals it (``{"file", "data"}``): validated now, reopened on resume."""
+    cfg = load_hardware_config(path)
+    data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    return {"file": str(Path(cfg.source).resolve()), "data": data}
+
+
+@dataclass(frozen=True)
+class PlanHardware:
+    """What ``finepose plan --hardware FILE`` takes from the file: the twin scene (the robot's base,
+    the sample mount, the CAD cell), the instrument, and the arm and rig of the real set-up."""
+
+    scene: str | None
+    instrument: str
+    setup: object  # finepose.planning.PlanSetup
+
+
+def plan_hardware(path, *, scene=None, instrument=None) -> PlanHardware:
+    """The planning inputs of a hardware file (``finepose plan --hardware``).
+
+    ``[hardware] scene`` gives the scene (base frame, sample mount, start joints) and
+    ``[hardware] instrument`` the instrument (a preset name or an instrument.json, relative to the
+    file); ``scene``/``instrument`` (the command line's ``--scene``/``--instrument``) may not
+    contradict them. The arm is ``[robot] arm`` when the robot is a device; the cameras whose
+    sightlines are checked are the rig calibration file's for genicam/folder cameras, else the scene's.
+    """
+    from .planning import PlanSetup
+
+    cfg = _file_or_data(path)
+    hw_scene = cfg.path(cfg.hardware["scene"])
+    if hw_scene is not None and not hw_scene.is_file():
+        raise FileFormatError(f"hardware file {cfg.source}: [hardware] scene {hw_scene}: no such file")
+    if scene is not None and hw_scene is not None and Path(scene).resolve() != hw_scene.resolve():
+        raise InputError(f"--scene {scene} contradicts the hardware file's scene {hw_scene}; give one of them")
+    scene_path = str(hw_scene) if hw_scene is not None else (None if scene is None else str(scene))
+    inst = cfg.hardware["instrument"]
+    if inst:
+        from .instrument.model import instrument_preset_names
+
+        inst = inst if inst in instrument_preset_names() else str(cfg.path(inst))
+        if instrument not in (None, "stress-spec", inst):
+            raise InputError(f"--instrument {instrument} contradicts the hardware file's instrument {inst}; "
+                             "give one of them")
+    else:
+        inst = instrument or "stress-spec"
+    setup = PlanSetup.from_scene(scene_path)
+    changes = {}
+    if cfg.robot["backend"] != "twin":
+        from .robot import load_arm
+
+        spec = cfg.robot["arm"]
+        changes["arm"] = load_arm(str(cfg.path(spec)) if spec.endswith(".toml") else spec)
+    if cfg.cameras["backend"] in ("genicam", "folder"):
+        from .camera.rig import CameraRig
+
+        rig = CameraRig.load(cfg.path(cfg.cameras["rig_calibration"]))
+        names = [c["name"] for c in cfg.cameras["camera"]]
+        missing = [n for n in names if n not in rig.names]
+        if missing:
+            raise FileFormatError(f"hardware file {cfg.source}: cameras {missing} are not in the rig calibration "
+                                  f"(rig cameras: {', '.join(rig.names)})")
+        changes["rig"] = CameraRig([rig[n] for n in names], name=rig.name)
+    if changes:
+        from dataclasses import replace
+
+        setup = replace(setup, **changes)
+    return PlanHardware(scene_path, inst, setup)
+
+
+def attach_run_hardware(world, hardware) -> Hardware:
+    """Put a hardware file's devices into a run's twin world (``finepose run --hardware``).
+
+    The robot's moves go to the device and the twin's arm follows the joints it reports
+    (:class:`MirroredRobot`), so the twin still measures (cameras ``twin``) and scores every point.
+    When the device reports joints away from the twin's (a resumed run after a fault stopped the
+    arm mid-move), the twin is first moved to them. Returns the opened :class:`Hardware`; the
+    world's ``close()`` releases it.
+    """
+    cfg = _file_or_data(hardware)
+    if cfg.cameras["backend"] != "twin":
+        raise InputError(f"hardware file {cfg.source}: finepose run scores every point with the twin, so "
+                         "cameras.backend must be 'twin' (check real cameras with 'finepose hw check')")
+    if cfg.cameras["camera"]:
+        raise InputError(f"hardware file {cfg.source}: finepose run measures with the twin's simulated "
+                         "detections; drop the [[cameras.camera]] tables")
+    twin = world.scene.robot
+    hw = open_hardware(cfg, scene=world.scene, mirror_twin=True)
+    if isinstance(hw.robot, MirroredRobot):
+        try:
+            q_dev = np.asarray(hw.robot.device.joints(), dtype=float)
+            if float(np.max(np.abs(q_dev - twin.joints()))) > 1e-6:  # more than the wire's float32 rounding
+                twin.move_joints(q_dev)
+        except BaseException:
+            hw.close()
+            raise
+    world.scene.robot = hw.robot
+    world.hardware = hw
+    return hw

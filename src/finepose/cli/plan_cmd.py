@@ -34,6 +34,8 @@ def add_parser(sub) -> None:
     p.add_argument("--scene", default=None, metavar="TOML",
                    help="twin scene file giving the robot, its base, the sample mount and the cameras "
                         "(default: the shipped stress-spec.toml)")
+    p.add_argument("--hardware", default=None, metavar="FILE",
+                   help="hardware.toml: plan for its scene, instrument, arm and rig calibration (docs/hardware.md)")
     p.add_argument("--order", choices=("keep", "shortest"), default="keep",
                    help="keep the file order (default) or a short joint-space tour")
     p.add_argument("--clearance-mm", type=float, default=5.0, help="collision clearance (default 5 mm)")
@@ -99,7 +101,12 @@ def _plan(args) -> int:
         if args.instrument != "stress-spec":
             raise InputError("--two-theta applies to --instrument stress-spec only")
         kw["two_theta_deg"] = args.two_theta
-    inst = load_instrument(args.instrument, **kw)
+    hw = None
+    if args.hardware is not None:
+        from ..hardware import plan_hardware
+
+        hw = plan_hardware(args.hardware, scene=args.scene, instrument=args.instrument)
+    inst = load_instrument(hw.instrument if hw else args.instrument, **kw)
     solid = load_sample_mesh(args.sample, units=args.sample_units)
     markers = load_markers(args.markers) if not args.markers.lower().endswith(".fiducial") else None
     if markers is None:
@@ -116,7 +123,7 @@ def _plan(args) -> int:
         notes.append(f"{far.size} marker(s) more than 2 mm from the sample surface (worst {d_mark.max() * 1e3:.1f} mm): "
                      "check that markers and mesh share the sample frame")
     task = PlanTask(solid, markers, pts, inst, notes=notes)
-    setup = PlanSetup.from_scene(args.scene)
+    setup = hw.setup if hw else PlanSetup.from_scene(args.scene)
     cfg = PlanConfig(free_angle_step_deg=args.free_angle_step, clearance_mm=args.clearance_mm,
                      transitions=not args.no_transitions,
                      visibility=VisibilityConfig(min_markers=args.min_markers, max_tre_um=args.max_tre_um))

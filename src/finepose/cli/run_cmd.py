@@ -33,6 +33,8 @@ def add_parser(sub) -> None:
                    "camera-stand drift, docs/run.md)")
     p.add_argument("--hook", metavar="CMD", help="instrument: run this shell command per point (point data in "
                    "FINEPOSE_* environment variables; exit status 0 = measured)")
+    p.add_argument("--hardware", metavar="FILE", help="hardware.toml: send the robot's moves to its device (the twin "
+                   "follows the reported joints, measures and scores; a resumed run reopens it; docs/hardware.md)")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated world (default 0)")
     p.add_argument("--count-s", type=float, default=None, help="instrument measurement time per point, s (60)")
     p.add_argument("--on-lost-tracking", choices=("skip", "stop"), default=None, help="policy (default skip)")
@@ -135,8 +137,9 @@ def _run(args) -> int:
     if args.resume:
         if args.plan or args.journal:
             raise InputError("--resume RUN.db continues a run: give no PLAN.json and no --journal")
-        if args.scene or args.hook:
-            raise InputError("--resume uses the scene and instrument recorded in the journal; drop --scene/--hook")
+        if args.scene or args.hook or args.hardware:
+            raise InputError("--resume uses the scene, instrument and hardware recorded in the journal; "
+                             "drop --scene/--hook/--hardware")
         if args.count_s is not None:
             raise InputError("--resume keeps the run's measurement time; drop --count-s")
         journal_path = args.resume
@@ -166,7 +169,7 @@ def _run(args) -> int:
             else:
                 outcome, journal = start_run(args.plan, journal_path, scene_path=args.scene, seed=args.seed,
                                              hook=args.hook, config=_config(args), stop=intr.stop,
-                                             progress=progress, argv=argv)
+                                             progress=progress, argv=argv, hardware=args.hardware)
             journal.close()
         except KeyboardInterrupt:
             progress.close()

@@ -84,6 +84,7 @@ class LogEntry:
 
 @dataclass
 class _Move:
+    number: int  # motion commands received up to and including this one
     seq: int
     q_from: np.ndarray
     q_to: np.ndarray
@@ -98,6 +99,7 @@ class _Fault:
     seconds: float = 2.0
     channel: str = "state"
     code: int = 1
+    on_move: int = 0  # act only from the on_move-th motion command on (0: the next move)
     armed: bool = True
     params: dict = field(default_factory=dict)
 
@@ -161,7 +163,7 @@ class ControllerSimulator:
         self._state_ready_at = 0.0
         self._running = False
         self._move: _Move | None = None
-        self._queue: list[tuple[int, np.ndarray, float]] = []
+        self._queue: list[tuple[int, int, np.ndarray, float]] = []
         self._q = np.asarray(robot.joints(), dtype=float)
         self._estop = False
         self._in_error = 0
@@ -170,6 +172,7 @@ class ControllerSimulator:
         self._mute_until = 0.0
         self._push_now = False
         self._jseq = 0
+        self._n_cmds = 0  # motion commands received (sequence >= 0)
         self._send_lock = threading.Lock()  # one writer at a time on the state socket
         self.motion_port = self.state_port = 0
 
@@ -222,16 +225,26 @@ class ControllerSimulator:
             self.stop()
 
     # ------------------------------------------------------------------ faults and inspection
-    def inject(self, kind: str, *, at: float = 0.5, seconds: float = 2.0, channel: str = "state", code: int = 1) -> None:
-        """Arm a fault for the next move (see the module docstring)."""
+    def inject(self, kind: str, *, at: float = 0.5, seconds: float = 2.0, channel: str = "state", code: int = 1,
+               on_move: int = 0) -> None:
+        """Arm a fault for the next move (see the module docstring); with ``on_move`` = N > 0, for the
+        first move from the N-th motion command received since the simulator started (1-based; see
+        :attr:`n_motion_commands`), so a test can place it in the middle of a run."""
         if kind not in FAULTS:
             raise InputError(f"Unknown fault {kind!r}. Choose from: " + ", ".join(repr(f) for f in FAULTS))
         if channel not in ("state", "motion"):
             raise InputError(f"Unknown channel {channel!r}. Choose from: 'state', 'motion'")
         if not 0 <= at <= 1:
             raise InputError(f"at: expected a fraction of the move in [0, 1], got {at}")
+        if isinstance(on_move, bool) or not isinstance(on_move, (int, np.integer)) or on_move < 0:
+            raise InputError(f"on_move: expected a motion command number >= 0, got {on_move!r}")
         with self._cv:
-            self._faults.append(_Fault(kind, float(at), float(seconds), channel, int(code)))
+            self._faults.append(_Fault(kind, float(at), float(seconds), channel, int(code), int(on_move)))
+
+    @property
+    def n_motion_commands(self) -> int:
+        """Motion commands (JOINT_TRAJ_PT with a sequence >= 0) received since the simulator started."""
+        return self._n_cmds
 
     def clear_faults(self) -> None:
         """Disarm every fault and clear the E-stop and error state (the operator's reset)."""
@@ -271,9 +284,12 @@ class ControllerSimulator:
     def _log(self, **kw) -> None:
         self.log.append(LogEntry(t=time.monotonic(), **kw))
 
+    def _due(self, f: _Fault, number: int) -> bool:
+        return f.armed and number >= f.on_move
+
     def _take_fault(self, kind: str, channel: str | None = None):
         for f in self._faults:
-            if f.kind == kind and f.armed and (channel is None or f.channel == channel):
+            if f.kind == kind and self._due(f, self._n_cmds) and (channel is None or f.channel == channel):
                 return f
         return None
 
@@ -297,9 +313,9 @@ class ControllerSimulator:
     def _begin_next(self, now: float) -> None:
         if self._move is not None or not self._queue:
             return
-        seq, q_to, vel = self._queue.pop(0)
+        number, seq, q_to, vel = self._queue.pop(0)
         q_from = self._q.copy()
-        self._move = _Move(seq, q_from, q_to, now, now + self.duration_s(q_from, q_to, vel))
+        self._move = _Move(number, seq, q_from, q_to, now, now + self.duration_s(q_from, q_to, vel))
 
     def _finish(self, q: np.ndarray, note: str) -> None:
         """The arm comes to rest at ``q`` (target or where it was stopped)."""
@@ -372,7 +388,7 @@ class ControllerSimulator:
         return encode_joint_position(self._jseq, self._joints_at(now)) + encode_status(self._status())
 
     def _next_fault_time(self, m: _Move) -> float:
-        ts = [f.at * (m.t_end - m.t_start) for f in self._faults if f.armed]
+        ts = [f.at * (m.t_end - m.t_start) for f in self._faults if self._due(f, m.number)]
         return min(ts) if ts else np.inf
 
     def _apply_faults(self, now: float) -> None:
@@ -381,7 +397,7 @@ class ControllerSimulator:
             return
         frac = (now - m.t_start) / max(m.t_end - m.t_start, 1e-12)
         for f in self._faults:
-            if not f.armed or frac < f.at or f.kind in ("ignore_stop", "out_of_order") or \
+            if not self._due(f, m.number) or frac < f.at or f.kind in ("ignore_stop", "out_of_order") or \
                     (f.kind in ("garbage", "truncated") and f.channel == "motion"):
                 continue
             f.armed = False
@@ -489,6 +505,8 @@ class ControllerSimulator:
         ok = True
         with self._cv:
             now = time.monotonic()
+            if seq >= 0:
+                self._n_cmds += 1
             if seq == SEQ_STOP:
                 if self._take_fault("ignore_stop") is None:
                     self._halt(now, "stop requested")
@@ -498,11 +516,11 @@ class ControllerSimulator:
                 lim = self.robot.arm.limits
                 ok = bool(np.all(np.isfinite(q)) and np.all(q >= lim[:, 0]) and np.all(q <= lim[:, 1]) and vel > 0)
                 if ok:
-                    self._queue.append((seq, q, min(vel, 1.0)))
+                    self._queue.append((self._n_cmds, seq, q, min(vel, 1.0)))
                     self._begin_next(now)
             instant = None
             m = self._move
-            if m is not None and m.t_end <= now and not any(f.armed for f in self._faults):
+            if m is not None and m.t_end <= now and not any(self._due(f, m.number) for f in self._faults):
                 # a zero-duration move (time_scale 0) ends here, and its state goes out at once
                 self._finish(m.q_to, f"seq {m.seq} reached")
                 self._begin_next(now)

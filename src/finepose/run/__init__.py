@@ -97,13 +97,25 @@ def _world(desc: dict, journal_path, *, load_state: bool, state_path=None):
         w.load_state()
     else:
         w.save_state()
+    if desc.get("hardware"):  # finepose run --hardware: the device robot, the twin following it (finepose.hardware)
+        from ..hardware import attach_run_hardware
+
+        attach_run_hardware(w, desc["hardware"])
     return w
+
+
+def _release(world) -> None:
+    hw = getattr(world, "hardware", None)
+    if hw is not None:
+        hw.close()
 
 
 def start_run(plan, journal_path, *, scene_path=None, seed: int = 0, hook: str | None = None,
               config: RunConfig | None = None, twin_instrument: dict | None = None, calibration_overrides=None,
-              stop=None, progress=None, argv=None, twin_state_path=None) -> tuple[RunOutcome, Journal]:
+              stop=None, progress=None, argv=None, twin_state_path=None, hardware=None) -> tuple[RunOutcome, Journal]:
     """Start a run of ``plan`` (a path or a :class:`Plan`) in the twin; journal at ``journal_path``.
+
+    ``hardware``: a hardware.toml whose robot takes the moves (the twin follows it; docs/hardware.md).
 
     Refuses an existing journal. Returns the outcome and the (still open) journal; close it.
     """
@@ -119,11 +131,16 @@ def start_run(plan, journal_path, *, scene_path=None, seed: int = 0, hook: str |
     scene_cfg = twin_scene_config(scene_path, calibration=calibration_overrides)
     world_desc = {"kind": "twin", "seed": int(seed), "scene_file": scene_cfg.source, "scene": scene_cfg.data,
                   "alignment_uncertainty_m": 0.0}
+    if hardware is not None:
+        from ..hardware import describe_hardware
+
+        world_desc["hardware"] = describe_hardware(hardware)
     instr_desc = {"kind": "hook", "command": hook} if hook else {"kind": "twin", "rate_hz": 50.0,
                                                                  **(twin_instrument or {})}
     inputs = {"plan": plan.raw, "world": world_desc, "instrument": instr_desc, "run_config": config.to_dict(),
               "software": _software()}
     journal = Journal.create(journal_path, inputs)
+    world = None
     try:
         world = _world(world_desc, journal_path, load_state=False, state_path=twin_state_path)
         instrument = _instrument(instr_desc, world, journal_path)
@@ -135,6 +152,8 @@ def start_run(plan, journal_path, *, scene_path=None, seed: int = 0, hook: str |
     except BaseException:
         journal.close()
         raise
+    finally:
+        _release(world)
     return out, journal
 
 
@@ -156,6 +175,7 @@ def resume_run(journal_path, *, stop=None, progress=None, argv=None,
     if not Path(str(journal_path)).is_file():
         raise JournalError(f"journal {journal_path}: no such file")
     journal = Journal.open(journal_path)
+    world = None
     try:
         if not journal.points():
             # killed before the points were recorded: nothing happened yet but the inputs
@@ -175,4 +195,6 @@ def resume_run(journal_path, *, stop=None, progress=None, argv=None,
     except BaseException:
         journal.close()
         raise
+    finally:
+        _release(world)
     return out, journal
