@@ -423,11 +423,27 @@ def _file_or_data(hardware) -> HardwareConfig:
     return load_hardware_config(hardware)
 
 
-def describe_hardware(path) -> dict:
-    """A hardware file as a run journals it (``{"file", "data"}``): validated now, reopened on resume."""
+def describe_hardware(path, *, probe: bool = True) -> dict:
+    """A hardware file as a run journals it (``{"file", "data"}``), reopened on resume.
+
+    Checked before the run's journal is created: the file, the cameras (the run's must be the
+    twin's, :func:`attach_run_hardware`) and, with ``probe``, that the robot controller answers
+    (one bounded connect, then the connection is closed; nothing is sent)."""
     cfg = load_hardware_config(path)
+    _check_run_cameras(cfg)
+    if probe and cfg.robot["backend"] != "twin":
+        open_robot(cfg).close()
     data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
     return {"file": str(Path(cfg.source).resolve()), "data": data}
+
+
+def _check_run_cameras(cfg: HardwareConfig) -> None:
+    if cfg.cameras["backend"] != "twin":
+        raise InputError(f"hardware file {cfg.source}: finepose run scores every point with the twin, so "
+                         "cameras.backend must be 'twin' (check real cameras with 'finepose hw check')")
+    if cfg.cameras["camera"]:
+        raise InputError(f"hardware file {cfg.source}: finepose run measures with the twin's simulated "
+                         "detections; drop the [[cameras.camera]] tables")
 
 
 @dataclass(frozen=True)
@@ -502,12 +518,7 @@ def attach_run_hardware(world, hardware) -> Hardware:
     world's ``close()`` releases it.
     """
     cfg = _file_or_data(hardware)
-    if cfg.cameras["backend"] != "twin":
-        raise InputError(f"hardware file {cfg.source}: finepose run scores every point with the twin, so "
-                         "cameras.backend must be 'twin' (check real cameras with 'finepose hw check')")
-    if cfg.cameras["camera"]:
-        raise InputError(f"hardware file {cfg.source}: finepose run measures with the twin's simulated "
-                         "detections; drop the [[cameras.camera]] tables")
+    _check_run_cameras(cfg)
     twin = world.scene.robot
     hw = open_hardware(cfg, scene=world.scene, mirror_twin=True)
     if isinstance(hw.robot, MirroredRobot):

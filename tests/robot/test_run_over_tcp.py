@@ -208,3 +208,24 @@ def test_each_fault_halts_the_run_and_resume_continues(setup, tmp_path, capsys):
             assert p["true_position_error_um"] < 60.0
     finally:
         sim.stop()
+
+
+def test_run_hardware_errors_are_one_line_and_create_no_journal(setup, tmp_path, capsys):
+    scene, plan = setup
+    import socket
+
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        free = s.getsockname()[1]
+    refused = _hardware(tmp_path / "refused.toml", free, free + 1 if free < 65535 else free - 1)
+    viky = Path(__file__).resolve().parents[2] / "examples" / "hardware" / "viky.toml"
+    for hw, words in ((refused, "cannot connect to the robot controller at 127.0.0.1"),
+                      (viky, "cameras.backend must be 'twin'"),
+                      (tmp_path / "missing.toml", "does not exist")):
+        db = tmp_path / "x.db"
+        rc, out, err = _run(["run", str(plan), "--journal", str(db), "--scene", str(scene), "--hardware", str(hw)],
+                            capsys)
+        assert rc == 2 and words in err and err.count("\n") == 1, err
+        assert not db.exists()
+    rc, out, err = _run(["run", "--resume", str(tmp_path / "x.db"), "--hardware", str(refused)], capsys)
+    assert rc == 2 and "hardware recorded in the journal" in err
