@@ -58,6 +58,8 @@ def add_parser(sub) -> None:
     sv.add_argument("--scene", default=None, metavar="TOML", help="scene file (default: the shipped stress-spec.toml)")
     sv.add_argument("--seed", type=int, default=0, help="seed of the simulated world (default 0)")
     sv.add_argument("--time-scale", type=float, default=1.0, help="scale of the simulated motion time (default 1)")
+    sv.add_argument("--state-period-ms", type=float, default=10.0,
+                    help="period of the JOINT_POSITION stream, ms (default 10; a STATUS every 5th message)")
     sv.set_defaults(func=_serve_sim)
 
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
@@ -74,9 +76,16 @@ def _serve_sim(args) -> int:
             raise InputError(f"--{name.replace('_', '-')}: expected a TCP port 0-65535, got {v}")
     if not (np.isfinite(args.time_scale) and args.time_scale >= 0):
         raise InputError(f"--time-scale: expected a non-negative number, got {args.time_scale}")
+    if not (np.isfinite(args.state_period_ms) and 0.5 <= args.state_period_ms <= 1000):
+        raise InputError(f"--state-period-ms: expected 0.5-1000 ms, got {args.state_period_ms}")
+    if args.scene is not None:
+        from pathlib import Path
+
+        if not Path(args.scene).is_file():
+            raise InputError(f"--scene {args.scene}: no such file")
     scene = Scene(args.scene, seed=args.seed)
     sim = ControllerSimulator(scene.robot, host=args.host, motion_port=args.port, state_port=args.state_port,
-                              time_scale=args.time_scale)
+                              time_scale=args.time_scale, state_period_s=args.state_period_ms * 1e-3)
     try:
         sim.start()
     except OSError as exc:

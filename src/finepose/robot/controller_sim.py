@@ -526,7 +526,8 @@ class ControllerSimulator:
                 self._begin_next(now)
                 if self._state_client is not None and now >= self._state_ready_at and now >= self._mute_until:
                     instant = (self._state_client, self._state_payload(now))
-            self._cv.notify_all()
+            if instant is None or self._move is not None:
+                self._cv.notify_all()  # the control loop has work (a move to run, a stop); not for an instant move
             f_order = self._take_fault("out_of_order") if seq != SEQ_STOP else None
             f_bad = None
             if seq != SEQ_STOP:
