@@ -15,11 +15,12 @@ feedback reached the target). The simulator runs either
 Two measurements, side by side, per simulator mode:
 
 1. single joint moves (small steps, as the servo loop makes), per command;
-2. the finepose servo loop on the twin (seed 0) to 25 targets, wall time inside each robot call.
+2. the finepose servo loop on the twin (seed 0) to 25 targets, wall time inside each robot call,
 
-Reported: median, mean, p95 and max per command, and what the link adds (TCP minus in-process).
+each ``--rounds`` times, in-process and TCP alternating (a burst of load on a shared machine then
+hits both), pooled. Reported: median, mean, p95 and max per command, and what the link adds (TCP minus in-process).
 
-    python benchmarks/simple_message.py [--quick] [--state-period-ms 10] [--sim thread|process|both]
+    python benchmarks/simple_message.py [--quick] [--rounds 3] [--state-period-ms 10] [--sim thread|process|both]
 """
 
 from __future__ import annotations
@@ -171,27 +172,35 @@ def main() -> None:
                     help="JOINT_POSITION period of the simulator (default 10 ms; STATUS every 5th)")
     ap.add_argument("--sim", choices=("thread", "process", "both"), default="both",
                     help="where the simulator runs (default both, side by side)")
+    ap.add_argument("--rounds", type=int, default=None,
+                    help="in-process and TCP runs alternate this many times, pooled (default 3; --quick 1)")
     args = ap.parse_args()
     n = 100 if args.quick else 500
     k = 3 if args.quick else 25
+    rounds = args.rounds or (1 if args.quick else 3)
     period = args.state_period_ms * 1e-3
     modes = ("thread", "process") if args.sim == "both" else (args.sim,)
     head = f"{'':<24} {'commands':>8} {'median ms':>10} {'mean ms':>9} {'p95 ms':>8} {'max ms':>8}"
-    print(f"single joint moves, {n} commands, state period {args.state_period_ms:g} ms (motion time 0)")
+    print(f"single joint moves, {rounds} x {n} commands, state period {args.state_period_ms:g} ms (motion time 0)")
     print(head)
     summary = []
     for mode in modes:
-        t_in, t_tcp = single_moves(n, period, mode)
-        print(_row(f"in-process", t_in))
+        runs = [single_moves(n, period, mode) for _ in range(rounds)]  # in-process and TCP alternate
+        t_in, t_tcp = np.concatenate([r[0] for r in runs]), np.concatenate([r[1] for r in runs])
+        print(_row("in-process", t_in))
         print(_row(f"TCP, simulator {mode}", t_tcp))
         summary.append((f"single moves, simulator {mode}", *_added(t_tcp, t_in)))
 
     servo_run(None, period, 1)  # warm-up (first measurement, compiled kernels)
-    print(f"\nservo loop (finepose controller, twin seed 0, {k} targets), time inside the robot calls")
+    print(f"\nservo loop (finepose controller, twin seed 0, {rounds} x {k} targets), time inside the robot calls")
     print(head + f" {'loop s':>7}")
     for mode in modes:
-        a = servo_run(None, period, k)
-        b = servo_run(mode, period, k)
+        a_runs, b_runs = [], []
+        for _ in range(rounds):  # alternate, so that a burst of load on the machine hits both
+            a_runs.append(servo_run(None, period, k))
+            b_runs.append(servo_run(mode, period, k))
+        a = sum(r[0] for r in a_runs), np.concatenate([r[1] for r in a_runs])
+        b = sum(r[0] for r in b_runs), np.concatenate([r[1] for r in b_runs])
         print(_row("in-process", a[1]) + f" {a[0]:>7.2f}")
         print(_row(f"TCP, simulator {mode}", b[1]) + f" {b[0]:>7.2f}")
         summary.append((f"servo loop, simulator {mode}", *_added(b[1], a[1])))
