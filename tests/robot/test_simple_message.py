@@ -306,3 +306,23 @@ def test_an_e_stop_while_idle_refuses_the_next_move_before_sending(sim_client):
         c.move_joints(c.joints() + np.radians([0.5, 0, 0, 0, 0, 0]))
     assert len(sim.motion_commands()) == n  # refused before anything was sent
     assert "\n" not in str(e.value)
+
+
+def test_a_header_without_its_body_is_a_truncated_message_not_a_quiet_timeout():
+    from finepose.robot.simple_message import ProtocolError, read_message
+
+    a, b = socket.socketpair()
+    with a, b:
+        b.settimeout(0.2)
+        full = ref_joint_position(1, np.zeros(10))
+        a.sendall(full[:16])  # prefix + header of a JOINT_POSITION, then nothing
+        with pytest.raises(ProtocolError, match="truncated message body"):
+            read_message(b)  # a reader that took this for "nothing yet" would read the body as a header
+    c, d = socket.socketpair()
+    with c, d:
+        d.settimeout(0.05)
+        with pytest.raises(socket.timeout):  # nothing at all: a plain timeout, the stream still in step
+            read_message(d)
+        c.sendall(ref_joint_position(2, np.arange(10)))
+        m = read_message(d)
+        assert m.msg_type == 10 and decode_body(m)["sequence"] == 2

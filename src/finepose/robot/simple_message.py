@@ -244,7 +244,11 @@ def read_message(sock: socket.socket, *, allowed_types=None) -> Message:
     if allowed_types is not None and mtype not in allowed_types:
         raise ProtocolError(f"unexpected message type {mtype} on this connection (expected one of "
                             f"{sorted(allowed_types)})")
-    body = _recv_exact(sock, length - HEADER_BYTES, f"message body (type {mtype})")
+    try:
+        body = _recv_exact(sock, length - HEADER_BYTES, f"message body (type {mtype})")
+    except socket.timeout:  # the header came, the body did not: the stream is out of step from here
+        raise ProtocolError(f"truncated message body (type {mtype}): the header arrived, the body did not "
+                            "before the timeout") from None
     want = _BODY_BYTES.get(mtype)
     if want is not None and len(body) != want:
         raise ProtocolError(f"message type {mtype} has a {len(body)}-byte body, expected {want}")
