@@ -135,7 +135,7 @@ def test_run_over_tcp_matches_in_process(setup, tmp_path, capsys, monkeypatch):
     assert [c[:4] for c in tcp] == [c[:4] for c in plain]
     dq = max(np.max(np.abs(np.array(json.loads(a[4])["joints_deg"]) - json.loads(b[4])["joints_deg"]))
              for a, b in zip(tcp, plain) if a[3] == "move_joints")
-    assert dq < 1e-3  # deg; the float32 rounding (~1e-5 deg) carried through the measurements
+    assert dq < 1e-4  # deg; measured 6.4e-6: the float32 rounding carried through the measurements
     for (_, _, a), (_, _, b) in zip(r_tcp, r_plain):
         assert a["servo_steps"] == b["servo_steps"]
         assert abs(a["true_position_error_um"] - b["true_position_error_um"]) < 0.5

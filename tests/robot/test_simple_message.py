@@ -326,3 +326,30 @@ def test_a_header_without_its_body_is_a_truncated_message_not_a_quiet_timeout():
         c.sendall(ref_joint_position(2, np.arange(10)))
         m = read_message(d)
         assert m.msg_type == 10 and decode_body(m)["sequence"] == 2
+
+
+def test_the_simulator_never_sends_the_state_stream_back_in_time(monkeypatch):
+    """The control loop and the motion thread both build state payloads (under the lock) and send them
+    outside it; one built before a newer one was sent must be dropped, or a stale STATUS arriving after
+    the one that ends a move makes the client wait a whole STATUS period (seen as 50 ms outliers)."""
+    import finepose.robot.simple_message as sm
+
+    seen = []
+    decode = sm.decode_body
+
+    def spy(msg):
+        d = decode(msg)
+        if msg.msg_type == sm.MSG_JOINT_POSITION:
+            seen.append(d["sequence"])
+        return d
+
+    monkeypatch.setattr(sm, "decode_body", spy)
+    robot = SimulatedRobot("tx2-60l", rng=0)
+    step = np.radians(0.01) * np.array([1, -1, 1, -1, 1, -1])
+    with ControllerSimulator(robot, time_scale=0.0, state_period_s=0.001) as sim:
+        with SimpleMessageRobot("127.0.0.1", motion_port=sim.motion_port, state_port=sim.state_port) as c:
+            q0 = c.joints()
+            for k in range(1500):
+                c.move_joints(q0 + step * (k % 2))
+    assert len(seen) > 1500
+    assert all(b > a for a, b in zip(seen, seen[1:])), "JOINT_POSITION sequence went backwards"

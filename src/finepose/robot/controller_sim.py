@@ -172,6 +172,7 @@ class ControllerSimulator:
         self._mute_until = 0.0
         self._push_now = False
         self._jseq = 0
+        self._sent_jseq = 0  # the newest state payload sent (older ones built meanwhile are dropped)
         self._n_cmds = 0  # motion commands received (sequence >= 0)
         self._send_lock = threading.Lock()  # one writer at a time on the state socket
         self.motion_port = self.state_port = 0
@@ -353,7 +354,8 @@ class ControllerSimulator:
                 if due and self._state_client is not None and now >= self._state_ready_at and now >= self._mute_until:
                     count += 1
                     self._jseq += 1
-                    payload = encode_joint_position(self._jseq, self._joints_at(now))
+                    jseq = self._jseq
+                    payload = encode_joint_position(jseq, self._joints_at(now))
                     if count % self.status_every == 0 or self._push_now:
                         payload += encode_status(self._status())
                     self._push_now = False
@@ -361,7 +363,7 @@ class ControllerSimulator:
                 if due:
                     next_state = now + self.state_period_s
             if payload is not None:
-                self._send_state(client, payload)
+                self._send_state(client, payload, jseq)
             with self._cv:
                 # the wake-up time from the state *now* (a point may have arrived while sending)
                 if self._move is None and self._queue:
@@ -374,9 +376,15 @@ class ControllerSimulator:
                 if self._running and not self._push_now and left > 0:
                     self._cv.wait(left)
 
-    def _send_state(self, client, payload: bytes) -> None:
+    def _send_state(self, client, payload: bytes, jseq: int) -> None:
+        """Send a state payload built (under the lock) as message ``jseq``; one built earlier than a payload
+        already sent is dropped, so the stream never goes back in time (the control loop and the motion
+        thread both build payloads and send them outside the lock)."""
         try:
             with self._send_lock:
+                if jseq < self._sent_jseq:
+                    return
+                self._sent_jseq = jseq
                 client.sendall(payload)
         except OSError:
             self._client_gone("state", client, "send failed")
@@ -525,7 +533,7 @@ class ControllerSimulator:
                 self._finish(m.q_to, f"seq {m.seq} reached")
                 self._begin_next(now)
                 if self._state_client is not None and now >= self._state_ready_at and now >= self._mute_until:
-                    instant = (self._state_client, self._state_payload(now))
+                    instant = (self._state_client, self._state_payload(now), self._jseq)
             if instant is None or self._move is not None:
                 self._cv.notify_all()  # the control loop has work (a move to run, a stop); not for an instant move
             f_order = self._take_fault("out_of_order") if seq != SEQ_STOP else None
