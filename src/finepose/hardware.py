@@ -25,7 +25,7 @@ use ``hw.robot`` as the :class:`~finepose.robot.Robot` and ``hw.measure`` as the
     feedback_timeout_s = 1.0
     move_timeout_s = 60.0
     joint_margin_deg = 0.5             # commands stay this far inside the joint limits
-    max_joint_step_deg = 90.0          # largest change of any joint in one move (catches IK branch flips)
+    max_joint_step_deg = 120.0         # largest change of any joint in one move (catches IK branch flips)
     speed_fraction = 0.05              # of the maximum joint speed
     max_speed_fraction = 0.25
 
@@ -69,7 +69,7 @@ CAMERA_BACKENDS = ("twin", "genicam", "folder")
 _HARDWARE = {"name": "", "scene": "", "seed": 0, "sample": "", "instrument": ""}
 _ROBOT = {"backend": "twin", "address": "", "motion_port": 11000, "state_port": 11002, "arm": "tx2-60l",
           "connect_timeout_s": 3.0, "reply_timeout_s": 2.0, "feedback_timeout_s": 1.0, "move_timeout_s": 60.0,
-          "joint_margin_deg": 0.5, "max_joint_step_deg": 90.0, "speed_fraction": 0.05, "max_speed_fraction": 0.25}
+          "joint_margin_deg": 0.5, "max_joint_step_deg": 120.0, "speed_fraction": 0.05, "max_speed_fraction": 0.25}
 _CAMERAS = {"backend": "twin", "producer": "", "rig_calibration": "", "exposure_ms": 0.0, "pixel_format": "",
             "max_skew_ms": 5.0, "timeout_s": 2.0, "camera": []}
 _CAMERA = {"name": "", "serial": "", "path": "", "exposure_ms": 0.0, "pixel_format": ""}

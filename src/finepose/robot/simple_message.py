@@ -302,7 +302,7 @@ class SimpleMessageRobot:
         feedback_timeout_s: float = 1.0,
         move_timeout_s: float = 60.0,
         joint_margin_rad: float = float(np.radians(0.5)),
-        max_joint_step_rad: float = float(np.radians(90.0)),
+        max_joint_step_rad: float = float(np.radians(120.0)),
         speed_fraction: float = 0.05,
         max_speed_fraction: float = 0.25,
         settle_tolerance_rad: float = 2e-6,
