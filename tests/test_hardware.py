@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from finepose.errors import FileFormatError
@@ -102,3 +103,41 @@ def test_demo_over_the_link_matches_in_process():
                 assert (pa["status"], pa["steps"]) == (pb["status"], pb["steps"])
                 worst = max(worst, abs(pa["error_um"] - pb["error_um"]))
     assert worst < 0.5  # float32 joints on the wire: measured 0.07 µm
+
+
+@pytest.mark.slow  # ~6-14 s: builds the default scene and runs its full calibration
+def test_the_twin_calibration_passes_the_clients_default_step_bound():
+    """finepose run/demo --hardware calibrate through the device client: every move of the twin's default
+    20-pose calibration (largest 93.6 deg, on J6, for seed 0) must pass the client's default bound on the
+    joint step, which still refuses an IK branch flip (~180 deg on J4 and J6)."""
+    from finepose.robot.simple_message import SimpleMessageRobot
+    from finepose.robot.simulated import SimulatedRobot
+    from finepose.run.twin import twin_scene_config
+    from finepose.sim.scene import Scene
+
+    bound = SimpleMessageRobot("127.0.0.1", connect=False).max_joint_step_rad
+    scene = Scene(twin_scene_config(None), seed=0)
+    steps = []
+    move = SimulatedRobot.move_joints
+
+    class Log:
+        def __init__(self, r):
+            self.r = r
+
+        def move_joints(self, q):
+            steps.append(np.max(np.abs(np.asarray(q) - self.r.joints())))
+            return move(self.r, q)
+
+        def move_pose(self, T, *, near=None):
+            from finepose.robot.kinematics import inverse_nearest
+
+            return self.move_joints(inverse_nearest(self.r.arm, T, self.r.joints() if near is None else near))
+
+        def __getattr__(self, name):
+            return getattr(self.r, name)
+
+    scene.robot = Log(scene.robot)
+    scene.calibrate()
+    assert len(steps) >= 20
+    assert np.degrees(max(steps)) > 90.0  # the case the earlier 90 deg bound refused
+    assert max(steps) < bound < np.radians(180.0) - np.radians(30.0)
