@@ -181,6 +181,8 @@ def test_each_fault_halts_the_run_and_resume_continues(setup, tmp_path, capsys):
             if link_up:
                 assert sim.stop_requests() and sim.stop_requests()[-1].t > cmds[-1].t, kind
             assert check_journal(db) == [], kind
+            if i == 0:
+                q_halt = arm.joints()  # where the controller's arm stopped (mid-move)
             failed = [c for c in _commands(db) if c[5] == "failed"]
             assert words in json.loads(failed[-1][6])["error"]
             # the operator's reset: faults cleared; after the second fault the controller is restarted
@@ -197,11 +199,10 @@ def test_each_fault_halts_the_run_and_resume_continues(setup, tmp_path, capsys):
         assert summary["run"]["counts"] == {"pending": 0, "done": 4, "skipped": 0, "failed": 0}
         assert summary["run"]["sessions"] == len(RUN_FAULTS) + 1
         assert check_journal(db) == []
-        # each resume read the joints from the controller; after the drop (mid-transition) the arm
-        # was stopped between two planned configurations, and the twin followed it there
+        # each resume read the joints from the controller: after the drop, where its arm had stopped
         locs = _events(db, "resume_locate")
         assert len(locs) == len(RUN_FAULTS)
-        assert locs[0]["nearest"].startswith("between"), locs[0]
+        np.testing.assert_allclose(locs[0]["joints_deg"], np.degrees(q_halt), atol=1e-4)  # float32 on the wire
         # every command the journal calls done was executed by the controller: the twin's truth
         # followed the controller's arm, so the achieved errors are those of a normal run
         for p in summary["points"]:
@@ -229,3 +230,33 @@ def test_run_hardware_errors_are_one_line_and_create_no_journal(setup, tmp_path,
         assert not db.exists()
     rc, out, err = _run(["run", "--resume", str(tmp_path / "x.db"), "--hardware", str(refused)], capsys)
     assert rc == 2 and "hardware recorded in the journal" in err
+
+
+def test_the_twin_follows_the_controller_when_a_run_reopens_it(setup):
+    """attach_run_hardware (a run's world, new or resumed): a twin arm away from the joints the controller
+    reports is moved there first; one already there (float32 rounding apart) is left alone."""
+    from finepose.hardware import MirroredRobot, attach_run_hardware
+    from finepose.sim.scene import Scene
+
+    scene_file, _ = setup
+    twin_scene = Scene(scene_file, seed=0)
+    twin = twin_scene.robot
+
+    class World:
+        scene = twin_scene
+
+    for offset_deg, moves in (([0, 0, 0, 0, 0, 0], 0), ([5, -3, 2, 10, -4, 6], 1)):
+        controller = SimulatedRobot(twin.arm, q0=twin.joints() + np.radians(offset_deg))
+        with ControllerSimulator(controller, time_scale=0.0) as sim:
+            data = {"robot": {"backend": "simple_message", "address": "127.0.0.1", "motion_port": sim.motion_port,
+                              "state_port": sim.state_port}}
+            world = World()
+            n0 = twin.n_moves
+            hw = attach_run_hardware(world, {"file": "", "data": data})
+            try:
+                assert isinstance(world.scene.robot, MirroredRobot) and world.hardware is hw
+                assert twin.n_moves - n0 == moves
+                np.testing.assert_allclose(twin.joints(), controller.joints(), atol=1e-6)
+            finally:
+                hw.close()
+                world.scene.robot = twin
