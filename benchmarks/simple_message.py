@@ -60,7 +60,7 @@ class _ServeSim:
         self.motion_port, self.state_port = int(m[1]), int(m[2])
 
     def stop(self) -> None:
-        self.proc.send_signal(signal.SIGINT)
+        self.proc.send_signal(signal.SIGTERM)
         self.proc.communicate(timeout=20)
 
 

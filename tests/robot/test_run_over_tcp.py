@@ -110,7 +110,7 @@ def test_run_over_tcp_matches_in_process(setup, tmp_path, capsys, monkeypatch):
         rc, out, err = _run(base + ["--journal", str(tmp_path / "tcp.db"), "--hardware", str(hw)], capsys)
         assert rc == 0, err
     finally:
-        sim.send_signal(signal.SIGINT)
+        sim.send_signal(signal.SIGTERM)  # serve-sim stops as on Ctrl-C and prints its count
         tail = sim.communicate(timeout=20)[0]
     n_wire = int(re.search(r"stopped after (\d+) motion commands", tail)[1])
 

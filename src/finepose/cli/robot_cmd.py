@@ -94,10 +94,21 @@ def _serve_sim(args) -> int:
                           f"{exc.strerror or exc}") from None
     print(f"finepose robot serve-sim: {scene.robot.arm.name} (scene seed {args.seed}) on {args.host}, motion port "
           f"{sim.motion_port}, state port {sim.state_port}, time scale {args.time_scale:g}; Ctrl-C stops", flush=True)
+    import signal
+
+    def _stop(signum, frame):
+        raise KeyboardInterrupt
+
+    # Ctrl-C also when started in the background of a non-interactive shell (which ignores SIGINT), and
+    # SIGTERM (kill, a service manager) stops it the same way: connections closed, the count printed
+    old = signal.signal(signal.SIGINT, signal.default_int_handler), signal.signal(signal.SIGTERM, _stop)
     try:
         sim.serve_forever()
     except KeyboardInterrupt:
         pass
+    finally:
+        signal.signal(signal.SIGINT, old[0])
+        signal.signal(signal.SIGTERM, old[1])
     print(f"stopped after {len(sim.motion_commands())} motion commands", flush=True)
     return 0
 

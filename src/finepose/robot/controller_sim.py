@@ -172,7 +172,10 @@ class ControllerSimulator:
         self._mute_until = 0.0
         self._push_now = False
         self._jseq = 0
-        self._sent_jseq = 0  # the newest state payload sent (older ones built meanwhile are dropped)
+        # State messages go out in the order they were built (under _cv, by the control loop or the
+        # motion thread): built into this outbox, sent by whoever flushes it first (_flush_state).
+        self._outbox: list[tuple[socket.socket, bytes]] = []
+        self._outbox_lock = threading.Lock()  # a leaf lock: nothing else is taken while holding it
         self._n_cmds = 0  # motion commands received (sequence >= 0)
         self._send_lock = threading.Lock()  # one writer at a time on the state socket
         self.motion_port = self.state_port = 0
@@ -354,16 +357,15 @@ class ControllerSimulator:
                 if due and self._state_client is not None and now >= self._state_ready_at and now >= self._mute_until:
                     count += 1
                     self._jseq += 1
-                    jseq = self._jseq
-                    payload = encode_joint_position(jseq, self._joints_at(now))
+                    payload = encode_joint_position(self._jseq, self._joints_at(now))
                     if count % self.status_every == 0 or self._push_now:
                         payload += encode_status(self._status())
                     self._push_now = False
-                    client = self._state_client
+                    self._queue_state(self._state_client, payload)
                 if due:
                     next_state = now + self.state_period_s
             if payload is not None:
-                self._send_state(client, payload, jseq)
+                self._flush_state()
             with self._cv:
                 # the wake-up time from the state *now* (a point may have arrived while sending)
                 if self._move is None and self._queue:
@@ -376,17 +378,28 @@ class ControllerSimulator:
                 if self._running and not self._push_now and left > 0:
                     self._cv.wait(left)
 
-    def _send_state(self, client, payload: bytes, jseq: int) -> None:
-        """Send a state payload built (under the lock) as message ``jseq``; one built earlier than a payload
-        already sent is dropped, so the stream never goes back in time (the control loop and the motion
-        thread both build payloads and send them outside the lock)."""
-        try:
-            with self._send_lock:
-                if jseq < self._sent_jseq:
-                    return
-                self._sent_jseq = jseq
-                client.sendall(payload)
-        except OSError:
+    def _queue_state(self, client, payload: bytes) -> None:
+        """Queue a state message just built (call with ``_cv`` held, so the queue is in build order)."""
+        with self._outbox_lock:
+            self._outbox.append((client, payload))
+
+    def _flush_state(self) -> None:
+        """Send the queued state messages in order (call without ``_cv``). The control loop and the motion
+        thread both build messages under the lock and send them after releasing it; sending one built
+        earlier after one built later would put the stream back in time (a stale STATUS after the one that
+        ended a move, which makes the client wait for the next STATUS)."""
+        gone = []
+        with self._send_lock:
+            with self._outbox_lock:
+                items, self._outbox = self._outbox, []
+            for client, payload in items:
+                if client in gone:
+                    continue
+                try:
+                    client.sendall(payload)
+                except OSError:
+                    gone.append(client)
+        for client in gone:  # outside _send_lock: _client_gone takes _cv
             self._client_gone("state", client, "send failed")
 
     def _state_payload(self, now: float) -> bytes:
@@ -533,7 +546,8 @@ class ControllerSimulator:
                 self._finish(m.q_to, f"seq {m.seq} reached")
                 self._begin_next(now)
                 if self._state_client is not None and now >= self._state_ready_at and now >= self._mute_until:
-                    instant = (self._state_client, self._state_payload(now), self._jseq)
+                    self._queue_state(self._state_client, self._state_payload(now))
+                    instant = True
             if instant is None or self._move is not None:
                 self._cv.notify_all()  # the control loop has work (a move to run, a stop); not for an instant move
             f_order = self._take_fault("out_of_order") if seq != SEQ_STOP else None
@@ -545,7 +559,7 @@ class ControllerSimulator:
                     f.armed = False
                     self._log(channel="controller", event="fault", note=f"{f.kind} on the reply to seq {seq}")
         if instant is not None:
-            self._send_state(*instant)
+            self._flush_state()
         if msg.comm_type != COMM_REQUEST:
             return None
         reply = encode_traj_pt(seq + (1 if f_order else 0), np.zeros(6), 0.0, 0.0, comm_type=COMM_REPLY,
