@@ -306,3 +306,50 @@ def test_an_e_stop_while_idle_refuses_the_next_move_before_sending(sim_client):
         c.move_joints(c.joints() + np.radians([0.5, 0, 0, 0, 0, 0]))
     assert len(sim.motion_commands()) == n  # refused before anything was sent
     assert "\n" not in str(e.value)
+
+
+def test_a_header_without_its_body_is_a_truncated_message_not_a_quiet_timeout():
+    from finepose.robot.simple_message import ProtocolError, read_message
+
+    a, b = socket.socketpair()
+    with a, b:
+        b.settimeout(0.2)
+        full = ref_joint_position(1, np.zeros(10))
+        a.sendall(full[:16])  # prefix + header of a JOINT_POSITION, then nothing
+        with pytest.raises(ProtocolError, match="truncated message body"):
+            read_message(b)  # a reader that took this for "nothing yet" would read the body as a header
+    c, d = socket.socketpair()
+    with c, d:
+        d.settimeout(0.05)
+        with pytest.raises(socket.timeout):  # nothing at all: a plain timeout, the stream still in step
+            read_message(d)
+        c.sendall(ref_joint_position(2, np.arange(10)))
+        m = read_message(d)
+        assert m.msg_type == 10 and decode_body(m)["sequence"] == 2
+
+
+def test_the_simulator_never_sends_the_state_stream_back_in_time(monkeypatch):
+    """The control loop and the motion thread both build state payloads (under the lock) and send them
+    outside it; one built before a newer one was sent must be dropped, or a stale STATUS arriving after
+    the one that ends a move makes the client wait a whole STATUS period (seen as 50 ms outliers)."""
+    import finepose.robot.simple_message as sm
+
+    seen = []
+    decode = sm.decode_body
+
+    def spy(msg):
+        d = decode(msg)
+        if msg.msg_type == sm.MSG_JOINT_POSITION:
+            seen.append(d["sequence"])
+        return d
+
+    monkeypatch.setattr(sm, "decode_body", spy)
+    robot = SimulatedRobot("tx2-60l", rng=0)
+    step = np.radians(0.01) * np.array([1, -1, 1, -1, 1, -1])
+    with ControllerSimulator(robot, time_scale=0.0, state_period_s=0.001) as sim:
+        with SimpleMessageRobot("127.0.0.1", motion_port=sim.motion_port, state_port=sim.state_port) as c:
+            q0 = c.joints()
+            for k in range(1500):
+                c.move_joints(q0 + step * (k % 2))
+    assert len(seen) > 1500
+    assert all(b > a for a, b in zip(seen, seen[1:])), "JOINT_POSITION sequence went backwards"
