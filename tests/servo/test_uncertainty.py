@@ -91,3 +91,49 @@ def test_target_budget_against_monte_carlo_of_the_error_chain():
     E = mt @ Jt.T - mg @ Jg.T
     ratio = np.diag(np.cov(E.T)) / np.diag(b.position_covariance)
     assert np.all(np.abs(ratio - 1) < 0.05), ratio
+
+
+def test_target_budget_of_a_turned_target_against_monte_carlo_of_calibrations():
+    """A target turned 60° against the gauge-volume pose (the directions experiment): the spread of
+    the calibration's share of ``ε - ê = -(m_t - m_g)`` (position) and ``-(m_t - R_turn m_g)``
+    (angle) over re-drawn rig calibrations matches the budget's systematic parts (mean d² 3);
+    without turning the gauge's angle error with the target (the budget before), the angle's is far off."""
+    from finepose.camera.simulate import DetectionNoise, perturb_rig, simulate_detections
+    from finepose.geometry import apply, matrix_from_rotvec, rotvec_from_matrix, transform_from
+    from finepose.sim.scene import Scene
+    from finepose.tracking import Tracker
+
+    sc = Scene(seed=2)
+    p = sc.p_target_sample
+    Tg = sc.desired_pose(np.zeros(3))
+    R_turn = matrix_from_rotvec(np.radians(60.0) * np.array([1.0, 0.0, 0.0]))
+    R = R_turn @ Tg[:3, :3]
+    Tt = transform_from(R, apply(Tg, p) - R @ p)  # turned about the target point
+    exact = DetectionNoise(noise=False, spurious_per_image=0.0, perspective_bias=False)
+    dets = [simulate_detections(sc.rig_true, apply(T, sc.P_sample_true), sc.normals_sample @ T[:3, :3].T,
+                                sc.diameters, rng=0, noise=exact).detections for T in (Tg, Tt)]
+    mg, mt = (sc.tracker.measure(d) for d in dets)
+    S = sc.rig_covariance.covariance
+    b = target_budget(mt.T_rig_sample, mt.T_rig_sample, p, random_cov=np.zeros((6, 6)),
+                      systematic_jacobian=mt.calibration_jacobian, gauge_T_meas=mg.T_rig_sample,
+                      gauge_systematic_jacobian=mg.calibration_jacobian, calibration_covariance=S)
+    Cp, Ca = b.parts["position/tracker_systematic"], b.parts["angle/tracker_systematic"]
+    Ad = mt.calibration_jacobian[:3] - mg.calibration_jacobian[:3]
+    Ca_unturned = Ad @ S @ Ad.T
+    g = np.random.default_rng(5)
+    X, A = [], []
+    for _ in range(40):
+        tr = Tracker(perturb_rig(sc.rig_true, sc.calibration_error, rng=g), sc.P_sample_ref, normals=sc.normals_sample,
+                     tolerance=sc.tolerance, reference_sigma_m=sc.tracker.reference_sigma_m)
+        Mg, Mt = (tr.measure(d).T_rig_sample for d in dets)
+        X.append((apply(Mt, p) - apply(Tt, p)) - (apply(Mg, p) - apply(Tg, p)))
+        A.append(rotvec_from_matrix(Mt[:3, :3] @ Tt[:3, :3].T) - R_turn @ rotvec_from_matrix(Mg[:3, :3] @ Tg[:3, :3].T))
+    X, A = np.array(X), np.array(A)
+    X, A = X - X.mean(0), A - A.mean(0)  # the scan error's constant share (one scan)
+
+    def mean_d2(Y, C):
+        return float(np.mean(np.einsum("ki,ij,kj->k", Y, np.linalg.inv(C), Y)))
+
+    assert 1.8 < mean_d2(X, Cp) < 4.2
+    assert 1.8 < mean_d2(A, Ca) < 4.2
+    assert mean_d2(A, Ca_unturned) > 8.0

@@ -268,11 +268,12 @@ def _config(controller: str, tolerance_pos: float, tolerance_ang: float) -> Serv
 
 def _reach(scene, controller, target, *, tolerance_pos, tolerance_ang, error_model, gauge=None) -> dict:
     T_des = _desired(scene, target, gauge)
-    true_steps, markers, measured = [], [], []
+    true_steps, markers, measured, last = [], [], [], []
     p_des = apply(T_des, scene.p_target_sample)
 
     def measure(frames: int):
         m = scene.measure(frames)
+        last[:] = [m]
         true_steps.append(_true_error(scene, target)[0])
         markers.append(int(m.n_markers))
         measured.append(float(np.linalg.norm(apply(m.T_rig_sample, scene.p_target_sample) - p_des)))
@@ -310,7 +311,23 @@ def _reach(scene, controller, target, *, tolerance_pos, tolerance_ang, error_mod
         "markers": int(markers[-1]) if markers else 0,
         "measured_error_um": float(measured[-1] * 1e6) if measured else float("nan"),
         "step_true_errors_um": [v * 1e6 for v in true_steps],
+        "uncertainty": _uncertainty(scene, target, last[0], T_des) if last and gauge is None else None,
     }
+
+
+def _uncertainty(scene, target: DirectionTarget, m, T_des) -> dict:
+    """The achieved error's budget (``Scene.target_uncertainty``, docs/uncertainty.md) with the twin's
+    true error vectors beside it (for the coverage check of benchmarks/uncertainty_coverage.py).
+
+    Only for the single-orientation gauge calibration: with ``--gauge-orientations multi`` the
+    target's reference is a weighted mix of several gauge measurements, which the budget does not model.
+    """
+    unc = scene.target_uncertainty(m, T_des).to_dict()
+    T = scene.true_T_rig_sample()
+    unc["true_error_vector_um"] = ((apply(T, scene.p_target_sample) - scene.gauge_volume_rig) * 1e6).tolist()
+    R_des_true = target.R_turn @ scene.R_rig_sample_des_true
+    unc["true_angle_vector_deg"] = np.degrees(rotvec_from_matrix(T[:3, :3] @ R_des_true.T)).tolist()
+    return unc
 
 
 def run_directions(scene, targets, *, controllers=CONTROLLERS, tolerance_pos=50e-6,

@@ -190,6 +190,7 @@ def target_budget(
     reference_jacobian=None,
     gauge_reference_jacobian=None,
     reference_sigma_m: float = 0.0,
+    gauge_T_des=None,
 ) -> TargetUncertainty:
     """Covariance of the achieved error at a target defined against the gauge volume.
 
@@ -202,9 +203,16 @@ def target_budget(
     gauge-volume measurement, ``a`` the alignment error and ``r`` the arm's motion after the
     last measurement. Random parts (image noise, averaged over the frames) are independent
     between the two measurements; the systematic part (rig calibration, ``D Δθ``) is the same
-    ``Δθ`` at both, so only ``(D_t - D_g) Δθ`` remains: errors common to the gauge calibration
-    and the target cancel. The reference scan's error of the markers is the same sample at the
-    same orientation at both and cancels too (left out; docs/uncertainty.md).
+    ``Δθ`` at both, so only ``(J_t D_t - J_g D_g) Δθ`` remains: errors common to the gauge
+    calibration and the target cancel. The reference scan's error of the markers is the same
+    draw at both; only ``(J_t G_t - J_g G_g) δP`` remains (markers seen in one measurement and not
+    in the other, changed weights, a turned sample).
+
+    A target turned against the gauge-volume pose (``R_des = R_turn R_gauge_des``, the turn about
+    the target point, e.g. ``finepose demo --directions``) inherits the gauge measurement's
+    rotation error turned with it, ``R_turn m_g``: the angle parts of the gauge measurement are
+    rotated by ``R_turn = R_des R_gauge_desᵀ`` (identity for the cube test's translations). The
+    position of the target point is the gauge point's, whatever the turn.
 
     Parameters
     ----------
@@ -228,14 +236,29 @@ def target_budget(
         ``∂δ/∂p`` of the two measurements with respect to the reference markers.
     reference_sigma_m : float
         σ per axis of each reference marker (scan error).
+    gauge_T_des : (4, 4) float, optional
+        The gauge-volume pose the targets are defined from (``T_rig_sample`` at the gauge volume
+        as calibrated); only its rotation is used, for ``R_turn``. Default: ``gauge_T_meas``
+        (equal to first order: they differ by the arm's error at the gauge pose).
+
+    Returns
+    -------
+    TargetUncertainty
+        Estimate and covariance of the position error at ``p_target_sample`` (rig axes, m) and of
+        the angle error's rotation vector (rad), with every source's share in ``parts``.
     """
     from ..geometry import rotvec_from_matrix
 
-    T_meas = np.asarray(T_meas, dtype=float)
-    T_des = np.asarray(T_des, dtype=float)
+    from ..geometry import as_transform
+
+    T_meas = as_transform(T_meas, "T_meas")
+    T_des = as_transform(T_des, "T_des")
     p = np.asarray(p_target_sample, dtype=float).reshape(3)
+    Tg_meas = T_meas if gauge_T_meas is None else as_transform(gauge_T_meas, "gauge_T_meas")
+    Tg_des = Tg_meas if gauge_T_des is None else as_transform(gauge_T_des, "gauge_T_des")
+    Rturn = T_des[:3, :3] @ Tg_des[:3, :3].T  # the target's turn against the gauge-volume pose
     Jt = _point_jacobian(T_meas, p)
-    Jg = _point_jacobian(T_meas if gauge_T_meas is None else np.asarray(gauge_T_meas, float), p)
+    Jg = _point_jacobian(Tg_meas, p)
     e_pos = T_meas[:3, :3] @ p + T_meas[:3, 3] - (T_des[:3, :3] @ p + T_des[:3, 3])
     e_ang = rotvec_from_matrix(T_meas[:3, :3] @ T_des[:3, :3].T)
     parts = {}
@@ -245,20 +268,20 @@ def target_budget(
     if gauge_random_cov is not None:
         Cg = np.asarray(gauge_random_cov, dtype=float)
         parts["position/gauge_measurement_random"] = Jg @ Cg @ Jg.T
-        parts["angle/gauge_measurement_random"] = Cg[:3, :3].copy()
+        parts["angle/gauge_measurement_random"] = Rturn @ Cg[:3, :3] @ Rturn.T
     if systematic_jacobian is not None and calibration_covariance is not None:
         Dt = np.asarray(systematic_jacobian, dtype=float)
         Dg = np.zeros_like(Dt) if gauge_systematic_jacobian is None else np.asarray(gauge_systematic_jacobian, float)
         St = np.asarray(calibration_covariance, dtype=float)
         Pd = Jt @ Dt - Jg @ Dg
-        Ad = Dt[:3] - Dg[:3]
+        Ad = Dt[:3] - Rturn @ Dg[:3]
         parts["position/tracker_systematic"] = Pd @ St @ Pd.T
         parts["angle/tracker_systematic"] = Ad @ St @ Ad.T
     if reference_jacobian is not None and reference_sigma_m > 0:
         Gt = np.asarray(reference_jacobian, dtype=float)
         Gg = np.zeros_like(Gt) if gauge_reference_jacobian is None else np.asarray(gauge_reference_jacobian, float)
         Pd = Jt @ Gt - Jg @ Gg
-        Ad = Gt[:3] - Gg[:3]
+        Ad = Gt[:3] - Rturn @ Gg[:3]
         s2 = float(reference_sigma_m) ** 2
         parts["position/reference_scan"] = s2 * Pd @ Pd.T
         parts["angle/reference_scan"] = s2 * Ad @ Ad.T

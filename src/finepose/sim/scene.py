@@ -656,7 +656,9 @@ class Scene:
 
     def target_uncertainty(self, m, T_des):
         """Budget of the achieved error at a target (finepose.servo.uncertainty.target_budget):
-        ``m`` the accepting measurement, ``T_des`` the desired pose from the gauge volume."""
+        ``m`` the accepting measurement, ``T_des`` the desired pose from the gauge volume (moved
+        and/or turned about the target point). The arm holds still after acceptance in the twin
+        (``arm_sigma_m = 0``)."""
         from ..servo.uncertainty import target_budget
 
         g = self.gauge_measurement
@@ -672,6 +674,7 @@ class Scene:
             reference_jacobian=m.reference_jacobian,
             gauge_reference_jacobian=None if g is None else g.reference_jacobian,
             reference_sigma_m=self.tracker.reference_sigma_m,
+            gauge_T_des=self.T_rig_sample_gauge,
         )
 
     def move_home(self) -> None:
