@@ -36,7 +36,7 @@ import time
 import numpy as np
 
 from finepose.experiments.iso_cube import demo_plan, run_cube_test, run_demo
-from finepose.geometry import apply
+from finepose.geometry import apply, rotvec_from_matrix
 from finepose.servo.uncertainty import u95_radius
 
 
@@ -134,11 +134,17 @@ class _Decomposition:
         m = self._measure(frames)
         p = self.scene.p_target_sample
         ok = [f for f in self._frames if f[0] is not None]
+        T_true = ok[-1][1]  # the sample is still while it is measured
+        R0 = T_true[:3, :3]
+
+        def rot(T):  # rotation vector of T's rotation against the true one (small)
+            return rotvec_from_matrix(T[:3, :3] @ R0.T)
+
         self._by_id[id(m)] = {
-            "true": np.mean([apply(f[1], p) for f in ok], axis=0),
-            "exact": np.mean([apply(f[0][0], p) for f in ok], axis=0),
-            "scanned": np.mean([apply(f[0][1], p) for f in ok], axis=0),
-            "measured": apply(m.T_rig_sample, p),
+            "true": apply(T_true, p), "exact": np.mean([apply(f[0][0], p) for f in ok], axis=0),
+            "scanned": np.mean([apply(f[0][1], p) for f in ok], axis=0), "measured": apply(m.T_rig_sample, p),
+            "R_true": R0, "exact_ang": np.mean([rot(f[0][0]) for f in ok], axis=0),
+            "scanned_ang": np.mean([rot(f[0][1]) for f in ok], axis=0), "measured_ang": rot(m.T_rig_sample),
         }
         return m
 
@@ -150,15 +156,22 @@ class _Decomposition:
             d = {"random": (t["exact"] - t["true"]) - (g["exact"] - g["true"]),
                  "reference_scan": (t["scanned"] - t["exact"]) - (g["scanned"] - g["exact"]),
                  "calibration": (t["measured"] - t["scanned"]) - (g["measured"] - g["scanned"]),
-                 "arm": s.true_target_rig() - t["true"]}
+                 "arm": s.true_target_rig() - t["true"],
+                 # angle (rotation vectors; the cube test's targets are not turned against the gauge pose)
+                 "random_ang": t["exact_ang"] - g["exact_ang"],
+                 "reference_scan_ang": (t["scanned_ang"] - t["exact_ang"]) - (g["scanned_ang"] - g["exact_ang"]),
+                 "calibration_ang": (t["measured_ang"] - t["scanned_ang"]) - (g["measured_ang"] - g["scanned_ang"]),
+                 "arm_ang": rotvec_from_matrix(s.true_T_rig_sample()[:3, :3] @ t["R_true"].T)}
             from finepose.servo.uncertainty import _point_jacobian
 
             # what the budget's systematic share is made of, for the resampling of model_coverage()
             Pd = _point_jacobian(m.T_rig_sample, s.p_target_sample) @ m.calibration_jacobian - \
                 _point_jacobian(s.gauge_measurement.T_rig_sample, s.p_target_sample) @ s.gauge_measurement.calibration_jacobian
-            self.records.append({"errors": d, "parts": U.parts, "seed": s.seed, "Pd": Pd,
+            Ad = m.calibration_jacobian[:3] - s.gauge_measurement.calibration_jacobian[:3]  # not turned
+            self.records.append({"errors": d, "parts": U.parts, "seed": s.seed, "Pd": Pd, "Ad": Ad,
                                  "calibration_covariance": s.rig_covariance.covariance,
-                                 "position_covariance": U.position_covariance})
+                                 "position_covariance": U.position_covariance,
+                                 "angle_covariance": U.angle_covariance})
         return U
 
 
@@ -170,12 +183,12 @@ _SOURCES = (  # (split key, budget parts that predict it)
 )
 
 
-def decomposition_table(records) -> list:
-    """Per source: RMS and predicted RMS (µm), mean d², share inside own U95, z RMS along the largest axis."""
+def decomposition_table(records, kind: str = "position") -> list:
+    """Per source: RMS and predicted RMS (µm or µrad), mean d², share inside own U95, z RMS along the largest axis."""
     rows = []
     for key, parts in _SOURCES:
-        e = np.array([r["errors"][key] for r in records])
-        C = np.array([sum(r["parts"].get(f"position/{k}", np.zeros((3, 3))) for k in parts) for r in records])
+        e = np.array([r["errors"][key if kind == "position" else key + "_ang"] for r in records])
+        C = np.array([sum(r["parts"].get(f"{kind}/{k}", np.zeros((3, 3))) for k in parts) for r in records])
         rms = float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
         pred = float(np.sqrt(np.mean(np.trace(C, axis1=1, axis2=2))))
         d2, inside, zl = [], [], []
@@ -188,14 +201,15 @@ def decomposition_table(records) -> list:
             zl.append(y[-1])
             inside.append(np.linalg.norm(x) <= u95_radius(S))
         nan = float("nan")
-        rows.append({"source": key, "rms_um": rms * 1e6, "predicted_rms_um": pred * 1e6,
+        rows.append({"kind": kind, "source": key, "unit": "um" if kind == "position" else "urad",
+                     "rms": rms * 1e6, "predicted_rms": pred * 1e6,
                      "mean_d2": float(np.mean(d2)) if d2 else nan,
                      "inside_own_U95": float(np.mean(inside)) if inside else nan,
                      "z_rms_largest_axis": float(np.sqrt(np.mean(np.square(zl)))) if zl else nan})
     return rows
 
 
-def model_coverage(records, n_seeds: int, *, worlds: int = 2000, rng=0) -> np.ndarray:
+def model_coverage(records, n_seeds: int, *, worlds: int = 2000, rng=0, kind: str = "position") -> np.ndarray:
     """Coverage of U95 that a budget which is *exactly right* would show on these targets.
 
     Resamples the twin's worlds: per seed one calibration error ``δθ ~ N(0, Σ_θ)`` shared by all
@@ -211,11 +225,11 @@ def model_coverage(records, n_seeds: int, *, worlds: int = 2000, rng=0) -> np.nd
         S = rs[0]["calibration_covariance"]
         w, V = np.linalg.eigh(S)
         L = V * np.sqrt(np.clip(w, 0.0, None))
-        Pd = np.array([r["Pd"] for r in rs])  # (k, 3, n)
-        sysC = np.array([r["parts"]["position/tracker_systematic"] for r in rs])
-        rest = np.array([r["position_covariance"] for r in rs]) - sysC
+        Pd = np.array([r["Pd" if kind == "position" else "Ad"] for r in rs])  # (k, 3, n)
+        sysC = np.array([r["parts"][f"{kind}/tracker_systematic"] for r in rs])
+        rest = np.array([r[f"{kind}_covariance"] for r in rs]) - sysC
         Lr = np.linalg.cholesky(rest + 1e-30 * np.eye(3))
-        U = np.array([u95_radius(r["position_covariance"]) for r in rs])
+        U = np.array([u95_radius(r[f"{kind}_covariance"]) for r in rs])
         prep[s] = (L, Pd, Lr, U)
     out = np.zeros(worlds)
     for i in range(worlds):
@@ -272,14 +286,17 @@ def main(argv=None) -> int:
               + " ".join(f"{v:5.2f}" for v in s["position_z_rms"]) + "     "
               + " ".join(f"{v:5.2f}" for v in s["angle_z_rms"]))
     print("in U95: true error vector within U95 of the reported estimate (goal 93-97 %); bound: |true error| <= bound95.")
-    rows = decomposition_table(split) if split else []
+    rows = (decomposition_table(split) + decomposition_table(split, "angle")) if split else []
     if rows:
-        print(f"\nposition error by source, {len(split)} targets (target minus gauge-volume measurement; twin's truth)")
-        print(f"{'source':<15} {'rms um':>7} {'pred um':>7} {'mean d2':>7} {'in own U95':>10} {'z rms largest axis':>18}")
-        for r in rows:
-            print(f"{r['source']:<15} {r['rms_um']:>7.2f} {r['predicted_rms_um']:>7.2f} {r['mean_d2']:>7.2f} "
-                  f"{100 * r['inside_own_U95']:>9.1f}% {r['z_rms_largest_axis']:>18.2f}")
-        print("mean d2: 3 if the share of the budget explains the source; n/a (nan) where the budget's share is 0.")
+        for kind, unit in (("position", "um"), ("angle", "urad")):
+            print(f"\n{kind} error by source, {len(split)} targets (target minus gauge-volume measurement; twin's truth)")
+            print(f"{'source':<15} {'rms ' + unit:>9} {'pred ' + unit:>9} {'mean d2':>7} {'in own U95':>10} "
+                  f"{'z rms largest axis':>18}")
+            for r in rows:
+                if r["kind"] == kind:
+                    print(f"{r['source']:<15} {r['rms']:>9.2f} {r['predicted_rms']:>9.2f} {r['mean_d2']:>7.2f} "
+                          f"{100 * r['inside_own_U95']:>9.1f}% {r['z_rms_largest_axis']:>18.2f}")
+        print("mean d2: 3 if the share of the budget explains the source; nan where the budget's share is 0.")
         n = len(seeds)
         mc = model_coverage(split, n)
         lo, med, hi = np.percentile(mc, [5, 50, 95])
@@ -295,6 +312,14 @@ def main(argv=None) -> int:
         rows.append({"source": "model_coverage", "seeds": n, "mean": float(mc.mean()), "p5": lo, "median": med,
                      "p95": hi, "measured": meas, "p_le_measured": float(np.mean(mc <= meas)),
                      "p_window_5_seeds": window})
+        mca = model_coverage(split, n, kind="angle")
+        meas_a = coverage(allp)["angle_inside_U95"]
+        print(f"angle, the same: over {n} seeds mean {100 * mca.mean():.1f} %, 5-95 % range "
+              + "{:.1f}-{:.1f} %".format(*(100 * np.percentile(mca, [5, 95])))
+              + f"; measured {100 * meas_a:.1f} %, P(coverage >= measured) = {np.mean(mca >= meas_a):.2f}")
+        rows.append({"source": "model_coverage_angle", "seeds": n, "mean": float(mca.mean()),
+                     "p5": float(np.percentile(mca, 5)), "p95": float(np.percentile(mca, 95)), "measured": meas_a,
+                     "p_ge_measured": float(np.mean(mca >= meas_a))})
     if args.json:
         from finepose.utils import atomic_write
 

@@ -7,6 +7,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import InputError
 
 
@@ -130,11 +132,15 @@ def _demo(args) -> int:
         print(json.dumps(results, indent=1))
         return 0
     print(f"{'controller':<10} {'cube':>5} {'mean um':>8} {'max um':>8} {'mean deg':>9} {'converged':>9} "
-          f"{'<=1 corr.':>9} {'max steps':>9} {'tracker um':>10}")
+          f"{'<=1 corr.':>9} {'max steps':>9} {'tracker um':>10} {'U95 um':>7}")
     for r in summary_rows(results):
+        cube = next(c for c in results["controllers"][r["controller"]]["cubes"] if c["edge_mm"] == r["edge_mm"])
         print(f"{r['controller']:<10} {r['edge_mm']:>3.0f}mm {r['mean_error_um']:>8.1f} {r['max_error_um']:>8.1f} "
               f"{r['mean_angle_error_deg']:>9.4f} {100 * r['converged_fraction']:>8.0f}% "
-              f"{100 * r['within_one_correction']:>8.0f}% {r['max_steps']:>9d} {r['mean_tracker_error_um']:>10.1f}")
+              f"{100 * r['within_one_correction']:>8.0f}% {r['max_steps']:>9d} {r['mean_tracker_error_um']:>10.1f} "
+              f"{_mean_u95(cube['points']):>7.1f}")
+    print("U95 um: mean over the targets of the radius that holds the true error vector with 95 % around the "
+          "servo's estimate (docs/uncertainty.md)")
     for k, v in results["iso9283"].items():
         print(f"ISO 9283 {k:<10} AP_P {v['AP_um']:6.1f} um   RP_l {v['RP_um']:6.1f} um  (worst of P1-P5, "
               f"{v['cycles']} cycles, {v['edge_mm']:.0f} mm cube)")
@@ -172,14 +178,21 @@ def _directions(args, out: Path, cfg, command: str) -> int:
         print(json.dumps(results, indent=1))
         return 0
     print(f"{'controller':<10} {'tracked':>8} {'in tol':>7} {'mean um':>8} {'max um':>7} {'max deg':>8} "
-          f"{'corr.':>6} {'max':>4} {'<=1 corr.':>9}")
+          f"{'corr.':>6} {'max':>4} {'<=1 corr.':>9} {'U95 um':>7}")
     for r in directions_rows(results):
         print(f"{r['controller']:<10} {r['tracked']:>3d}/{r['targets']:<4d} {100 * r['within_tolerance']:>6.0f}% "
               f"{r['mean_error_um']:>8.1f} {r['max_error_um']:>7.1f} {r['max_angle_error_deg']:>8.4f} "
-              f"{r['corrections']:>6d} {r['max_steps']:>4d} {100 * r['within_one_correction']:>8.0f}%")
+              f"{r['corrections']:>6d} {r['max_steps']:>4d} {100 * r['within_one_correction']:>8.0f}% "
+              f"{_mean_u95(results['directions']['controllers'][r['controller']]['targets']):>7.1f}")
     print(f"done in {results['elapsed_s']:.1f} s; wrote {out / 'results.json'}"
           + ("" if args.no_report else f", {out / 'report.html'} and the figures"))
     return 0
+
+
+def _mean_u95(points) -> float:
+    """Mean ``position_U95_um`` of the points that carry an uncertainty (NaN if none does)."""
+    u = [p["uncertainty"]["position_U95_um"] for p in points if p.get("uncertainty")]
+    return float(np.mean(u)) if u else float("nan")
 
 
 def _write_outputs(folder, results: dict, *, report: bool, writers=None) -> None:
