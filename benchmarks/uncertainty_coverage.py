@@ -18,7 +18,7 @@ without the ISO 9283 cycles after it, which carry no per-point uncertainty (``--
 gauge-volume orientation, its default).
 
 ``--decompose`` splits every target's true error ``ε = ê - (m_t - m_g) + a + r`` into its
-sources with the twin's truth (cube test only): the tracker is re-run on the same detections with
+sources with the twin's truth: the tracker is re-run on the same detections with
 the true rig and the true markers (leaving image noise and perspective bias: "random"), with
 the true rig and the scanned markers (adds the reference scan) and as the servo ran it (adds the
 rig calibration); ``r`` is the true motion after the accepting measurement. Each source is
@@ -99,11 +99,25 @@ def _cube_points(rig: str, seed: int, quick: bool, full_demo: bool, decompose: b
         ([] if split is None else split.records)
 
 
-def _directions_points(rig: str, seed: int, quick: bool) -> dict:
-    from finepose.experiments.directions import run_directions_demo
+def _directions_points(rig: str, seed: int, quick: bool, decompose: bool) -> tuple[dict, list]:
+    """Per controller, the targets of ``run_directions_demo(rig=, seed=, quick=)`` (single gauge
+    orientation); with ``decompose`` the same calls made here, so the scene can be wrapped."""
+    from finepose.experiments import directions as dx
 
-    r = run_directions_demo(rig=rig, seed=seed, quick=quick)
-    return {c: d["targets"] for c, d in r["directions"]["controllers"].items()}
+    if not decompose:
+        r = dx.run_directions_demo(rig=rig, seed=seed, quick=quick)
+        return {c: d["targets"] for c, d in r["directions"]["controllers"].items()}, []
+    from finepose.sim.scene import Scene, load_scene_config
+
+    scene = Scene(load_scene_config(None), rig=rig, seed=seed)
+    split = _Decomposition(scene)
+    scene.calibrate()
+    scene.calibrate_gauge_volume(frames=8)
+    plan = dx.directions_plan(quick)
+    targets = dx.direction_targets(scene, tilts_deg=plan["tilts_deg"], rotations_deg=plan["rotations_deg"],
+                                   n_random=plan["n_random"], rng=np.random.default_rng([seed, 19]))
+    res = dx.run_directions(scene, targets)
+    return {c: d["targets"] for c, d in res["controllers"].items()}, split.records
 
 
 class _Decomposition:
@@ -153,21 +167,23 @@ class _Decomposition:
         s = self.scene
         t, g = self._by_id.get(id(m)), self._by_id.get(id(s.gauge_measurement))
         if t is not None and g is not None:
+            # the target's turn against the gauge-volume pose: the gauge's angle error turns with it
+            Rt = np.asarray(T_des)[:3, :3] @ s.T_rig_sample_gauge[:3, :3].T
             d = {"random": (t["exact"] - t["true"]) - (g["exact"] - g["true"]),
                  "reference_scan": (t["scanned"] - t["exact"]) - (g["scanned"] - g["exact"]),
                  "calibration": (t["measured"] - t["scanned"]) - (g["measured"] - g["scanned"]),
                  "arm": s.true_target_rig() - t["true"],
-                 # angle (rotation vectors; the cube test's targets are not turned against the gauge pose)
-                 "random_ang": t["exact_ang"] - g["exact_ang"],
-                 "reference_scan_ang": (t["scanned_ang"] - t["exact_ang"]) - (g["scanned_ang"] - g["exact_ang"]),
-                 "calibration_ang": (t["measured_ang"] - t["scanned_ang"]) - (g["measured_ang"] - g["scanned_ang"]),
+                 # angle (rotation vectors): ε_ang - ê_ang = -(m_t - R_turn m_g)
+                 "random_ang": t["exact_ang"] - Rt @ g["exact_ang"],
+                 "reference_scan_ang": (t["scanned_ang"] - t["exact_ang"]) - Rt @ (g["scanned_ang"] - g["exact_ang"]),
+                 "calibration_ang": (t["measured_ang"] - t["scanned_ang"]) - Rt @ (g["measured_ang"] - g["scanned_ang"]),
                  "arm_ang": rotvec_from_matrix(s.true_T_rig_sample()[:3, :3] @ t["R_true"].T)}
             from finepose.servo.uncertainty import _point_jacobian
 
             # what the budget's systematic share is made of, for the resampling of model_coverage()
             Pd = _point_jacobian(m.T_rig_sample, s.p_target_sample) @ m.calibration_jacobian - \
                 _point_jacobian(s.gauge_measurement.T_rig_sample, s.p_target_sample) @ s.gauge_measurement.calibration_jacobian
-            Ad = m.calibration_jacobian[:3] - s.gauge_measurement.calibration_jacobian[:3]  # not turned
+            Ad = m.calibration_jacobian[:3] - Rt @ s.gauge_measurement.calibration_jacobian[:3]
             self.records.append({"errors": d, "parts": U.parts, "seed": s.seed, "Pd": Pd, "Ad": Ad,
                                  "calibration_covariance": s.rig_covariance.covariance,
                                  "position_covariance": U.position_covariance,
@@ -251,7 +267,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="quick demos (10 and 40 mm cubes; quick directions)")
     ap.add_argument("--experiment", default="cube", choices=("cube", "directions"))
     ap.add_argument("--full-demo", action="store_true", help="cube: run run_demo itself (with the ISO 9283 cycles)")
-    ap.add_argument("--decompose", action="store_true", help="cube: split every true error by source (twin's truth)")
+    ap.add_argument("--decompose", action="store_true", help="split every true error by source (twin's truth)")
     ap.add_argument("--json", help="also write the per-seed statistics to this file")
     args = ap.parse_args(argv)
     by_ctrl: dict = {}
@@ -263,7 +279,8 @@ def main(argv=None) -> int:
             pts, rec = _cube_points(args.rig, seed, args.quick, args.full_demo, args.decompose)
             split.extend(rec)
         else:
-            pts = _directions_points(args.rig, seed, args.quick)
+            pts, rec = _directions_points(args.rig, seed, args.quick, args.decompose)
+            split.extend(rec)
         for c, p in pts.items():
             by_ctrl.setdefault(c, []).extend(p)
         s = coverage([q for p in pts.values() for q in p])
@@ -306,9 +323,9 @@ def main(argv=None) -> int:
         print(f"\nposition coverage an exactly right budget would give on these worlds (resampled calibration "
               f"and noise, 2000 draws):\n  over {n} seeds: mean {100 * mc.mean():.1f} %, median {100 * med:.1f} %, "
               f"5-95 % range {100 * lo:.1f}-{100 * hi:.1f} %; measured {100 * meas:.1f} %, "
-              f"P(coverage <= measured) = {np.mean(mc <= meas):.2f}\n  over 5 seeds: 5-95 % range "
-              + "{:.1f}-{:.1f} %".format(*(100 * np.percentile(mc5, [5, 95])))
-              + f", inside the acceptance's 93-97 % with probability {window:.2f}")
+              f"P(coverage <= measured) = {np.mean(mc <= meas):.2f}\n  over 5 seeds: "
+              + ("" if n == 5 else "5-95 % range {:.1f}-{:.1f} %, ".format(*(100 * np.percentile(mc5, [5, 95]))))
+              + f"inside the acceptance's 93-97 % with probability {window:.2f}")
         rows.append({"source": "model_coverage", "seeds": n, "mean": float(mc.mean()), "p5": lo, "median": med,
                      "p95": hi, "measured": meas, "p_le_measured": float(np.mean(mc <= meas)),
                      "p_window_5_seeds": window})
