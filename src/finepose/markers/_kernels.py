@@ -35,24 +35,27 @@ def blurred_edge_system(theta, x, y, intensity, na, nb, starts, counts, ok):
     """Weighted Gauss-Newton system of the blurred-ellipse fits (:mod:`.edgefit`), one pass over the pixels.
 
     For each fit ``s`` (pixels ``starts[s] : starts[s] + counts[s]``, skipped where not ``ok[s]``) and
-    parameters ``theta[s] = (A, B, C, D, E, a, b, log σ)``: the model ``f = a + b Φ(z)``, ``z`` the
-    signed distance to the ellipse over σ, its Jacobian ``J`` (8 rows), the weights
-    ``w = 1 / max(na + nb max(f, 0), 1e-12)`` and the residuals ``r = I - f``. Returns
-    ``JᵀWJ`` ``(S, 8, 8)``, ``JᵀWr`` ``(S, 8)`` and ``rᵀWr`` ``(S,)``.
+    parameters ``theta[s] = (A, B, C, D, E, a, b, log σ[, u, v])``: the model ``f = (a + b Φ(z)) h``, ``z``
+    the signed distance to the ellipse over σ and ``h = 1 + u x + v y`` the shading (1 with 8
+    parameters), its Jacobian ``J`` (8 or 10 rows), the weights ``w = 1 / max(na + nb max(f, 0), 1e-12)``
+    and the residuals ``r = I - f``. Returns ``JᵀWJ`` ``(S, P, P)``, ``JᵀWr`` ``(S, P)`` and ``rᵀWr`` ``(S,)``.
     """
-    S = theta.shape[0]
-    H = np.zeros((S, 8, 8))
-    g = np.zeros((S, 8))
+    S, P = theta.shape[0], theta.shape[1]
+    shade = P == 10
+    H = np.zeros((S, P, P))
+    g = np.zeros((S, P))
     cost = np.zeros(S)
     blk = 128  # pixels per block: the Jacobian rows of a block are formed, then summed in contiguous (SIMD) loops
-    J = np.empty((9, blk))  # row 8: the residual
-    Jw = np.empty((9, blk))
+    J = np.empty((P + 1, blk))  # row P: the residual
+    Jw = np.empty((P + 1, blk))
     for s in range(S):
         if not ok[s]:
             continue
         A, B, C, D, E = theta[s, 0], theta[s, 1], theta[s, 2], theta[s, 3], theta[s, 4]
         a, b, sig = theta[s, 5], theta[s, 6], math.exp(theta[s, 7])
-        h = np.zeros((9, 9))
+        u_ = theta[s, 8] if shade else 0.0
+        v_ = theta[s, 9] if shade else 0.0
+        h = np.zeros((P + 1, P + 1))
         for n0 in range(starts[s], starts[s] + counts[s], blk):
             m = min(blk, starts[s] + counts[s] - n0)
             for k in range(m):
@@ -70,32 +73,37 @@ def blurred_edge_system(theta, x, y, intensity, na, nb, starts, counts, ok):
                 e = math.exp(-0.5 * z * z)
                 phi = e * _INV_SQRT_2PI
                 Phi = _ndtr_from_exp(z, e)
-                f = a + b * Phi
+                sh = 1.0 + u_ * xn + v_ * yn
+                base = a + b * Phi
+                f = base * sh
                 w = 1.0 / max(na[n] + nb[n] * max(f, 0.0), 1e-12)
-                dq = -b * phi / (rD * sig)
+                dq = -b * phi / (rD * sig) * sh
                 J[0, k] = xx * dq
                 J[1, k] = xy2 * dq
                 J[2, k] = yy * dq
                 J[3, k] = 2.0 * xn * dq
                 J[4, k] = 2.0 * yn * dq
-                J[5, k] = 1.0
-                J[6, k] = Phi
-                J[7, k] = -b * phi * z
-                J[8, k] = intensity[n] - f
-                for i in range(9):
+                J[5, k] = sh
+                J[6, k] = Phi * sh
+                J[7, k] = -b * phi * z * sh
+                if shade:
+                    J[8, k] = base * xn
+                    J[9, k] = base * yn
+                J[P, k] = intensity[n] - f
+                for i in range(P + 1):
                     Jw[i, k] = w * J[i, k]
-            for i in range(9):
+            for i in range(P + 1):
                 for j in range(i + 1):
                     acc = 0.0
                     for k in range(m):
                         acc += Jw[i, k] * J[j, k]
                     h[i, j] += acc
-        for i in range(8):
-            g[s, i] = h[8, i]
+        for i in range(P):
+            g[s, i] = h[P, i]
             for j in range(i + 1):
                 H[s, i, j] = h[i, j]
                 H[s, j, i] = h[i, j]
-        cost[s] = h[8, 8]
+        cost[s] = h[P, P]
     return H, g, cost
 
 

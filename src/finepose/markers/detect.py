@@ -73,7 +73,8 @@ from ..camera.model import Intrinsics, distort_jacobian, project_normalized, unp
 from ..errors import InputError, ShapeError
 from .conic import cone_centres, ellipses_from_conics, pencil_centres_jacobian, solve_dual_conics
 from ._kernels import annulus_pixels, fit_points, window_stage
-from .edgefit import dual_conic_params, fit_blurred_ellipses, fit_textured_edges, point_conic_params
+from .edgefit import (SECTORS, dual_conic_params, fit_blurred_ellipses, fit_textured_edges, grouped_covariance,
+                      point_conic_params, residual_centre_covariance, sector_groups, without_shading)
 
 __all__ = [
     "REASON_OUTSIDE",
@@ -601,6 +602,7 @@ class _Window:
     band: tuple | None  # (qx, qy, value) of the inner-edge band for the intensity fit, or None
     outer_coarse: tuple | None = None  # (centre (2,), radius) of the outer contour, fit units, where its edge is not fitted
     outer_band: tuple | None = None  # (qx, qy, value) of the outer-edge band (:func:`.edgefit.fit_textured_edges`), or None
+    misfit: float = 1.0  # variance inflation of the centre from the fit's own residuals (:func:`_misfit_factor`)
 
 
 def _refine_scale(r_in_px: float, cfg: DetectorConfig) -> int:
@@ -892,8 +894,10 @@ def _centre_outside(px, cov, axes_fit, scale_px, shape, ring_ratio, contour_oute
 
 
 def _edge_covariances(wins, reason, fits, L, starts, counts) -> np.ndarray:
-    """Pixel-noise covariances ``(n, 2, 2)`` (fit units) of centres with derivatives ``L`` ``(n, 2, 10)`` w.r.t.
-    the (inner, outer) fit parameters of each window (zero for rejected windows)."""
+    """Covariances ``(n, 2, 2)`` (fit units) of centres with derivatives ``L`` ``(n, 2, 10)`` w.r.t. the
+    (inner, outer) fit parameters of each window (zero for rejected windows): the pixel noise propagated
+    through the gradient fits, inflated where the fits' own residuals say more (:func:`_gradient_jackknife`,
+    :func:`_misfit_factor`)."""
     n = len(wins)
     # Sensitivities of every line, projected onto the centre: P = L_edge G⁻¹ per fit.
     P = np.einsum("skj,sji->ski", L.reshape(n, 2, 2, 5).transpose(0, 2, 1, 3).reshape(2 * n, 2, 5), fits.inv)
@@ -904,7 +908,55 @@ def _edge_covariances(wins, reason, fits, L, starts, counts) -> np.ndarray:
             sl = [slice(starts[j], starts[j] + counts[j]) for j in (2 * i, 2 * i + 1)]
             cov_n[i] = _centre_covariance([(tx_all[:, q], ty_all[:, q]) for q in sl],
                                           [ln[:2] for ln in w.lines], w.A, w.win, w.noise, w.scale, w.full)
+    live = np.array([r is None for r in reason])
+    if np.any(live):
+        f = _misfit_factor(_gradient_jackknife(fits, L), cov_n)
+        for i in np.flatnonzero(live):
+            wins[i].misfit = max(wins[i].misfit, float(f[i]))
+            cov_n[i] *= f[i]
     return cov_n
+
+
+def _misfit_factor(V, cov) -> np.ndarray:
+    """Variance inflation ``(n,)`` of centres whose model covariance is ``cov`` and whose covariance from the
+    fits' own residuals is ``V`` (both ``(n, 2, 2)``): ``max(1, ½ tr(cov⁻¹ V))``, 1 where either is unusable."""
+    good = np.all(np.isfinite(V), axis=(1, 2)) & np.all(np.isfinite(cov), axis=(1, 2)) & (np.linalg.det(cov) > 0)
+    f = np.ones(V.shape[0])
+    if np.any(good):
+        f[good] = np.maximum(1.0, 0.5 * np.einsum("nij,nji->n", np.linalg.inv(cov[good]), V[good]))
+    return f
+
+
+def _gradient_jackknife(fits, L, sectors: int = SECTORS) -> np.ndarray:
+    """Covariances ``(n, 2, 2)`` of the centres with derivatives ``L`` ``(n, 2, 10)`` w.r.t. the (inner, outer)
+    dual-conic fits ``2i, 2i + 1``, from the fits' own residuals: the delete-a-group jackknife over antipodal
+    sector pairs of both edges (:func:`.edgefit.grouped_covariance`; why pairs and sectors:
+    :func:`.edgefit.residual_centre_covariance`). Leaving the lines of group ``g`` out of a fit moves its
+    parameters by ``(G - G_g)⁻¹ Σ_g w m e`` (``e`` the algebraic residuals, exact: the fit is linear)."""
+    x, y, _, _, w, _, _, _, _, m, e = fits.lines
+    S = fits.params.shape[0]
+    n, Gn = S // 2, sectors // 2
+    cen, _, _, _ = ellipses_from_conics(fits.conic)
+    key = fits.seg * Gn + sector_groups(x, y, cen, fits.seg, sectors)
+    K = S * Gn
+    mw = m * w
+    Gs = np.empty((K, 5, 5))
+    Ss = np.empty((K, 5))
+    for a in range(5):
+        Ss[:, a] = np.bincount(key, weights=mw[a] * e, minlength=K)
+        for b in range(a, 5):
+            Gs[:, a, b] = Gs[:, b, a] = np.bincount(key, weights=mw[a] * m[b], minlength=K)
+    used = (np.bincount(key, minlength=K) > 0).reshape(S, Gn)
+    Gs, Ss = Gs.reshape(S, Gn, 5, 5), Ss.reshape(S, Gn, 5)
+    Gt = Gs.sum(axis=1)
+    Gout = Gt[:, None] - Gs + 1e-12 * np.eye(5) * np.diagonal(Gt, axis1=1, axis2=2)[:, None, None, :]
+    ok = np.all(np.isfinite(Gout), axis=(2, 3)) & (np.abs(np.linalg.det(Gout)) > 0) & used
+    dp = np.zeros((S, Gn, 5))
+    dp[ok] = np.linalg.solve(Gout[ok], Ss[ok][..., None])[..., 0]
+    dp = dp.reshape(n, 2, Gn, 5)
+    delta = np.einsum("nik,ngk->ngi", L[:, :, :5], dp[:, 0]) + np.einsum("nik,ngk->ngi", L[:, :, 5:], dp[:, 1])
+    V, _ = grouped_covariance(delta, ok.reshape(n, 2, Gn)[:, 0] & ok.reshape(n, 2, Gn)[:, 1])
+    return V
 
 
 def _centres_and_derivatives(mode, fits, axe, ci, co_, reason):
@@ -950,15 +1002,47 @@ def _intensity_fits(wins, params, reason):
     noise = np.array([wins[i].noise for i in use])
     dot, ring = (np.array([wins[i].levels[j] for i in use]) for j in (0, 1))
     sigma = np.array([wins[i].spread / np.sqrt(2.0 * np.pi) / wins[i].r_in_px for i in use])
-    ef = fit_blurred_ellipses(x, y, val, seg, noise, conic0, ring, dot - ring, sigma)
-    ok = ef.ok & ok0
-    dual = ef.dual_params()
+    # Shaded model (a brightness gradient across the marker, e.g. vignetting) and the same held flat: the flat
+    # one is kept unless the data show the shading (:func:`_shading_matters`); the shading's two more
+    # parameters cost ~30 % in σ where there is none, and an ignored one moves the centre unseen.
+    ef_s = fit_blurred_ellipses(x, y, val, seg, noise, conic0, ring, dot - ring, sigma, shading=True)
+    ef_f = without_shading(ef_s)
+    shaded = _shading_matters(ef_f, ef_s)
+    V_s, cov_s = residual_centre_covariance(ef_s, x, y, val, seg, noise)
+    V_f, cov_f = residual_centre_covariance(ef_f, x, y, val, seg, noise)
+    V, cov_noise = np.where(shaded[:, None, None], V_s, V_f), np.where(shaded[:, None, None], cov_s, cov_f)
+    ok = np.where(shaded, ef_s.ok, ef_f.ok) & ok0
+    dual = np.where(shaded[:, None], ef_s.dual_params(), ef_f.dual_params())
+    # the covariance of the pixel noise, inflated where the fit's own residuals say more
+    f = _misfit_factor(V, cov_noise)
     for j, i in enumerate(use):
         if ok[j]:
-            p[i], cov[i], done[i] = dual[j], ef.centre_cov[j], True
+            p[i], cov[i], done[i] = dual[j], cov_noise[j] * f[j], True
+            wins[i].misfit = float(f[j])
         else:
             reason[i] = "fit"
     return p, cov, done
+
+
+_SHADING_D2 = 9.21  # χ²₂ at 99 %: the shading is kept where the two centres differ beyond this
+
+
+def _shading_matters(flat, shaded) -> np.ndarray:
+    """Which intensity fits need the shading ``(S,)`` bool: the centres of the flat and the shaded fit differ
+    by ``Δ``, whose covariance where there is no shading is ``V_shaded - V_flat`` (the shaded estimate is
+    efficient under either, the flat one only without shading: Hausman's test); shading where
+    ``Δᵀ (V_shaded - V_flat)⁻¹ Δ > 9.21`` (χ²₂, 99 %)."""
+    d = flat.centre - shaded.centre
+    Vd = _shaded_cov(shaded) - flat.centre_cov + 1e-30 * np.eye(2)
+    good = np.all(np.isfinite(Vd), axis=(1, 2)) & np.all(np.isfinite(d), axis=1) & (np.linalg.det(Vd) > 0)
+    d2 = np.full(d.shape[0], np.inf)
+    d2[good] = np.einsum("si,sij,sj->s", d[good], np.linalg.inv(Vd[good]), d[good])
+    return (d2 > _SHADING_D2) & shaded.ok
+
+
+def _shaded_cov(fits) -> np.ndarray:
+    """Noise covariance ``(S, 2, 2)`` of the centres of shaded fits (``J_c H⁻¹ J_cᵀ``, not χ²-inflated)."""
+    return fits.centre_cov / np.maximum(fits.chi2, 1.0)[:, None, None]
 
 
 def _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior, harmonics=None):

@@ -35,7 +35,8 @@ from ..errors import ShapeError
 from ._kernels import blurred_edge_system, textured_edge_system
 from .conic import duals_from_params
 
-__all__ = ["EdgeFits", "dual_conic_params", "fit_blurred_ellipses", "fit_textured_edges", "point_conic_params"]
+__all__ = ["EdgeFits", "dual_conic_params", "fit_blurred_ellipses", "fit_textured_edges", "grouped_covariance",
+           "point_conic_params", "residual_centre_covariance", "sector_groups", "without_shading"]
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,8 @@ class EdgeFits:
         False where the fit failed (too few pixels, singular, not an ellipse, diverged).
     conic_cov : (S, 5, 5) float or None
         Covariance of ``(A, B, C, D, E)`` (χ²-inflated like ``centre_cov``).
+    normal_matrix : (S, P, P) float or None
+        ``Jᵀ W J`` at ``params`` (not inflated).
     """
 
     params: np.ndarray
@@ -64,6 +67,7 @@ class EdgeFits:
     chi2: np.ndarray
     ok: np.ndarray
     conic_cov: np.ndarray | None = None
+    normal_matrix: np.ndarray | None = None
 
     def dual_params(self) -> np.ndarray:
         """``(S, 5)`` dual-conic parameters (:func:`.conic.solve_dual_conics` convention, ``C*_33 = 1``)."""
@@ -119,7 +123,7 @@ def _centres(c5: np.ndarray):
 
 
 def fit_blurred_ellipses(x, y, intensity, seg, noise, conic0, level0, step0, sigma0, *,
-                         iterations: int = 2) -> EdgeFits:
+                         iterations: int = 2, shading: bool = False) -> EdgeFits:
     """Weighted Gauss-Newton fits of blurred elliptical edges (module docstring), many at once.
 
     Parameters
@@ -140,12 +144,20 @@ def fit_blurred_ellipses(x, y, intensity, seg, noise, conic0, level0, step0, sig
         Starting outside level ``a``, step ``b`` (inside minus outside) and blur ``σ`` (fit units).
     iterations : int
         Gauss-Newton steps (the start is the dual-conic fit, within a few hundredths of a pixel).
+    shading : bool
+        Multiply the model by ``h = 1 + u x + v y`` (two more parameters, ``params[:, 8:10]``): a
+        brightness that varies across the marker (vignetting, uneven light). Without it a gradient moves
+        the fitted centre, by about ``2√π σ g r (a + b/2) / b`` for a relative gradient ``g`` per pixel, a
+        radius ``r`` and blur ``σ`` (px): 0.03 px at 40 % vignetting on a 30 px disk — and the residuals
+        cannot show it (it is the ellipse's own first harmonic).
 
     Returns
     -------
     EdgeFits
     """
     theta = np.concatenate([np.asarray(conic0, np.float64), np.c_[level0, step0, np.log(np.maximum(sigma0, 1e-6))]], axis=1)
+    if shading:
+        theta = np.concatenate([theta, np.zeros((theta.shape[0], 2))], axis=1)
     x, y, I, na, nb, starts, npix = _flat_inputs("fit_blurred_ellipses", x, y, intensity, seg, noise, theta.shape[0])
     return _gauss_newton(lambda th, ok_: blurred_edge_system(th, x, y, I, na, nb, starts, npix, ok_), npix, theta,
                          iterations, min_pixels=20)
@@ -256,4 +268,99 @@ def _gauss_newton(system, npix, theta, iterations, min_pixels, linear=None) -> E
     conic_cov = Hinv[:, :5, :5] * infl
     cov = np.einsum("sij,sjk,slk->sil", Jc, conic_cov, Jc)
     ok &= np.all(np.isfinite(cov), axis=(1, 2)) & np.all(np.isfinite(c), axis=1)
-    return EdgeFits(theta, c, cov, chi2, ok, conic_cov)
+    return EdgeFits(theta, c, cov, chi2, ok, conic_cov, H)
+
+
+SECTORS = 24  # angular sectors of an edge for the residual covariance (12 antipodal pairs)
+
+
+def sector_groups(x, y, centre, seg, sectors: int = SECTORS) -> np.ndarray:
+    """Antipodal-pair sector index ``(N,)`` (``0 … sectors/2 - 1``) of every pixel or line, by its angle about
+    ``centre[seg]`` ``(S, 2)``: sectors ``k`` and ``k + sectors/2`` share group ``k``."""
+    c = np.asarray(centre, np.float64)[np.asarray(seg, np.intp)]
+    phi = np.arctan2(np.asarray(y) - c[:, 1], np.asarray(x) - c[:, 0])
+    k = np.floor((phi + np.pi) * (sectors / (2.0 * np.pi))).astype(np.intp) % sectors
+    return k % (sectors // 2)
+
+
+def grouped_covariance(delta: np.ndarray, groups_ok: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Delete-a-group jackknife covariance ``(S, d, d)`` from the leave-one-group-out changes ``(S, G, d)``.
+
+    ``delta[s, g]`` is how much estimate ``s`` moves when group ``g`` of its data is left out; the groups
+    must be (nearly) independent. ``V = (G - 1)/G Σ_g (δ_g - δ̄)(δ_g - δ̄)ᵀ`` over the groups used
+    (``groups_ok``). Returns ``V`` and the number of groups used ``(S,)``.
+    """
+    d = np.asarray(delta, np.float64)
+    used = np.ones(d.shape[:2], bool) if groups_ok is None else np.asarray(groups_ok, bool)
+    n = used.sum(axis=1)
+    mean = np.where(used[..., None], d, 0.0).sum(axis=1) / np.maximum(n, 1)[:, None]
+    dc = np.where(used[..., None], d - mean[:, None], 0.0)
+    V = np.einsum("sgi,sgj->sij", dc, dc) * ((n - 1) / np.maximum(n, 1))[:, None, None]
+    return V, n
+
+
+def residual_centre_covariance(fits: EdgeFits, x, y, intensity, seg, noise, *, sectors: int = SECTORS):
+    """Centre covariances of :func:`fit_blurred_ellipses` results from the fits' own residuals.
+
+    The pixels of each edge are pooled in antipodal pairs of angular sectors about the fitted centre
+    (:func:`sector_groups`); each pair's score ``Jᵀ W r`` moves the parameters by ``H⁻¹ Jᵀ W r`` and the
+    centre by ``J_c`` of that; the delete-a-group jackknife of these (:func:`grouped_covariance`, leaving a
+    pair out moves the parameters by ``(H - H_g)⁻¹ s_g``). Why pooled, and why in pairs:
+
+    * neighbouring pixels' residuals are correlated wherever the model misfits (a texture edge, a JPEG
+      block, a neighbour's ring): pooled per sector, the sectors are nearly independent, and the count of
+      *sectors* is the effective number of degrees of freedom, not that of pixels;
+    * a misfit that is the same in opposite sectors (a profile shape that is not Gaussian, the ellipse's
+      own symmetric deviations) cancels in the centre; in one group it cancels in the group's influence
+      too, so it does not count as error (a per-pixel sandwich counted it: ~20× too large on clean edges).
+
+    With pure pixel noise of the model's variance the result equals the noise covariance ``J_c H⁻¹ J_cᵀ``
+    on average. Returns ``(V (S, 2, 2), noise (S, 2, 2))``: this covariance and the noise-only one
+    (not χ²-inflated), fit units.
+    """
+    G = sectors // 2
+    x, y, I, na, nb, _, npix = _flat_inputs("residual_centre_covariance", x, y, intensity, seg, noise, fits.params.shape[0])
+    S = fits.params.shape[0]
+    key = np.asarray(seg, np.intp) * G + sector_groups(x, y, fits.centre, seg, sectors)
+    order = np.argsort(key, kind="stable")
+    counts = np.bincount(key, minlength=S * G)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    theta = np.repeat(fits.params, G, axis=0)
+    P = theta.shape[1]
+    ok = np.repeat(fits.ok, G) & (counts > 0)
+    Hg, gg, _ = blurred_edge_system(theta, x[order], y[order], I[order], na[order], nb[order], starts, counts, ok)
+    Hg, gg = Hg.reshape(S, G, P, P), gg.reshape(S, G, P)
+    H = Hg.sum(axis=1)
+    good = fits.ok & np.all(np.isfinite(H), axis=(1, 2))
+    Hs = np.where(good[:, None, None], H, np.eye(P))
+    Hinv = np.linalg.pinv(Hs)
+    _, Jc, _ = _centres(fits.params[:, :5])
+    # leaving group g out moves the parameters by (H - H_g)⁻¹ s_g (exact for the linearised fit), the centre by J_c of that
+    Hout = Hs[:, None] - np.where(ok.reshape(S, G)[..., None, None], Hg, 0.0)
+    Hout = Hout + 1e-12 * np.eye(P) * np.diagonal(Hs, axis1=1, axis2=2)[:, None, None, :]
+    step = np.linalg.solve(Hout, np.where(ok.reshape(S, G)[..., None], gg, 0.0)[..., None])[..., 0]  # (S, G, P)
+    V, _ = grouped_covariance(np.einsum("sik,sgk->sgi", Jc, step[..., :5]), ok.reshape(S, G))
+    noise_cov = np.einsum("sij,sjk,slk->sil", Jc, Hinv[:, :5, :5], Jc)
+    V[~good], noise_cov[~good] = np.inf, np.inf
+    return V, noise_cov
+
+
+def without_shading(fits: EdgeFits) -> EdgeFits:
+    """The fits of :func:`fit_blurred_ellipses` ``(shading=True)`` with the shading held at zero.
+
+    One constrained step from the shaded solution, ``θ₈ += H₈₈⁻¹ H₈ₛ (u, v)`` (exact for the linearised
+    fit: the least-squares solution with ``u = v = 0``). ``centre_cov`` is the noise covariance
+    ``J_c H₈₈⁻¹ J_cᵀ`` (not χ²-inflated); ``chi2`` is carried over.
+    """
+    H = fits.normal_matrix
+    if fits.params.shape[1] != 10 or H is None:
+        raise ShapeError("without_shading: needs fits of fit_blurred_ellipses(shading=True)")
+    S = H.shape[0]
+    ok = fits.ok & np.all(np.isfinite(H), axis=(1, 2))
+    H88 = np.where(ok[:, None, None], H[:, :8, :8], np.eye(8))
+    theta = fits.params[:, :8] + np.linalg.solve(H88, np.einsum("sij,sj->si", H[:, :8, 8:], fits.params[:, 8:])[..., None])[..., 0]
+    c, Jc, ok_c = _centres(theta[:, :5])
+    inv = np.linalg.pinv(H88)
+    cov = np.einsum("sij,sjk,slk->sil", Jc, inv[:, :5, :5], Jc)
+    ok &= ok_c & np.all(np.isfinite(cov), axis=(1, 2))
+    return EdgeFits(theta, c, cov, fits.chi2, ok, inv[:, :5, :5], H88 if S else H88)
