@@ -73,6 +73,21 @@ def match(found_uv, truth_uv, radius):
     return found_uv[j[ok]] - truth_uv[ok], ok, int(np.count_nonzero(~near_any))
 
 
+def z_scores(res, truth_uv, radius):
+    """(error / reported σ) per axis ``(k, 2)`` of the detections in ``res`` nearest each truth within radius."""
+    if len(res) == 0:
+        return np.zeros((0, 2))
+    d = np.linalg.norm(res.uv[:, None] - truth_uv[None], axis=2)
+    j = d.argmin(axis=0)
+    ok = d[j, np.arange(len(truth_uv))] < radius
+    sig = np.sqrt(np.diagonal(res.cov, axis1=1, axis2=2))[j[ok]]
+    return (res.uv[j[ok]] - truth_uv[ok]) / sig
+
+
+def zrms(z):
+    return np.sqrt(np.mean(z**2, axis=0)) if len(z) else np.full(2, np.nan)
+
+
 def rms(e):
     return float(np.sqrt(np.mean(np.sum(e**2, axis=1)) / 2)) if len(e) else float("nan")
 
@@ -147,16 +162,18 @@ def main(argv=None) -> int:
     frames = 1 if args.quick else 3
     print(f"# detection benchmark: {intr.width}x{intr.height} px, 20 markers per frame, {frames} frame(s) per scene, one core")
     print("# RMS = per-axis centre error RMS vs exact projected centre (px); det = detected/visible; false = detections on no marker")
-    hdr = (f"{'size':>5} {'tilt':>4} {'focus':>8} | {'ours rms':>9} {'det':>6} {'false':>5} {'t_full ms':>9} {'t_track ms':>10} "
+    print("# z u/v = RMS of (error / reported σ) per axis, full frame (1 if the reported σ is right); z trk = the same, tracking")
+    hdr = (f"{'size':>5} {'tilt':>4} {'focus':>8} | {'ours rms':>9} {'det':>6} {'false':>5} {'z u':>5} {'z v':>5} {'z trk':>5} "
+           f"{'t_full ms':>9} {'t_track ms':>10} "
            f"| {'blob rms':>9} {'det':>6} {'false':>5} {'t ms':>7} | {'blob/ours':>9} | rejected")
     print(hdr)
     print("-" * len(hdr))
     summary = []
-    all_o, all_b = [], []  # errors of every scene, for the pooled ratio
+    all_o, all_b, all_z = [], [], []  # errors of every scene, for the pooled ratio; z-scores
     for size in SIZES_PX:
         for tilt in (0, 45):
             for focus, dz in (("sharp", 0.0), ("defocus", 0.04)):
-                e_o, e_b, e_t = [], [], []
+                e_o, e_b, e_t, z_o, z_t = [], [], [], [], []
                 det_o = det_b = vis = false_o = false_b = 0
                 t_o = t_b = t_t = 0.0
                 reasons = {}
@@ -172,6 +189,7 @@ def main(argv=None) -> int:
                     t_o += time.perf_counter() - t0
                     e, ok, fa = match(res.uv, tr, 0.5 * size)
                     e_o.append(e)
+                    z_o.append(z_scores(res, tr, 0.5 * size))
                     for r in res.rejected_reason:
                         reasons[r] = reasons.get(r, 0) + 1
                     det_o += int(ok.sum())
@@ -184,6 +202,7 @@ def main(argv=None) -> int:
                                        normals=pn)
                     t_t += time.perf_counter() - t0
                     e_t.append(match(rt.uv, tr, 0.5 * size)[0])
+                    z_t.append(z_scores(rt, tr, 0.5 * size))
                     img8 = (fr.image >> 4).astype(np.uint8)
                     bd = blob_detector(size)
                     t0 = time.perf_counter()
@@ -197,7 +216,10 @@ def main(argv=None) -> int:
                 ro, rb = rms(np.concatenate(e_o)), rms(np.concatenate(e_b))
                 all_o.extend(e_o), all_b.extend(e_b)
                 rs = ", ".join(f"{k}:{v}" for k, v in sorted(reasons.items()))
-                print(f"{size:>5} {tilt:>4} {focus:>8} | {ro:9.4f} {det_o:>3}/{vis:<2} {false_o:>5} {1e3 * t_o / frames:9.1f} "
+                zo, zt = zrms(np.concatenate(z_o)), zrms(np.concatenate(z_t))
+                all_z.append(np.concatenate(z_o))
+                print(f"{size:>5} {tilt:>4} {focus:>8} | {ro:9.4f} {det_o:>3}/{vis:<2} {false_o:>5} {zo[0]:5.2f} {zo[1]:5.2f} "
+                      f"{np.sqrt(np.mean(zt**2)):5.2f} {1e3 * t_o / frames:9.1f} "
                       f"{1e3 * t_t / frames:10.1f} | {rb:9.4f} {det_b:>3}/{vis:<2} {false_b:>5} {1e3 * t_b / frames:7.0f} | "
                       f"{rb / ro if ro > 0 else float('nan'):9.1f} | {rs}")
                 summary.append((size, tilt, focus, ro, rb, det_o, det_b, vis, false_o, false_b, t_o / frames, t_t / frames, blur,
@@ -233,6 +255,9 @@ def main(argv=None) -> int:
     per_size = ", ".join(f"{sz} px {1e3 * np.median([s[11] for s in summary if s[0] == sz]):.1f} ms" for sz in SIZES_PX)
     print(f"tracking time (20 markers) median per marker size: {per_size}")
     print(f"false detections: ours {sum(s[8] for s in summary)}, blob {sum(s[9] for s in summary)}")
+    z = np.concatenate(all_z)
+    print(f"z (error / reported σ) over every full-frame detection: RMS u {zrms(z)[0]:.2f}, v {zrms(z)[1]:.2f}, "
+          f"|z| max {np.abs(z).max():.1f}, beyond 5σ {int(np.sum(np.any(np.abs(z) > 5, axis=1)))} of {len(z)}")
     print("tracking mode with predicted normals (3 deg RMS), centre rms px: "
           + ", ".join(f"{s[0]}/{s[1]}/{s[2]} {s[13]:.4f}" for s in summary if np.isfinite(s[13])))
     return 0

@@ -109,11 +109,14 @@ def test_tracking_mode_agrees_with_full_frame_and_feeds_detections():
     # By default these ~24 px disks are measured on every 2nd row and column: an even subset of the
     # same pixels, so the centre moves by about its (larger) σ at most, and the reported σ grows: the
     # intensity fit's part doubles, and the outer edge, on a quarter of its pixels too, tells the two cone
-    # solutions apart less surely (more of their spread enters).
+    # solutions apart less surely (more of their spread enters). On the sparse lattice the edge model's
+    # residuals cancel less well (an error beyond the pixel noise); the residual jackknife sees it and
+    # inflates σ further (up to ~3.5× here), so the error stays within its σ.
     tr = track_markers(fr.image, pred, search_px=6.0, diameter_px=25.0, intrinsics=intr)
     assert len(tr) == 3
     assert np.all(np.linalg.norm(tr.uv - every.uv, axis=1) < 3 * np.sqrt(2) * tr.sigma_px)
-    assert np.all((1.2 < tr.sigma_px / every.sigma_px) & (tr.sigma_px / every.sigma_px < 2.6))
+    assert np.all((1.2 < tr.sigma_px / every.sigma_px) & (tr.sigma_px / every.sigma_px < 4.0))
+    assert np.all(np.linalg.norm(tr.uv - fr.truth.uv, axis=1) < 3 * np.sqrt(2) * tr.sigma_px)
     assert np.abs(tr.uv - fr.truth.uv).max() < 0.03
     lost = track_markers(fr.image, [[50.0, 50.0]], search_px=5.0, diameter_px=25.0)
     assert len(lost) == 0 and len(lost.rejected_reason) == 1

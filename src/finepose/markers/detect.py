@@ -847,6 +847,10 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
         px = pts
         cov = (unit**2)[:, None, None] * cov_n
         scale_px = unit
+    if mode != "none":
+        # the bias correction's own limit (a floor the fits' residuals cannot show): a share of the correction
+        corr2 = np.sum((px[:, 0] - px[:, 1]) ** 2, axis=1)
+        cov = cov + (_CORRECTION_FLOOR**2 * np.where(np.isfinite(corr2), corr2, 0.0))[:, None, None] * np.eye(2)
     finite = np.all(np.isfinite(px[:, 0]), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
     outside = _centre_outside(px, cov, axe[0::per], scale_px, img.shape, cfg.ring_ratio, inner_only) & finite
     found = []
@@ -865,6 +869,10 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
 
 
 REASON_OUTSIDE = "centre outside its ellipses"
+# σ floor of a bias-corrected centre per axis, as a share of the correction |c - c_inner|: on the independent
+# renders (markers.robustness, noise-free) the cone centre keeps 5-15 % of a 0.1 px correction (30 px disks),
+# an error the fits' residuals cannot show; on the twin's renders ~1 %. docs/uncertainty.md.
+_CORRECTION_FLOOR = 0.05
 
 
 def _centre_outside(px, cov, axes_fit, scale_px, shape, ring_ratio, contour_outer) -> np.ndarray:
@@ -933,10 +941,22 @@ def _gradient_jackknife(fits, L, sectors: int = SECTORS) -> np.ndarray:
     sector pairs of both edges (:func:`.edgefit.grouped_covariance`; why pairs and sectors:
     :func:`.edgefit.residual_centre_covariance`). Leaving the lines of group ``g`` out of a fit moves its
     parameters by ``(G - G_g)⁻¹ Σ_g w m e`` (``e`` the algebraic residuals, exact: the fit is linear)."""
-    x, y, _, _, w, _, _, _, _, m, e = fits.lines
+    x, y, _, _, w, _, l1, l2, l3, m, e = fits.lines
     S = fits.params.shape[0]
     n, Gn = S // 2, sectors // 2
     cen, _, _, _ = ellipses_from_conics(fits.conic)
+    # The lines of pixels off the edge are offset from its tangents by their distance to it: a residual of the
+    # edge profile, not of the edge, which cancels across the profile but not within a sector of a pixel
+    # lattice. Removed (regressed per fit on 2 (C* l)_3 × the pixel's distance to the fitted conic) first.
+    p = np.repeat(fits.params.T, np.bincount(fits.seg, minlength=S), axis=1)
+    f3 = 0.5 * (p[3] * l1 + p[4] * l2) + l3
+    C = fits.conic[fits.seg]
+    Qv = (C[:, 0, 0] * x * x + 2 * C[:, 0, 1] * x * y + C[:, 1, 1] * y * y + 2 * C[:, 0, 2] * x + 2 * C[:, 1, 2] * y + C[:, 2, 2])
+    gx = 2 * (C[:, 0, 0] * x + C[:, 0, 1] * y + C[:, 0, 2])
+    gy = 2 * (C[:, 0, 1] * x + C[:, 1, 1] * y + C[:, 1, 2])
+    t = 2.0 * f3 * Qv / np.maximum(np.hypot(gx, gy), 1e-300)
+    alpha = np.bincount(fits.seg, weights=w * e * t, minlength=S) / np.maximum(np.bincount(fits.seg, weights=w * t * t, minlength=S), 1e-300)
+    e = e - alpha[fits.seg] * t
     key = fits.seg * Gn + sector_groups(x, y, cen, fits.seg, sectors)
     K = S * Gn
     mw = m * w
