@@ -77,6 +77,8 @@ from .edgefit import (SECTORS, dual_conic_params, fit_blurred_ellipses, fit_text
                       point_conic_params, residual_centre_covariance, sector_groups, without_shading)
 
 __all__ = [
+    "MAX_MISFIT",
+    "REASON_MISFIT",
     "REASON_OUTSIDE",
     "DetectorConfig",
     "MarkerDetections",
@@ -196,6 +198,12 @@ class MarkerDetections:
         Why each was rejected.
     bias_correction : str
         The perspective-bias correction that ran (:func:`effective_bias_correction`).
+    misfit : (n,) float
+        How much the fits' own residuals inflated each centre's variance beyond the pixel noise's
+        (``≥ 1``; :func:`.edgefit.residual_centre_covariance`). Where it exceeds the intensity fit's
+        reduced χ² (noise the window's estimate missed, e.g. JPEG) by more than ``MAX_MISFIT``, the misfit
+        is structured along the edge (a texture edge, a neighbour, a code band across it) and the marker is
+        rejected as ``REASON_MISFIT``.
     """
 
     uv: np.ndarray
@@ -208,6 +216,7 @@ class MarkerDetections:
     rejected_uv: np.ndarray
     rejected_reason: tuple = field(default=())
     bias_correction: str = ""
+    misfit: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __len__(self) -> int:
         return self.uv.shape[0]
@@ -246,6 +255,7 @@ class _Found:
     outer: np.ndarray
     axes: np.ndarray
     spread: float
+    misfit: float = 1.0
 
 
 # --------------------------------------------------------------------------- image helpers
@@ -603,6 +613,7 @@ class _Window:
     outer_coarse: tuple | None = None  # (centre (2,), radius) of the outer contour, fit units, where its edge is not fitted
     outer_band: tuple | None = None  # (qx, qy, value) of the outer-edge band (:func:`.edgefit.fit_textured_edges`), or None
     misfit: float = 1.0  # variance inflation of the centre from the fit's own residuals (:func:`_misfit_factor`)
+    structure: float = 1.0  # the same over the intensity fit's reduced χ²: misfit correlated along the edge
 
 
 def _refine_scale(r_in_px: float, cfg: DetectorConfig) -> int:
@@ -859,16 +870,20 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
             reason[i] = "fit"
         if reason[i] is None and outside[i]:
             reason[i] = REASON_OUTSIDE
+        if reason[i] is None and w.structure > MAX_MISFIT:
+            reason[i] = REASON_MISFIT
         if reason[i] is not None:
             rej.append((w.c0, reason[i]))
             continue
         ax_i = axe[per * i]
         found.append(_Found(px[i, 0], cov[i], float(np.sqrt(ax_i[0] * ax_i[1]) * scale_px[i]), px[i, 1], px[i, 2],
-                            ax_i * scale_px[i], w.spread))
+                            ax_i * scale_px[i], w.spread, w.misfit))
     return found, rej
 
 
 REASON_OUTSIDE = "centre outside its ellipses"
+REASON_MISFIT = "residual structure"
+MAX_MISFIT = 25.0  # structured variance inflation (σ × 5 beyond the pixel-level χ²) beyond which a fit is rejected
 # σ floor of a bias-corrected centre per axis, as a share of the correction |c - c_inner|: on the independent
 # renders (markers.robustness, noise-free) the cone centre keeps 5-15 % of a 0.1 px correction (30 px disks),
 # an error the fits' residuals cannot show; on the twin's renders ~1 %. docs/uncertainty.md.
@@ -1027,37 +1042,47 @@ def _intensity_fits(wins, params, reason):
     # parameters cost ~30 % in σ where there is none, and an ignored one moves the centre unseen.
     ef_s = fit_blurred_ellipses(x, y, val, seg, noise, conic0, ring, dot - ring, sigma, shading=True)
     ef_f = without_shading(ef_s)
-    shaded = _shading_matters(ef_f, ef_s)
     V_s, cov_s = residual_centre_covariance(ef_s, x, y, val, seg, noise)
     V_f, cov_f = residual_centre_covariance(ef_f, x, y, val, seg, noise)
+    shaded, bias = _shading_matters(ef_f, ef_s, np.maximum(ef_s.chi2, 1.0))
+    V_f = V_f + bias
+    cov_f = cov_f + bias
     V, cov_noise = np.where(shaded[:, None, None], V_s, V_f), np.where(shaded[:, None, None], cov_s, cov_f)
     ok = np.where(shaded, ef_s.ok, ef_f.ok) & ok0
     dual = np.where(shaded[:, None], ef_s.dual_params(), ef_f.dual_params())
+    chi2 = np.where(np.isfinite(ef_s.chi2), ef_s.chi2, np.inf)
     # the covariance of the pixel noise, inflated where the fit's own residuals say more
     f = _misfit_factor(V, cov_noise)
     for j, i in enumerate(use):
         if ok[j]:
             p[i], cov[i], done[i] = dual[j], cov_noise[j] * f[j], True
             wins[i].misfit = float(f[j])
+            wins[i].structure = float(f[j] / max(chi2[j], 1.0))
         else:
             reason[i] = "fit"
     return p, cov, done
 
 
-_SHADING_D2 = 9.21  # χ²₂ at 99 %: the shading is kept where the two centres differ beyond this
+_SHADING_D2 = 9.21  # χ²₂ at 99.9 %: the shading is kept where the two centres differ beyond this
 
 
-def _shading_matters(flat, shaded) -> np.ndarray:
+def _shading_matters(flat, shaded, misfit) -> np.ndarray:
     """Which intensity fits need the shading ``(S,)`` bool: the centres of the flat and the shaded fit differ
     by ``Δ``, whose covariance where there is no shading is ``V_shaded - V_flat`` (the shaded estimate is
-    efficient under either, the flat one only without shading: Hausman's test); shading where
-    ``Δᵀ (V_shaded - V_flat)⁻¹ Δ > 9.21`` (χ²₂, 99 %)."""
+    efficient under either, the flat one only without shading: Hausman's test), times ``misfit`` ``(S,)``
+    (the variance inflation the residuals show: a profile the model misfits moves both fits apart too);
+    shading where ``d² = Δᵀ (V_shaded - V_flat)⁻¹ Δ / misfit > 9.21`` (χ²₂, 99 %). Returns that ``(S,)`` and
+    the covariance ``(S, 2, 2)`` to add to a flat centre for the shading the test may have missed."""
     d = flat.centre - shaded.centre
-    Vd = _shaded_cov(shaded) - flat.centre_cov + 1e-30 * np.eye(2)
+    Vd = (_shaded_cov(shaded) - flat.centre_cov) * np.asarray(misfit)[:, None, None] + 1e-30 * np.eye(2)
     good = np.all(np.isfinite(Vd), axis=(1, 2)) & np.all(np.isfinite(d), axis=1) & (np.linalg.det(Vd) > 0)
     d2 = np.full(d.shape[0], np.inf)
     d2[good] = np.einsum("si,sij,sj->s", d[good], np.linalg.inv(Vd[good]), d[good])
-    return (d2 > _SHADING_D2) & shaded.ok
+    # below the threshold the flat centre may still carry some of Δ: its shrunk square (James-Stein,
+    # max(0, 1 - 2/d²) Δ Δᵀ) joins the flat fit's covariance
+    keep = np.where(good & (d2 > 2.0), 1.0 - 2.0 / np.where(good & (d2 > 2.0), d2, 1.0), 0.0)
+    bias = keep[:, None, None] * np.einsum("si,sj->sij", np.where(good[:, None], d, 0.0), np.where(good[:, None], d, 0.0))
+    return (d2 > _SHADING_D2) & shaded.ok, bias
 
 
 def _shaded_cov(fits) -> np.ndarray:
@@ -1233,6 +1258,7 @@ def _collect(img, cands, rej, cfg, intr, normals=None, tracking=False) -> Marker
         rejected_uv=np.array(rej_uv, dtype=np.float64).reshape(-1, 2),
         rejected_reason=tuple(rej_why),
         bias_correction=effective_bias_correction(cfg, intr),
+        misfit=np.array([f.misfit for f in keep]).reshape(n),
     )
 
 
