@@ -7,7 +7,8 @@ import pytest
 from scipy.special import ndtr
 
 from finepose.errors import ShapeError
-from finepose.markers.edgefit import fit_blurred_ellipses, fit_textured_edges, point_conic_params
+from finepose.markers.edgefit import (fit_blurred_ellipses, fit_textured_edges, point_conic_params, residual_centre_covariance,
+                                      without_shading)
 
 
 def _ellipse_image(centre, axes, angle, level, step, sigma, grid):
@@ -100,12 +101,14 @@ def test_bad_input():
 
 def _numpy_system(theta, x, y, intensity, na, nb, starts, counts, ok):
     """NumPy reference of the compiled Gauss-Newton system: model, Jacobian rows, weights, normal equations."""
-    S = theta.shape[0]
-    H, g, cost = np.zeros((S, 8, 8)), np.zeros((S, 8)), np.zeros(S)
+    S, P = theta.shape
+    H, g, cost = np.zeros((S, P, P)), np.zeros((S, P)), np.zeros(S)
     for s in np.flatnonzero(ok):
         sl = slice(starts[s], starts[s] + counts[s])
         xs, ys = x[sl], y[sl]
-        A, B, C, D, E, a, b, ls = theta[s]
+        A, B, C, D, E, a, b, ls = theta[s, :8]
+        u, v = theta[s, 8:10] if P == 10 else (0.0, 0.0)
+        h = 1.0 + u * xs + v * ys
         X5 = np.stack([xs * xs, 2 * xs * ys, ys * ys, 2 * xs, 2 * ys])
         Q = theta[s, :5] @ X5 - 1.0
         Qx, Qy = 2 * (A * xs + B * ys + D), 2 * (B * xs + C * ys + E)
@@ -114,15 +117,19 @@ def _numpy_system(theta, x, y, intensity, na, nb, starts, counts, ok):
         rD = np.sqrt(g2 - 4 * Q * kap)
         z = -2 * Q / ((np.sqrt(g2) + rD) * np.exp(ls))
         phi = np.exp(-0.5 * z * z) / np.sqrt(2 * np.pi)
-        f = a + b * ndtr(z)
-        J = np.vstack([X5 * (-b * phi / (rD * np.exp(ls))), np.ones_like(z), ndtr(z), -b * phi * z])
+        base = a + b * ndtr(z)
+        f = base * h
+        J = np.vstack([X5 * (-b * phi / (rD * np.exp(ls))), np.ones_like(z), ndtr(z), -b * phi * z]) * h
+        if P == 10:
+            J = np.vstack([J, base * xs, base * ys])
         w = 1.0 / (na[sl] + nb[sl] * np.maximum(f, 0))
         r = intensity[sl] - f
         H[s], g[s], cost[s] = (J * w) @ J.T, (J * w) @ r, np.sum(w * r * r)
     return H, g, cost
 
 
-def test_compiled_system_matches_the_numpy_formulation():
+@pytest.mark.parametrize("shading", [False, True])
+def test_compiled_system_matches_the_numpy_formulation(shading):
     from finepose.markers._kernels import blurred_edge_system
 
     rng = np.random.default_rng(5)
@@ -132,6 +139,8 @@ def test_compiled_system_matches_the_numpy_formulation():
         xs.append(x), ys.append(y), counts.append(x.size)
         ths.append(np.r_[_start(centre, axes, angle, rng), 40.0, 200.0, np.log(0.08)])
     x, y, theta = np.concatenate(xs), np.concatenate(ys), np.array(ths)
+    if shading:
+        theta = np.c_[theta, rng.normal(0, 0.05, (3, 2))]
     counts = np.array(counts)
     starts = np.r_[0, np.cumsum(counts)[:-1]]
     intensity = rng.uniform(30, 250, x.size)
@@ -284,3 +293,83 @@ def test_textured_fit_bad_input():
     with pytest.raises(ShapeError, match="harmonics"):
         fit_textured_edges(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, int), np.ones((1, 2)), np.zeros((1, 5)),
                            np.zeros(1), np.ones(1), np.ones(1), harmonics=-1)
+
+
+# --------------------------------------------------------------------------- σ from the fit's own residuals; shading
+
+
+def _noisy_trials(rng, n, clean, x, alpha=10.0, beta=1.0):
+    return np.concatenate([clean + rng.normal(0, 1, x.size) * np.sqrt(alpha + beta * clean) for _ in range(n)])
+
+
+def test_residual_covariance_matches_monte_carlo_on_pure_noise_and_vanishes_without_it():
+    """The sector-pair jackknife (residual_centre_covariance) on edges with pixel noise only: on average the
+    empirical covariance of 200 fits (the noise covariance it must reproduce), and ~0 on a noise-free edge,
+    where the profile model's own misfit cancels (a per-pixel sandwich counted it)."""
+    rng = np.random.default_rng(1)
+    c, ax, ang, sig = np.array([0.02, -0.01]), (1.0, 0.8), 0.3, 0.08
+    x, y = _band(rng, c, ax, ang)
+    clean = _ellipse_image(c, ax, ang, 450.0, 9000.0, sig, (x, y))
+    n = 200
+    X, Y, seg = np.tile(x, n), np.tile(y, n), np.repeat(np.arange(n), x.size)
+    I = _noisy_trials(rng, n, clean, x)
+    noise = np.tile([10.0, 1.0], (n, 1))
+    c0 = np.array([_start(c, ax, ang, rng) for _ in range(n)])
+    f = fit_blurred_ellipses(X, Y, I, seg, noise, c0, np.full(n, 450.0), np.full(n, 9000.0), np.full(n, sig))
+    V, N0 = residual_centre_covariance(f, X, Y, I, seg, noise)
+    emp = np.cov(f.centre.T)
+    ratio = np.sqrt(np.diag(V.mean(axis=0)) / np.diag(emp))
+    assert np.all((ratio > 0.85) & (ratio < 1.3)), ratio  # 200 fits: σ to ±10 % (2σ); the jackknife errs high
+    assert np.all(np.abs(np.sqrt(np.diag(N0.mean(axis=0)) / np.diag(emp)) - 1) < 0.15)
+    f0 = fit_blurred_ellipses(x, y, clean, np.zeros(x.size, int), noise[:1], c0[:1], np.full(1, 450.0),
+                              np.full(1, 9000.0), np.full(1, sig), iterations=6)
+    V0, N00 = residual_centre_covariance(f0, x, y, clean, np.zeros(x.size, int), noise[:1])
+    assert np.all(np.diag(V0[0]) < 0.01 * np.diag(N00[0]))
+
+
+def test_residual_covariance_sees_a_one_sided_misfit():
+    """A bright streak across one side of the edge (a texture edge): the fitted centre moves; the noise
+    covariance does not know, the residual covariance grows to cover the shift."""
+    rng = np.random.default_rng(2)
+    c, ax, ang, sig = np.array([0.0, 0.0]), (1.0, 0.9), 0.2, 0.08
+    x, y = _band(rng, c, ax, ang)
+    clean = _ellipse_image(c, ax, ang, 450.0, 9000.0, sig, (x, y))
+    streak = 600.0 * ((x > 0.9) & (np.abs(y) < 0.25))  # 7 % of the step on a short arc of the edge
+    n = 40
+    X, Y, seg = np.tile(x, n), np.tile(y, n), np.repeat(np.arange(n), x.size)
+    I = _noisy_trials(rng, n, clean + streak, x)
+    noise = np.tile([10.0, 1.0], (n, 1))
+    c0 = np.array([_start(c, ax, ang, rng) for _ in range(n)])
+    f = fit_blurred_ellipses(X, Y, I, seg, noise, c0, np.full(n, 450.0), np.full(n, 9000.0), np.full(n, sig))
+    V, N0 = residual_centre_covariance(f, X, Y, I, seg, noise)
+    shift = np.abs(f.centre.mean(axis=0)[0] - c[0])
+    assert shift > 5 * np.sqrt(N0[:, 0, 0].mean())  # the misfit moves the centre far beyond the noise σ
+    assert shift < 2.5 * np.sqrt(V[:, 0, 0].mean())  # the residual covariance covers it
+
+
+def test_shading_removes_the_centre_shift_of_a_brightness_gradient():
+    """A multiplicative brightness gradient (vignetting) across the edge moves the flat model's centre by
+    ~2√π σ g (a + b/2)/b (module docstring); the shaded model is unbiased, and holding its shading at zero
+    (without_shading) gives the flat fit itself."""
+    rng = np.random.default_rng(3)
+    c, ax, ang, sig = np.array([0.01, 0.0]), (1.0, 0.85), 0.4, 0.08
+    x, y = _band(rng, c, ax, ang)
+    g = 0.03  # relative brightness change per unit x (fit units: the radius)
+    clean = _ellipse_image(c, ax, ang, 450.0, 9000.0, sig, (x, y)) * (1.0 + g * x)
+    n = 30
+    X, Y, seg = np.tile(x, n), np.tile(y, n), np.repeat(np.arange(n), x.size)
+    I = _noisy_trials(rng, n, clean, x)
+    noise = np.tile([10.0, 1.0], (n, 1))
+    c0 = np.array([_start(c, ax, ang, rng) for _ in range(n)])
+    args = (X, Y, I, seg, noise, c0, np.full(n, 450.0), np.full(n, 9000.0), np.full(n, sig))
+    flat = fit_blurred_ellipses(*args, iterations=4)
+    shaded = fit_blurred_ellipses(*args, iterations=4, shading=True)
+    se = np.sqrt(shaded.centre_cov[:, 0, 0].mean() / n)
+    predicted = 2 * np.sqrt(np.pi) * sig * g * (450.0 + 4500.0) / 9000.0
+    assert abs(flat.centre[:, 0].mean() - c[0] - predicted) < 0.35 * predicted  # (first order in g and σ)
+    assert abs(shaded.centre[:, 0].mean() - c[0]) < 4 * se
+    assert np.allclose(shaded.params[:, 8].mean(), g, rtol=0.1)
+    # one linearised step from the shaded solution: the flat fit to ~3 % of the shift the shading makes
+    # (here, at a 9000-count step, that is ~2 σ; at the detector's noise and shifts ≪ σ)
+    held = without_shading(shaded)
+    assert np.all(np.linalg.norm(held.centre - flat.centre, axis=1) < 0.05 * predicted)

@@ -73,7 +73,7 @@ from ..camera.model import Intrinsics, distort_jacobian, project_normalized, unp
 from ..errors import InputError, ShapeError
 from .conic import cone_centres, ellipses_from_conics, pencil_centres_jacobian, solve_dual_conics
 from ._kernels import annulus_pixels, fit_points, window_stage
-from .edgefit import (SECTORS, dual_conic_params, fit_blurred_ellipses, fit_textured_edges, grouped_covariance,
+from .edgefit import (SECTORS, EdgeFits, dual_conic_params, fit_blurred_ellipses, fit_textured_edges, grouped_covariance,
                       point_conic_params, residual_centre_covariance, sector_groups, without_shading)
 
 __all__ = [
@@ -710,7 +710,7 @@ def _window_pixels(img: np.ndarray, cand: dict, cfg: DetectorConfig, outer: bool
     if not with_band:
         idx_band = band_v = None
     idx_ob = ob_v = None
-    if outer and with_band and cfg.bias_correction == "cone" and cfg.outer_fit_harmonics is not None:
+    if outer and with_band and cfg.bias_correction in ("cone", "pole") and cfg.outer_fit_harmonics is not None:
         # the outer edge's band, ±(2.5 σ + 2.5) px from the ring's middle to the window's outermost region,
         # for the intensity fit on the textured metal that chooses the cone solution (:func:`_outer_pencils`)
         hw = (_OUTER_BAND_SIGMAS * float(values[3]) / math.sqrt(2.0 * math.pi) + _OUTER_BAND_PAD_PX) / r_in_px
@@ -844,6 +844,8 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
         cov_n = cov_in + mix
     elif mode == "cone":
         c_n, cov_n = _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior, cfg.outer_fit_harmonics)
+    elif mode == "pole" and cfg.intensity_fit and cfg.outer_fit_harmonics is not None and any(w.outer_band is not None for w in wins):
+        c_n, cov_n = _pole_by_intensity(wins, fits, axe, ci, co_, reason, starts, counts, cfg.outer_fit_harmonics)
     else:
         c_n, L = _centres_and_derivatives(mode, fits, axe, ci, co_, reason)
         cov_n = _edge_covariances(wins, reason, fits, L, starts, counts)
@@ -1114,7 +1116,7 @@ def _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior, harmo
     return c_n, cov_in + mix
 
 
-def _outer_pencils(wins, fits, reason, p_in, cov_in, done, cones, starts, counts, harmonics):
+def _outer_pencils(wins, fits, reason, p_in, cov_in, done, cones, starts, counts, harmonics, with_refit=False):
     """Pencil centres ``(n, 2)`` of the inner conics ``p_in`` with the outer edges, and the covariances
     ``(n, 2, 2)`` of the outer edges' part (fit units), for :func:`_cone_choice`. ``cones``: the result of
     :func:`.conic.cone_centres` for ``p_in``.
@@ -1134,9 +1136,12 @@ def _outer_pencils(wins, fits, reason, p_in, cov_in, done, cones, starts, counts
     refit = np.zeros(n, bool)
     has_band = [w.outer_band is not None for w in wins]
     if any(has_band):
-        cc, _, ok_c, _ = cones
-        sep2 = np.sum((cc[:, 0] - cc[:, 1]) ** 2, axis=1)
-        sig2 = np.trace(cov_in, axis1=1, axis2=2) / 2
+        if cones is None:  # (the pole itself: every window with a band)
+            sep2, sig2, ok_c = np.ones(n), np.zeros(n), np.ones(n, bool)
+        else:
+            cc, _, ok_c, _ = cones
+            sep2 = np.sum((cc[:, 0] - cc[:, 1]) ** 2, axis=1)
+            sig2 = np.trace(cov_in, axis1=1, axis2=2) / 2
         use = [i for i in range(n) if has_band[i] and reason[i] is None and ok_p[i] and ok_c[i] and done[i]
                and sep2[i] > 0.0625 * sig2[i]]
         if use:
@@ -1146,9 +1151,15 @@ def _outer_pencils(wins, fits, reason, p_in, cov_in, done, cones, starts, counts
             x, y, val = (np.concatenate([b[j] for b in bands]) for j in range(3))
             ring, metal = (np.array([wins[i].levels[j] for i in use]) for j in (1, 2))
             sigma = np.array([wins[i].spread / np.sqrt(2.0 * np.pi) / wins[i].r_in_px for i in use])
-            ef = fit_textured_edges(x, y, val, seg, np.array([wins[i].noise for i in use]), conic0, ring, metal - ring,
+            nz = np.array([wins[i].noise for i in use])
+            ef = fit_textured_edges(x, y, val, seg, nz, conic0, ring, metal - ring,
                                     sigma, harmonics=harmonics, iterations=2)  # 1-6 steps: the same centres to 1e-5 px
             good = ef.ok & ok0
+            if with_refit:  # (the pole: this edge's centre is in the result, so is what its residuals say)
+                V, c0_ = residual_centre_covariance(ef, x, y, val, seg, nz, textured=(conic0, harmonics, 1))
+                infl = _misfit_factor(V, c0_) / np.maximum(ef.chi2, 1.0)  # conic_cov is χ²-inflated already
+                ef = EdgeFits(ef.params, ef.centre, ef.centre_cov, ef.chi2, ef.ok,
+                              ef.conic_cov * np.maximum(infl, 1.0)[:, None, None], ef.normal_matrix)
             if np.any(good):
                 gi = np.asarray(use)[good]
                 dual, Dj = _dual_params_jacobian(ef.params[good, :5])
@@ -1161,9 +1172,32 @@ def _outer_pencils(wins, fits, reason, p_in, cov_in, done, cones, starts, counts
     for i in np.flatnonzero(~ok_p):
         reason[i] = reason[i] or "fit"
     rest = [r if not f else "skip" for r, f in zip(reason, refit)]
+    if with_refit:
+        return c_p, cov_p, refit
     if not np.all(refit):
         cov_p = np.where(refit[:, None, None], cov_p, _edge_covariances(wins, rest, fits, L_o, starts, counts))
     return c_p, cov_p
+
+
+def _pole_by_intensity(wins, fits, axe, ci, co_, reason, starts, counts, harmonics):
+    """Pole centres ``(n, 2)`` and covariances ``(n, 2, 2)`` (fit units) from the intensity fits of both edges:
+    the inner edge by :func:`_intensity_fits`, the outer one with the textured metal beyond it modelled
+    (:func:`_outer_pencils`). The gradient fit of the outer edge is pulled by a textured background, and the
+    pole weighs the outer centre by ``1/(k² - 1)`` (a third for ``k = 2``). Where a window has no bands, the
+    gradient fits' pole. The covariance: the outer edge's part through the pencil, plus the inner centre's
+    ``(k²/(k² - 1))²`` times (the pencil moves with the inner centre by that gain, to first order)."""
+    c_n, L = _centres_and_derivatives("pole", fits, axe, ci, co_, reason)
+    p_in, cov_in, done = _intensity_fits(wins, fits.params[0::2], reason)
+    c_p, cov_p, refit = _outer_pencils(wins, fits, reason, p_in, cov_in, done, None, starts, counts, harmonics,
+                                       with_refit=True)
+    use = refit & done
+    k2 = (axe[1::2, 0] * axe[1::2, 1]) / np.maximum(axe[0::2, 0] * axe[0::2, 1], 1e-300)
+    gain2 = (k2 / np.maximum(k2 - 1.0, 1e-9)) ** 2
+    rest = [r if not u else "skip" for r, u in zip(reason, use)]
+    cov_n = _edge_covariances(wins, rest, fits, L, starts, counts) if not np.all(use) else np.zeros((len(wins), 2, 2))
+    c_n = np.where(use[:, None], c_p, c_n)
+    cov_n = np.where(use[:, None, None], gain2[:, None, None] * cov_in + cov_p, cov_n)
+    return c_n, cov_n
 
 
 def _dual_params_jacobian(c5: np.ndarray, step: float = 1e-7):

@@ -299,7 +299,7 @@ def grouped_covariance(delta: np.ndarray, groups_ok: np.ndarray | None = None) -
     return V, n
 
 
-def residual_centre_covariance(fits: EdgeFits, x, y, intensity, seg, noise, *, sectors: int = SECTORS):
+def residual_centre_covariance(fits: EdgeFits, x, y, intensity, seg, noise, *, sectors: int = SECTORS, textured=None):
     """Centre covariances of :func:`fit_blurred_ellipses` results from the fits' own residuals.
 
     The pixels of each edge are pooled in antipodal pairs of angular sectors about the fitted centre
@@ -316,7 +316,8 @@ def residual_centre_covariance(fits: EdgeFits, x, y, intensity, seg, noise, *, s
 
     With pure pixel noise of the model's variance the result equals the noise covariance ``J_c H⁻¹ J_cᵀ``
     on average. Returns ``(V (S, 2, 2), noise (S, 2, 2))``: this covariance and the noise-only one
-    (not χ²-inflated), fit units.
+    (not χ²-inflated), fit units. ``textured``: ``(ref (S, 5), harmonics, slope_harmonics)`` for fits of
+    :func:`fit_textured_edges` (its starting ellipses and orders) instead of :func:`fit_blurred_ellipses`.
     """
     G = sectors // 2
     x, y, I, na, nb, _, npix = _flat_inputs("residual_centre_covariance", x, y, intensity, seg, noise, fits.params.shape[0])
@@ -328,7 +329,13 @@ def residual_centre_covariance(fits: EdgeFits, x, y, intensity, seg, noise, *, s
     theta = np.repeat(fits.params, G, axis=0)
     P = theta.shape[1]
     ok = np.repeat(fits.ok, G) & (counts > 0)
-    Hg, gg, _ = blurred_edge_system(theta, x[order], y[order], I[order], na[order], nb[order], starts, counts, ok)
+    if textured is None:
+        Hg, gg, _ = blurred_edge_system(theta, x[order], y[order], I[order], na[order], nb[order], starts, counts, ok)
+    else:
+        ref, harm, slope = textured
+        n_amp, n_slope = 2 * int(harm) + 1, 0 if slope is None else 2 * int(slope) + 1
+        Hg, gg, _ = textured_edge_system(theta, x[order], y[order], I[order], na[order], nb[order], starts, counts, ok,
+                                         np.repeat(np.asarray(ref, np.float64), G, axis=0), n_amp, n_slope)
     Hg, gg = Hg.reshape(S, G, P, P), gg.reshape(S, G, P)
     H = Hg.sum(axis=1)
     good = fits.ok & np.all(np.isfinite(H), axis=(1, 2))
