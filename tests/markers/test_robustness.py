@@ -37,6 +37,8 @@ def test_code_band_rings_never_report_a_centre_outside_their_ellipses():
         for uv in res.uv:
             assert np.min(np.linalg.norm(case.true_uv - uv, axis=1)) < 0.5
         assert len(res) + len(res.rejected_reason) >= case.true_uv.shape[0]
+        # the code arcs are candidates too: each is rejected with its reason, none is reported
+        assert "no inner disk" in res.rejected_reason
 
 
 def test_centre_outside_guard():
@@ -68,11 +70,46 @@ def test_grey_rule_is_one_for_all_formats():
     assert to_grey((bgr.astype(np.uint16) * 257)).dtype == np.uint16
 
 
+def _pooled(name, images, intrinsics, seed=1):
+    """Every image of a condition through the detector (``benchmarks/robustness.py``'s seeds), results pooled."""
+    z, false, outside, n_found = [], 0, 0, 0
+    for k in range(images):
+        case = make_case(name, rng=seed * 1000 + k)
+        intr = intrinsics_of(case) if intrinsics else None
+        r = evaluate(case, lambda im, i=intr: detect_markers(im, intrinsics=i))
+        z.append(r["z"])
+        false += r["false"]
+        outside += r["outside"]
+        n_found += r["errors"].shape[0]
+    z = np.concatenate(z)
+    return z, false, outside, n_found
+
+
+def _assert_honest(name, z, false, outside):
+    zr = np.sqrt(np.mean(z**2, axis=0))
+    print(name, len(z), "markers, z rms", zr.round(2), "|z| max", np.abs(z).max().round(1))
+    assert false == 0 and outside == 0
+    assert np.all((0.7 <= zr) & (zr <= 1.5)), (name, zr)  # the acceptance: RMS of error / σ per axis in 0.7-1.5
+    assert np.abs(z).max() <= 5.0  # and no marker beyond 5σ
+
+
+@pytest.mark.parametrize("name, intrinsics", [("texture", True), ("fixed_pattern", True), ("neighbours", False)])
+def test_reported_sigma_holds_on_independent_renders(name, intrinsics):
+    """The fast check of the acceptance: textured background (cone, with intrinsics), PRNU/DSNU with 40 %
+    vignetting (the shading model), neighbours 0.4 ring radii apart without intrinsics (the pole from the
+    intensity fits of both edges): z RMS per axis in 0.7-1.5, none beyond 5σ, no false detection, no centre
+    outside its ellipses (2 images, 12 markers; the slow test and benchmarks/robustness.py pool 4)."""
+    z, false, outside, n = _pooled(name, 2, intrinsics)
+    assert n == 12
+    _assert_honest(name, z, false, outside)
+
+
 @pytest.mark.slow
+@pytest.mark.parametrize("intrinsics", [True, False], ids=["cone", "pole"])
 @pytest.mark.parametrize("name", [c for c in CONDITIONS if c != "halo_dots"])
-def test_robustness_condition_statistics(name):
-    """Every condition: no false detections, no centre outside its ellipse; the z-scores printed
-    (benchmarks/robustness.py holds the table with the acceptance bounds, docs/uncertainty.md)."""
-    r = evaluate(make_case(name, rng=11))
-    print(name, r["errors"].shape[0], "found of", r["n_true"], "z rms", np.sqrt(np.mean(r["z"] ** 2, axis=0)))
-    assert r["false"] == 0 and r["outside"] == 0
+def test_robustness_condition_statistics(name, intrinsics):
+    """Every condition, with intrinsics (cone) and without (pole), 4 images as benchmarks/robustness.py:
+    every marker found, the z-score acceptance, no false detections, no centre outside its ellipses."""
+    z, false, outside, n = _pooled(name, 4, intrinsics)
+    assert n == (140 if name == "printed_grid" else 24)
+    _assert_honest(name, z, false, outside)

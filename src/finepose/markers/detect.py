@@ -591,6 +591,7 @@ _BAND_SIGMAS, _BAND_PAD_PX = 2.0, 1.5  # half-width of the intensity-fit band: 2
 _MAX_BAND_PIXELS = 8000  # per window, for the intensity fit (a ±6 px band of a 200 px disk)
 _OUTER_BAND_SIGMAS, _OUTER_BAND_PAD_PX = 2.5, 2.5  # the outer edge's band: its metal side carries the texture model
 _MAX_OUTER_BAND_PIXELS = 1500  # per window (an even subset): the outer fit only chooses between the cone's solutions
+_MAX_POLE_BAND_PIXELS = 8000  # per window, where the outer fit measures the (pole) centre
 
 
 @dataclass
@@ -742,8 +743,11 @@ def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrin
             idx_band, band_v = idx_band[sub], band_v[sub]
         sel.append(idx_band)
     if idx_ob is not None:
-        if idx_ob.size > _MAX_OUTER_BAND_PIXELS:
-            sub = slice(None, None, -(-idx_ob.size // _MAX_OUTER_BAND_PIXELS))
+        # the cone only chooses by this edge; the pole (no intrinsics) is measured by it: a raster-order subset
+        # is not symmetric about the centre (0.005 px of pole error on a noise-free 28 px disk), so more pixels
+        cap = _MAX_OUTER_BAND_PIXELS if intr is not None else _MAX_POLE_BAND_PIXELS
+        if idx_ob.size > cap:
+            sub = slice(None, None, -(-idx_ob.size // cap))
             idx_ob, ob_v = idx_ob[sub], ob_v[sub]
         sel.append(idx_ob)
     # Fit coordinates of all selected pixels in one call.
