@@ -721,10 +721,30 @@ def _window_pixels(img: np.ndarray, cand: dict, cfg: DetectorConfig, outer: bool
             idx_band, band_v, idx_ob, ob_v)
 
 
+def _clear_of_neighbours(u, v, neighbours, pad_px) -> np.ndarray:
+    """Which pixels ``(u, v)`` lie clear of the other markers nearby: farther than their outer radius plus
+    ``pad_px`` from each centre (``neighbours`` ``(m, 3)``: u, v, outer radius, px; None or empty: all)."""
+    keep = np.ones(np.shape(u), bool)
+    if neighbours is not None:
+        for nu, nv, r in neighbours:
+            keep &= np.hypot(u - nu, v - nv) > r + pad_px
+    return keep
+
+
+def _neighbours_of(cands, j, half_px) -> np.ndarray | None:
+    """Other candidates ``(m, 3)`` (u, v, outer radius px) whose ring reaches into the window of candidate ``j``."""
+    c = cands[j]["centre"]
+    out = [(o["outer_centre"][0], o["outer_centre"][1], float(np.sqrt(np.prod(o["outer_axes"]))))
+           for i, o in enumerate(cands) if i != j]
+    near = [t for t in out if math.hypot(t[0] - c[0], t[1] - c[1]) < half_px + t[2]]
+    return np.array(near) if near else None
+
+
 def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics | None, lens,
-                  outer: bool = True, step: int = 1) -> _Window:
+                  outer: bool = True, step: int = 1, neighbours=None) -> _Window:
     """Refinement input of one candidate: :func:`_window_pixels`, its edge pixels mapped to fit coordinates
-    with their line normals, and the band."""
+    with their line normals, and the band. The outer edge's band leaves out the pixels near other markers
+    (``neighbours``, :func:`_neighbours_of`): their ring would be read as this ring's edge or texture."""
     (s, r_in_px, k, nw, du_cols, dv_rows, win, full, values, idx_in, g_in, idx_out, g_out, idx_band,
      band_v, idx_ob, ob_v) = _window_pixels(img, cand, cfg, outer, step)
     c0 = cand["centre"]
@@ -768,7 +788,10 @@ def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrin
         b = ends[2 if outer else 1]
         band = (qx[b - len(idx_band):b], qy[b - len(idx_band):b], band_v)
     if idx_ob is not None:
-        outer_band = (qx[ends[-1] - len(idx_ob):], qy[ends[-1] - len(idx_ob):], ob_v)
+        sl = slice(ends[-1] - len(idx_ob), None)
+        keep = _clear_of_neighbours(c0[0] + du_cols[cols[sl]], c0[1] + dv_rows[rows[sl]], neighbours,
+                                    _OUTER_BAND_SIGMAS * float(spread) / math.sqrt(2.0 * math.pi) + _OUTER_BAND_PAD_PX)
+        outer_band = (qx[sl][keep], qy[sl][keep], ob_v[keep])
     outer_coarse = None
     if not outer:
         d_o = cand["outer_centre"] - c0
@@ -799,7 +822,8 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
     for j, (cand, lens) in enumerate(zip(cands, lenses)):
         try:
             wins.append(_window_edges(img, cand, cfg, intr, lens, outer=not inner_only,
-                                      step=_track_step(cand, cfg) if tracking else 1))
+                                      step=_track_step(cand, cfg) if tracking else 1,
+                                      neighbours=_neighbours_of(cands, j, _window_half(cand, cfg)[1])))
             kept.append(j)
         except _Reject as r:
             rej.append((cand["centre"], r.reason))
