@@ -1,6 +1,6 @@
 """Detector robustness set (finepose.markers.robustness): centre error, z-scores, false detections.
 
-    python benchmarks/robustness.py [--images N] [--seed S]
+    python benchmarks/robustness.py [--images N] [--seed S] [--intrinsics] [--correction MODE]
 
 Every condition is rendered independently of finepose.markers.render (see the module). Per
 condition: markers found / present, false detections, RMS centre error (px), RMS of error / σ
@@ -15,17 +15,18 @@ from collections import Counter
 
 import numpy as np
 
-from finepose.markers.detect import detect_markers
+from finepose.markers.detect import DetectorConfig, detect_markers
 from finepose.markers.robustness import CONDITIONS, evaluate, intrinsics_of, make_case
 
 
-def run(images: int, seed: int, conditions=CONDITIONS, intrinsics: bool = False) -> dict:
+def run(images: int, seed: int, conditions=CONDITIONS, intrinsics: bool = False, correction: str = "cone") -> dict:
     out = {}
+    cfg = DetectorConfig(bias_correction=correction)
     for name in conditions:
         errs, zs, false, missed, n, outside, why = [], [], 0, 0, 0, 0, Counter()
         for k in range(images):
             case = make_case(name, rng=seed * 1000 + k)
-            det = (lambda im, c=case: detect_markers(im, intrinsics=intrinsics_of(c))) if intrinsics else None
+            det = lambda im, c=case: detect_markers(im, intrinsics=intrinsics_of(c) if intrinsics else None, config=cfg)
             r = evaluate(case, det)
             errs.append(r["errors"]), zs.append(r["z"])
             false += r["false"]
@@ -50,9 +51,12 @@ def main(argv=None) -> int:
     ap.add_argument("--images", type=int, default=4, help="images per condition (default 4)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--intrinsics", action="store_true", help="give the detector the test camera's intrinsics (cone centre)")
+    ap.add_argument("--correction", default="cone", choices=("cone", "pole", "r2", "none"),
+                    help="DetectorConfig.bias_correction (default cone: the pole without intrinsics)")
     args = ap.parse_args(argv)
-    res = run(args.images, args.seed, intrinsics=args.intrinsics)
-    print(f"bias correction: {'cone (with intrinsics)' if args.intrinsics else 'pole (no intrinsics)'}; "
+    res = run(args.images, args.seed, intrinsics=args.intrinsics, correction=args.correction)
+    ran = args.correction if args.intrinsics or args.correction != "cone" else "pole"
+    print(f"bias correction: {ran} ({'with' if args.intrinsics else 'no'} intrinsics); "
           f"{args.images} image(s) per condition, seed {args.seed}")
     print(f"{'condition':<14} {'found':>9} {'false':>5} {'rms px':>7} {'z rms u':>7} {'z rms v':>7} {'|z| max':>7} "
           f"{'>5σ':>4} {'outside':>7}  rejected")

@@ -32,17 +32,37 @@ Full-frame search (:func:`detect_markers`):
    noise only, not the texture-prone outer edge's.
    ``"pole"``: the pencil centre itself. With intrinsics the corrected centre is
    distorted back to pixels.
-5. *Covariance*: the intensity fit's ``(Jᵀ W J)⁻¹`` plus the spread of the two
-   solutions; for the gradient fits, propagated to first order from the pixel
-   noise (its variance estimated in the window itself, linear in the signal as
-   shot noise is) through the Scharr gradients, the weighted least squares of both
-   fits jointly, the pole (finite-difference Jacobian) and the lens. Checked by
-   Monte Carlo in tests/markers/test_detect.py.
+5. *Covariance*: the pixel noise propagated to the centre — the intensity fit's ``(Jᵀ W J)⁻¹``
+   plus the spread of the two solutions; for the gradient fits, to first order from the pixel
+   noise (its variance estimated in the window itself, linear in the signal as shot noise is)
+   through the Scharr gradients, the weighted least squares of both fits jointly, the pole
+   (finite-difference Jacobian) and the lens (checked by Monte Carlo in tests/markers/test_detect.py)
+   — then made honest about what the model does not explain:
+
+   * *the fits' own residuals*: a delete-a-group jackknife over antipodal pairs of 15° sectors of
+     each edge (:func:`.edgefit.residual_centre_covariance`, :func:`_gradient_jackknife`); the
+     variance is scaled by ``max(1, ½ tr(Σ_noise⁻¹ Σ_jackknife))`` (``MarkerDetections.misfit``).
+     Sectors, not pixels, are the degrees of freedom (a texture edge, a JPEG block or a neighbour
+     misfits many neighbouring pixels alike), and a pair of opposite sectors shares one group, so that
+     a misfit that cancels in the centre (a profile that is not Gaussian) does not count;
+   * *shading*: the inner edge is fitted also with a brightness gradient across the marker
+     (``fit_blurred_ellipses(shading=True)``; vignetting moves a flat model's centre by up to
+     0.03 px unseen by its residuals); the shaded fit is kept where Hausman's test says the gradient
+     is there, else the flat one with what the test may have missed added to its covariance
+     (:func:`_shading_matters`);
+   * *a floor*: 5 % of the bias correction ``|c - c_inner|`` per axis (the correction's own limit on
+     independent renders, docs/uncertainty.md).
+
+   Without intrinsics (``"pole"`` by default) both edges are measured by intensity, the outer one
+   with the textured metal modelled and clear of neighbouring rings (:func:`_pole_by_intensity`):
+   its gradient fit is pulled by texture, and the pole weighs the outer centre by ``1/(k² - 1)``.
 6. *Rejections* carry a reason: ``border`` (window cut by the image border),
    ``merged`` (several holes or a non-elliptic dark region), ``blurred`` (edge
    spread too wide for the ring, or a ring found only at the looser
    ``faint_fraction`` threshold), ``no inner disk``, ``ratio``,
-   ``not concentric``, ``fit``.
+   ``not concentric``, ``fit``, ``centre outside its ellipses`` (a corrected centre farther from
+   its ellipses than the bias model allows, or outside the image) and ``residual structure``
+   (misfit correlated along the edge beyond ``MAX_MISFIT`` times the pixel-level χ²).
 
 Tracking mode (:func:`track_markers`) skips step 1: it thresholds small windows
 around predicted positions. With predicted normals for all of them (and the defaults)
