@@ -1113,7 +1113,7 @@ def _intensity_fits(wins, params, reason):
     return p, cov, done
 
 
-_SHADING_D2 = 9.21  # χ²₂ at 99.9 %: the shading is kept where the two centres differ beyond this
+_SHADING_D2 = 13.8  # χ²₂ at 99.9 %: the shading is kept where the two centres differ beyond this
 
 
 def _shading_matters(flat, shaded, misfit) -> np.ndarray:
@@ -1121,7 +1121,7 @@ def _shading_matters(flat, shaded, misfit) -> np.ndarray:
     by ``Δ``, whose covariance where there is no shading is ``V_shaded - V_flat`` (the shaded estimate is
     efficient under either, the flat one only without shading: Hausman's test), times ``misfit`` ``(S,)``
     (the variance inflation the residuals show: a profile the model misfits moves both fits apart too);
-    shading where ``d² = Δᵀ (V_shaded - V_flat)⁻¹ Δ / misfit > 9.21`` (χ²₂, 99 %). Returns that ``(S,)`` and
+    shading where ``d² = Δᵀ (V_shaded - V_flat)⁻¹ Δ / misfit > 13.8`` (χ²₂, 99.9 %). Returns that ``(S,)`` and
     the covariance ``(S, 2, 2)`` to add to a flat centre for the shading the test may have missed."""
     d = flat.centre - shaded.centre
     Vd = (_shaded_cov(shaded) - flat.centre_cov) * np.asarray(misfit)[:, None, None] + 1e-30 * np.eye(2)
