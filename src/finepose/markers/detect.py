@@ -50,8 +50,8 @@ Full-frame search (:func:`detect_markers`):
      0.03 px unseen by its residuals); the shaded fit is kept where Hausman's test says the gradient
      is there, else the flat one with what the test may have missed added to its covariance
      (:func:`_shading_matters`);
-   * *a floor*: 5 % of the bias correction ``|c - c_inner|`` per axis (the correction's own limit on
-     independent renders, docs/uncertainty.md).
+   * *a floor*: 5 % of the bias correction ``|c - c_inner|`` per axis, at most 0.004 px (what the
+     corrected centres keep on noise-free independent renders, docs/uncertainty.md).
 
    Without intrinsics (``"pole"`` by default) both edges are measured by intensity, the outer one
    with the textured metal modelled and clear of neighbouring rings (:func:`_pole_by_intensity`):
@@ -911,7 +911,8 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
     if mode != "none":
         # the bias correction's own limit (a floor the fits' residuals cannot show): a share of the correction
         corr2 = np.sum((px[:, 0] - px[:, 1]) ** 2, axis=1)
-        cov = cov + (_CORRECTION_FLOOR**2 * np.where(np.isfinite(corr2), corr2, 0.0))[:, None, None] * np.eye(2)
+        floor2 = np.minimum(_CORRECTION_FLOOR**2 * np.where(np.isfinite(corr2), corr2, 0.0), _CORRECTION_FLOOR_MAX_PX**2)
+        cov = cov + floor2[:, None, None] * np.eye(2)
     finite = np.all(np.isfinite(px[:, 0]), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
     outside = _centre_outside(px, cov, axe[0::per], scale_px, img.shape, cfg.ring_ratio, inner_only) & finite
     found = []
@@ -934,10 +935,10 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
 REASON_OUTSIDE = "centre outside its ellipses"
 REASON_MISFIT = "residual structure"
 MAX_MISFIT = 25.0  # structured variance inflation (σ × 5 beyond the pixel-level χ²) beyond which a fit is rejected
-# σ floor of a bias-corrected centre per axis, as a share of the correction |c - c_inner|: on the independent
-# renders (markers.robustness, noise-free) the cone centre keeps 5-15 % of a 0.1 px correction (30 px disks),
-# an error the fits' residuals cannot show; on the twin's renders ~1 %. docs/uncertainty.md.
-_CORRECTION_FLOOR = 0.05
+# σ floor of a bias-corrected centre per axis: 5 % of the correction |c - c_inner|, at most 0.004 px. On
+# noise-free independent renders (markers.robustness) the corrected centres are off by 0.002-0.006 px RMS per
+# axis, an error the fits' residuals cannot show (on the twin's renders 0.0003-0.001 px). docs/uncertainty.md.
+_CORRECTION_FLOOR, _CORRECTION_FLOOR_MAX_PX = 0.05, 0.004
 
 
 def _centre_outside(px, cov, axes_fit, scale_px, shape, ring_ratio, contour_outer) -> np.ndarray:
