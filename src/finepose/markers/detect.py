@@ -142,9 +142,10 @@ class DetectorConfig:
         this level is a marker whose blur keeps the ring above ``dark_fraction`` (its edges overlap),
         and is rejected as ``blurred`` rather than missed silently (None: off).
     intensity_fit : bool
-        With ``bias_correction="cone"``: refine the inner edge by a Gauss-Newton fit of a blurred
-        ellipse to the pixel values (:mod:`.edgefit`; near the Cramér-Rao bound on defocused
-        edges, where the gradient fit loses ~2×). Full-resolution windows only.
+        With ``bias_correction="cone"`` (and ``"pole"``, with ``outer_fit_harmonics``): refine the inner
+        edge by a Gauss-Newton fit of a blurred ellipse to the pixel values (:mod:`.edgefit`; near the
+        Cramér-Rao bound on defocused edges, where the gradient fit loses ~2×), with a brightness
+        gradient across the marker where the data show one. Full-resolution windows only.
     track_sampling_px : float or None
         Tracking mode: a marker whose coarse inner disk is ``d`` px across is measured on every
         ``t``-th row and column of its window, ``t = ⌊√(d / track_sampling_px)⌋`` (1 below
@@ -155,7 +156,8 @@ class DetectorConfig:
         px; docs/images.md §4). The reported σ follows. Full-frame detection always uses every pixel.
     outer_fit_harmonics : int or None
         With the cone centre and the intensity fit, where no predicted normal decides: the outer edge
-        that chooses the cone's plane solution is refitted by intensity, the metal beyond it modelled
+        that chooses the cone's plane solution is refitted by intensity (with the pole: the outer edge
+        whose pencil with the inner one is the centre, on every window), the metal beyond it modelled
         as a level varying along the edge to this Fourier order plus a radial slope
         (:func:`.edgefit.fit_textured_edges`). The gradient fit of that edge is pulled by the texture
         (40 px, 45°, defocused: 0.0035 px RMS against 0.0024 px with this fit, the result with the true
