@@ -969,11 +969,12 @@ def _centre_outside(px, cov, axes_fit, scale_px, shape, ring_ratio, contour_oute
     return out
 
 
-def _edge_covariances(wins, reason, fits, L, starts, counts) -> np.ndarray:
+def _edge_covariances(wins, reason, fits, L, starts, counts, record: bool = True) -> np.ndarray:
     """Covariances ``(n, 2, 2)`` (fit units) of centres with derivatives ``L`` ``(n, 2, 10)`` w.r.t. the
     (inner, outer) fit parameters of each window (zero for rejected windows): the pixel noise propagated
     through the gradient fits, inflated where the fits' own residuals say more (:func:`_gradient_jackknife`,
-    :func:`_misfit_factor`)."""
+    :func:`_misfit_factor`). ``record``: the inflation is the centre's (``_Window.misfit``); False where the
+    covariance only weighs the cone's two solutions."""
     n = len(wins)
     # Sensitivities of every line, projected onto the centre: P = L_edge G⁻¹ per fit.
     P = np.einsum("skj,sji->ski", L.reshape(n, 2, 2, 5).transpose(0, 2, 1, 3).reshape(2 * n, 2, 5), fits.inv)
@@ -988,7 +989,8 @@ def _edge_covariances(wins, reason, fits, L, starts, counts) -> np.ndarray:
     if np.any(live):
         f = _misfit_factor(_gradient_jackknife(fits, L), cov_n)
         for i in np.flatnonzero(live):
-            wins[i].misfit = max(wins[i].misfit, float(f[i]))
+            if record:
+                wins[i].misfit = max(wins[i].misfit, float(f[i]))
             cov_n[i] *= f[i]
     return cov_n
 
@@ -1226,7 +1228,7 @@ def _outer_pencils(wins, fits, reason, p_in, cov_in, done, cones, starts, counts
     if with_refit:
         return c_p, cov_p, refit
     if not np.all(refit):
-        cov_p = np.where(refit[:, None, None], cov_p, _edge_covariances(wins, rest, fits, L_o, starts, counts))
+        cov_p = np.where(refit[:, None, None], cov_p, _edge_covariances(wins, rest, fits, L_o, starts, counts, record=False))
     return c_p, cov_p
 
 
