@@ -32,17 +32,37 @@ Full-frame search (:func:`detect_markers`):
    noise only, not the texture-prone outer edge's.
    ``"pole"``: the pencil centre itself. With intrinsics the corrected centre is
    distorted back to pixels.
-5. *Covariance*: the intensity fit's ``(Jᵀ W J)⁻¹`` plus the spread of the two
-   solutions; for the gradient fits, propagated to first order from the pixel
-   noise (its variance estimated in the window itself, linear in the signal as
-   shot noise is) through the Scharr gradients, the weighted least squares of both
-   fits jointly, the pole (finite-difference Jacobian) and the lens. Checked by
-   Monte Carlo in tests/markers/test_detect.py.
+5. *Covariance*: the pixel noise propagated to the centre — the intensity fit's ``(Jᵀ W J)⁻¹``
+   plus the spread of the two solutions; for the gradient fits, to first order from the pixel
+   noise (its variance estimated in the window itself, linear in the signal as shot noise is)
+   through the Scharr gradients, the weighted least squares of both fits jointly, the pole
+   (finite-difference Jacobian) and the lens (checked by Monte Carlo in tests/markers/test_detect.py)
+   — then made honest about what the model does not explain:
+
+   * *the fits' own residuals*: a delete-a-group jackknife over antipodal pairs of 15° sectors of
+     each edge (:func:`.edgefit.residual_centre_covariance`, :func:`_gradient_jackknife`); the
+     variance is scaled by ``max(1, ½ tr(Σ_noise⁻¹ Σ_jackknife))`` (``MarkerDetections.misfit``).
+     Sectors, not pixels, are the degrees of freedom (a texture edge, a JPEG block or a neighbour
+     misfits many neighbouring pixels alike), and a pair of opposite sectors shares one group, so that
+     a misfit that cancels in the centre (a profile that is not Gaussian) does not count;
+   * *shading*: the inner edge is fitted also with a brightness gradient across the marker
+     (``fit_blurred_ellipses(shading=True)``; vignetting moves a flat model's centre by up to
+     0.03 px unseen by its residuals); the shaded fit is kept where Hausman's test says the gradient
+     is there, else the flat one with what the test may have missed added to its covariance
+     (:func:`_shading_matters`);
+   * *a floor*: 5 % of the bias correction ``|c - c_inner|`` per axis, at most 0.004 px (what the
+     corrected centres keep on noise-free independent renders, docs/uncertainty.md).
+
+   Without intrinsics (``"pole"`` by default) both edges are measured by intensity, the outer one
+   with the textured metal modelled and clear of neighbouring rings (:func:`_pole_by_intensity`):
+   its gradient fit is pulled by texture, and the pole weighs the outer centre by ``1/(k² - 1)``.
 6. *Rejections* carry a reason: ``border`` (window cut by the image border),
    ``merged`` (several holes or a non-elliptic dark region), ``blurred`` (edge
    spread too wide for the ring, or a ring found only at the looser
    ``faint_fraction`` threshold), ``no inner disk``, ``ratio``,
-   ``not concentric``, ``fit``.
+   ``not concentric``, ``fit``, ``centre outside its ellipses`` (a corrected centre farther from
+   its ellipses than the bias model allows, or outside the image) and ``residual structure``
+   (misfit correlated along the edge beyond ``MAX_MISFIT`` times the pixel-level χ²).
 
 Tracking mode (:func:`track_markers`) skips step 1: it thresholds small windows
 around predicted positions. With predicted normals for all of them (and the defaults)
@@ -73,9 +93,12 @@ from ..camera.model import Intrinsics, distort_jacobian, project_normalized, unp
 from ..errors import InputError, ShapeError
 from .conic import cone_centres, ellipses_from_conics, pencil_centres_jacobian, solve_dual_conics
 from ._kernels import annulus_pixels, fit_points, window_stage
-from .edgefit import dual_conic_params, fit_blurred_ellipses, fit_textured_edges, point_conic_params
+from .edgefit import (SECTORS, EdgeFits, dual_conic_params, fit_blurred_ellipses, fit_textured_edges, grouped_covariance,
+                      point_conic_params, residual_centre_covariance, sector_groups, without_shading)
 
 __all__ = [
+    "MAX_MISFIT",
+    "REASON_MISFIT",
     "REASON_OUTSIDE",
     "DetectorConfig",
     "MarkerDetections",
@@ -119,9 +142,10 @@ class DetectorConfig:
         this level is a marker whose blur keeps the ring above ``dark_fraction`` (its edges overlap),
         and is rejected as ``blurred`` rather than missed silently (None: off).
     intensity_fit : bool
-        With ``bias_correction="cone"``: refine the inner edge by a Gauss-Newton fit of a blurred
-        ellipse to the pixel values (:mod:`.edgefit`; near the Cramér-Rao bound on defocused
-        edges, where the gradient fit loses ~2×). Full-resolution windows only.
+        With ``bias_correction="cone"`` (and ``"pole"``, with ``outer_fit_harmonics``): refine the inner
+        edge by a Gauss-Newton fit of a blurred ellipse to the pixel values (:mod:`.edgefit`; near the
+        Cramér-Rao bound on defocused edges, where the gradient fit loses ~2×), with a brightness
+        gradient across the marker where the data show one. Full-resolution windows only.
     track_sampling_px : float or None
         Tracking mode: a marker whose coarse inner disk is ``d`` px across is measured on every
         ``t``-th row and column of its window, ``t = ⌊√(d / track_sampling_px)⌋`` (1 below
@@ -132,7 +156,8 @@ class DetectorConfig:
         px; docs/images.md §4). The reported σ follows. Full-frame detection always uses every pixel.
     outer_fit_harmonics : int or None
         With the cone centre and the intensity fit, where no predicted normal decides: the outer edge
-        that chooses the cone's plane solution is refitted by intensity, the metal beyond it modelled
+        that chooses the cone's plane solution is refitted by intensity (with the pole: the outer edge
+        whose pencil with the inner one is the centre, on every window), the metal beyond it modelled
         as a level varying along the edge to this Fourier order plus a radial slope
         (:func:`.edgefit.fit_textured_edges`). The gradient fit of that edge is pulled by the texture
         (40 px, 45°, defocused: 0.0035 px RMS against 0.0024 px with this fit, the result with the true
@@ -195,6 +220,12 @@ class MarkerDetections:
         Why each was rejected.
     bias_correction : str
         The perspective-bias correction that ran (:func:`effective_bias_correction`).
+    misfit : (n,) float
+        How much the fits' own residuals inflated each centre's variance beyond the pixel noise's
+        (``≥ 1``; :func:`.edgefit.residual_centre_covariance`). Where it exceeds the intensity fit's
+        reduced χ² (noise the window's estimate missed, e.g. JPEG) by more than ``MAX_MISFIT``, the misfit
+        is structured along the edge (a texture edge, a neighbour, a code band across it) and the marker is
+        rejected as ``REASON_MISFIT``.
     """
 
     uv: np.ndarray
@@ -207,6 +238,7 @@ class MarkerDetections:
     rejected_uv: np.ndarray
     rejected_reason: tuple = field(default=())
     bias_correction: str = ""
+    misfit: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def __len__(self) -> int:
         return self.uv.shape[0]
@@ -245,6 +277,7 @@ class _Found:
     outer: np.ndarray
     axes: np.ndarray
     spread: float
+    misfit: float = 1.0
 
 
 # --------------------------------------------------------------------------- image helpers
@@ -580,6 +613,7 @@ _BAND_SIGMAS, _BAND_PAD_PX = 2.0, 1.5  # half-width of the intensity-fit band: 2
 _MAX_BAND_PIXELS = 8000  # per window, for the intensity fit (a ±6 px band of a 200 px disk)
 _OUTER_BAND_SIGMAS, _OUTER_BAND_PAD_PX = 2.5, 2.5  # the outer edge's band: its metal side carries the texture model
 _MAX_OUTER_BAND_PIXELS = 1500  # per window (an even subset): the outer fit only chooses between the cone's solutions
+_MAX_POLE_BAND_PIXELS = 8000  # per window, where the outer fit measures the (pole) centre
 
 
 @dataclass
@@ -601,6 +635,8 @@ class _Window:
     band: tuple | None  # (qx, qy, value) of the inner-edge band for the intensity fit, or None
     outer_coarse: tuple | None = None  # (centre (2,), radius) of the outer contour, fit units, where its edge is not fitted
     outer_band: tuple | None = None  # (qx, qy, value) of the outer-edge band (:func:`.edgefit.fit_textured_edges`), or None
+    misfit: float = 1.0  # variance inflation of the centre from the fit's own residuals (:func:`_misfit_factor`)
+    structure: float = 1.0  # the same over the intensity fit's reduced χ²: misfit correlated along the edge
 
 
 def _refine_scale(r_in_px: float, cfg: DetectorConfig) -> int:
@@ -697,7 +733,7 @@ def _window_pixels(img: np.ndarray, cand: dict, cfg: DetectorConfig, outer: bool
     if not with_band:
         idx_band = band_v = None
     idx_ob = ob_v = None
-    if outer and with_band and cfg.bias_correction == "cone" and cfg.outer_fit_harmonics is not None:
+    if outer and with_band and cfg.bias_correction in ("cone", "pole") and cfg.outer_fit_harmonics is not None:
         # the outer edge's band, ±(2.5 σ + 2.5) px from the ring's middle to the window's outermost region,
         # for the intensity fit on the textured metal that chooses the cone solution (:func:`_outer_pencils`)
         hw = (_OUTER_BAND_SIGMAS * float(values[3]) / math.sqrt(2.0 * math.pi) + _OUTER_BAND_PAD_PX) / r_in_px
@@ -707,10 +743,30 @@ def _window_pixels(img: np.ndarray, cand: dict, cfg: DetectorConfig, outer: bool
             idx_band, band_v, idx_ob, ob_v)
 
 
+def _clear_of_neighbours(u, v, neighbours, pad_px) -> np.ndarray:
+    """Which pixels ``(u, v)`` lie clear of the other markers nearby: farther than their outer radius plus
+    ``pad_px`` from each centre (``neighbours`` ``(m, 3)``: u, v, outer radius, px; None or empty: all)."""
+    keep = np.ones(np.shape(u), bool)
+    if neighbours is not None:
+        for nu, nv, r in neighbours:
+            keep &= np.hypot(u - nu, v - nv) > r + pad_px
+    return keep
+
+
+def _neighbours_of(cands, j, half_px) -> np.ndarray | None:
+    """Other candidates ``(m, 3)`` (u, v, outer radius px) whose ring reaches into the window of candidate ``j``."""
+    c = cands[j]["centre"]
+    out = [(o["outer_centre"][0], o["outer_centre"][1], float(np.sqrt(np.prod(o["outer_axes"]))))
+           for i, o in enumerate(cands) if i != j]
+    near = [t for t in out if math.hypot(t[0] - c[0], t[1] - c[1]) < half_px + t[2]]
+    return np.array(near) if near else None
+
+
 def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics | None, lens,
-                  outer: bool = True, step: int = 1) -> _Window:
+                  outer: bool = True, step: int = 1, neighbours=None) -> _Window:
     """Refinement input of one candidate: :func:`_window_pixels`, its edge pixels mapped to fit coordinates
-    with their line normals, and the band."""
+    with their line normals, and the band. The outer edge's band leaves out the pixels near other markers
+    (``neighbours``, :func:`_neighbours_of`): their ring would be read as this ring's edge or texture."""
     (s, r_in_px, k, nw, du_cols, dv_rows, win, full, values, idx_in, g_in, idx_out, g_out, idx_band,
      band_v, idx_ob, ob_v) = _window_pixels(img, cand, cfg, outer, step)
     c0 = cand["centre"]
@@ -729,8 +785,11 @@ def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrin
             idx_band, band_v = idx_band[sub], band_v[sub]
         sel.append(idx_band)
     if idx_ob is not None:
-        if idx_ob.size > _MAX_OUTER_BAND_PIXELS:
-            sub = slice(None, None, -(-idx_ob.size // _MAX_OUTER_BAND_PIXELS))
+        # the cone only chooses by this edge; the pole (no intrinsics) is measured by it: a raster-order subset
+        # is not symmetric about the centre (0.005 px of pole error on a noise-free 28 px disk), so more pixels
+        cap = _MAX_OUTER_BAND_PIXELS if intr is not None else _MAX_POLE_BAND_PIXELS
+        if idx_ob.size > cap:
+            sub = slice(None, None, -(-idx_ob.size // cap))
             idx_ob, ob_v = idx_ob[sub], ob_v[sub]
         sel.append(idx_ob)
     # Fit coordinates of all selected pixels in one call.
@@ -751,7 +810,10 @@ def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrin
         b = ends[2 if outer else 1]
         band = (qx[b - len(idx_band):b], qy[b - len(idx_band):b], band_v)
     if idx_ob is not None:
-        outer_band = (qx[ends[-1] - len(idx_ob):], qy[ends[-1] - len(idx_ob):], ob_v)
+        sl = slice(ends[-1] - len(idx_ob), None)
+        keep = _clear_of_neighbours(c0[0] + du_cols[cols[sl]], c0[1] + dv_rows[rows[sl]], neighbours,
+                                    _OUTER_BAND_SIGMAS * float(spread) / math.sqrt(2.0 * math.pi) + _OUTER_BAND_PAD_PX)
+        outer_band = (qx[sl][keep], qy[sl][keep], ob_v[keep])
     outer_coarse = None
     if not outer:
         d_o = cand["outer_centre"] - c0
@@ -782,7 +844,8 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
     for j, (cand, lens) in enumerate(zip(cands, lenses)):
         try:
             wins.append(_window_edges(img, cand, cfg, intr, lens, outer=not inner_only,
-                                      step=_track_step(cand, cfg) if tracking else 1))
+                                      step=_track_step(cand, cfg) if tracking else 1,
+                                      neighbours=_neighbours_of(cands, j, _window_half(cand, cfg)[1])))
             kept.append(j)
         except _Reject as r:
             rej.append((cand["centre"], r.reason))
@@ -831,6 +894,8 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
         cov_n = cov_in + mix
     elif mode == "cone":
         c_n, cov_n = _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior, cfg.outer_fit_harmonics)
+    elif mode == "pole" and cfg.intensity_fit and cfg.outer_fit_harmonics is not None and any(w.outer_band is not None for w in wins):
+        c_n, cov_n = _pole_by_intensity(wins, fits, axe, ci, co_, reason, starts, counts, cfg.outer_fit_harmonics)
     else:
         c_n, L = _centres_and_derivatives(mode, fits, axe, ci, co_, reason)
         cov_n = _edge_covariances(wins, reason, fits, L, starts, counts)
@@ -845,6 +910,11 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
         px = pts
         cov = (unit**2)[:, None, None] * cov_n
         scale_px = unit
+    if mode != "none":
+        # the bias correction's own limit (a floor the fits' residuals cannot show): a share of the correction
+        corr2 = np.sum((px[:, 0] - px[:, 1]) ** 2, axis=1)
+        floor2 = np.minimum(_CORRECTION_FLOOR**2 * np.where(np.isfinite(corr2), corr2, 0.0), _CORRECTION_FLOOR_MAX_PX**2)
+        cov = cov + floor2[:, None, None] * np.eye(2)
     finite = np.all(np.isfinite(px[:, 0]), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
     outside = _centre_outside(px, cov, axe[0::per], scale_px, img.shape, cfg.ring_ratio, inner_only) & finite
     found = []
@@ -853,16 +923,24 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
             reason[i] = "fit"
         if reason[i] is None and outside[i]:
             reason[i] = REASON_OUTSIDE
+        if reason[i] is None and w.structure > MAX_MISFIT:
+            reason[i] = REASON_MISFIT
         if reason[i] is not None:
             rej.append((w.c0, reason[i]))
             continue
         ax_i = axe[per * i]
         found.append(_Found(px[i, 0], cov[i], float(np.sqrt(ax_i[0] * ax_i[1]) * scale_px[i]), px[i, 1], px[i, 2],
-                            ax_i * scale_px[i], w.spread))
+                            ax_i * scale_px[i], w.spread, w.misfit))
     return found, rej
 
 
 REASON_OUTSIDE = "centre outside its ellipses"
+REASON_MISFIT = "residual structure"
+MAX_MISFIT = 25.0  # structured variance inflation (σ × 5 beyond the pixel-level χ²) beyond which a fit is rejected
+# σ floor of a bias-corrected centre per axis: 5 % of the correction |c - c_inner|, at most 0.004 px. On
+# noise-free independent renders (markers.robustness) the corrected centres are off by 0.002-0.006 px RMS per
+# axis, an error the fits' residuals cannot show (on the twin's renders 0.0003-0.001 px). docs/uncertainty.md.
+_CORRECTION_FLOOR, _CORRECTION_FLOOR_MAX_PX = 0.05, 0.004
 
 
 def _centre_outside(px, cov, axes_fit, scale_px, shape, ring_ratio, contour_outer) -> np.ndarray:
@@ -891,9 +969,12 @@ def _centre_outside(px, cov, axes_fit, scale_px, shape, ring_ratio, contour_oute
     return out
 
 
-def _edge_covariances(wins, reason, fits, L, starts, counts) -> np.ndarray:
-    """Pixel-noise covariances ``(n, 2, 2)`` (fit units) of centres with derivatives ``L`` ``(n, 2, 10)`` w.r.t.
-    the (inner, outer) fit parameters of each window (zero for rejected windows)."""
+def _edge_covariances(wins, reason, fits, L, starts, counts, record: bool = True) -> np.ndarray:
+    """Covariances ``(n, 2, 2)`` (fit units) of centres with derivatives ``L`` ``(n, 2, 10)`` w.r.t. the
+    (inner, outer) fit parameters of each window (zero for rejected windows): the pixel noise propagated
+    through the gradient fits, inflated where the fits' own residuals say more (:func:`_gradient_jackknife`,
+    :func:`_misfit_factor`). ``record``: the inflation is the centre's (``_Window.misfit``); False where the
+    covariance only weighs the cone's two solutions."""
     n = len(wins)
     # Sensitivities of every line, projected onto the centre: P = L_edge G⁻¹ per fit.
     P = np.einsum("skj,sji->ski", L.reshape(n, 2, 2, 5).transpose(0, 2, 1, 3).reshape(2 * n, 2, 5), fits.inv)
@@ -904,7 +985,68 @@ def _edge_covariances(wins, reason, fits, L, starts, counts) -> np.ndarray:
             sl = [slice(starts[j], starts[j] + counts[j]) for j in (2 * i, 2 * i + 1)]
             cov_n[i] = _centre_covariance([(tx_all[:, q], ty_all[:, q]) for q in sl],
                                           [ln[:2] for ln in w.lines], w.A, w.win, w.noise, w.scale, w.full)
+    live = np.array([r is None for r in reason])
+    if np.any(live):
+        f = _misfit_factor(_gradient_jackknife(fits, L), cov_n)
+        for i in np.flatnonzero(live):
+            if record:
+                wins[i].misfit = max(wins[i].misfit, float(f[i]))
+            cov_n[i] *= f[i]
     return cov_n
+
+
+def _misfit_factor(V, cov) -> np.ndarray:
+    """Variance inflation ``(n,)`` of centres whose model covariance is ``cov`` and whose covariance from the
+    fits' own residuals is ``V`` (both ``(n, 2, 2)``): ``max(1, ½ tr(cov⁻¹ V))``, 1 where either is unusable."""
+    good = np.all(np.isfinite(V), axis=(1, 2)) & np.all(np.isfinite(cov), axis=(1, 2)) & (np.linalg.det(cov) > 0)
+    f = np.ones(V.shape[0])
+    if np.any(good):
+        f[good] = np.maximum(1.0, 0.5 * np.einsum("nij,nji->n", np.linalg.inv(cov[good]), V[good]))
+    return f
+
+
+def _gradient_jackknife(fits, L, sectors: int = SECTORS) -> np.ndarray:
+    """Covariances ``(n, 2, 2)`` of the centres with derivatives ``L`` ``(n, 2, 10)`` w.r.t. the (inner, outer)
+    dual-conic fits ``2i, 2i + 1``, from the fits' own residuals: the delete-a-group jackknife over antipodal
+    sector pairs of both edges (:func:`.edgefit.grouped_covariance`; why pairs and sectors:
+    :func:`.edgefit.residual_centre_covariance`). Leaving the lines of group ``g`` out of a fit moves its
+    parameters by ``(G - G_g)⁻¹ Σ_g w m e`` (``e`` the algebraic residuals, exact: the fit is linear)."""
+    x, y, _, _, w, _, l1, l2, l3, m, e = fits.lines
+    S = fits.params.shape[0]
+    n, Gn = S // 2, sectors // 2
+    cen, _, _, _ = ellipses_from_conics(fits.conic)
+    # The lines of pixels off the edge are offset from its tangents by their distance to it: a residual of the
+    # edge profile, not of the edge, which cancels across the profile but not within a sector of a pixel
+    # lattice. Removed (regressed per fit on 2 (C* l)_3 × the pixel's distance to the fitted conic) first.
+    p = np.repeat(fits.params.T, np.bincount(fits.seg, minlength=S), axis=1)
+    f3 = 0.5 * (p[3] * l1 + p[4] * l2) + l3
+    C = fits.conic[fits.seg]
+    Qv = (C[:, 0, 0] * x * x + 2 * C[:, 0, 1] * x * y + C[:, 1, 1] * y * y + 2 * C[:, 0, 2] * x + 2 * C[:, 1, 2] * y + C[:, 2, 2])
+    gx = 2 * (C[:, 0, 0] * x + C[:, 0, 1] * y + C[:, 0, 2])
+    gy = 2 * (C[:, 0, 1] * x + C[:, 1, 1] * y + C[:, 1, 2])
+    t = 2.0 * f3 * Qv / np.maximum(np.hypot(gx, gy), 1e-300)
+    alpha = np.bincount(fits.seg, weights=w * e * t, minlength=S) / np.maximum(np.bincount(fits.seg, weights=w * t * t, minlength=S), 1e-300)
+    e = e - alpha[fits.seg] * t
+    key = fits.seg * Gn + sector_groups(x, y, cen, fits.seg, sectors)
+    K = S * Gn
+    mw = m * w
+    Gs = np.empty((K, 5, 5))
+    Ss = np.empty((K, 5))
+    for a in range(5):
+        Ss[:, a] = np.bincount(key, weights=mw[a] * e, minlength=K)
+        for b in range(a, 5):
+            Gs[:, a, b] = Gs[:, b, a] = np.bincount(key, weights=mw[a] * m[b], minlength=K)
+    used = (np.bincount(key, minlength=K) > 0).reshape(S, Gn)
+    Gs, Ss = Gs.reshape(S, Gn, 5, 5), Ss.reshape(S, Gn, 5)
+    Gt = Gs.sum(axis=1)
+    Gout = Gt[:, None] - Gs + 1e-12 * np.eye(5) * np.diagonal(Gt, axis1=1, axis2=2)[:, None, None, :]
+    ok = np.all(np.isfinite(Gout), axis=(2, 3)) & (np.abs(np.linalg.det(Gout)) > 0) & used
+    dp = np.zeros((S, Gn, 5))
+    dp[ok] = np.linalg.solve(Gout[ok], Ss[ok][..., None])[..., 0]
+    dp = dp.reshape(n, 2, Gn, 5)
+    delta = np.einsum("nik,ngk->ngi", L[:, :, :5], dp[:, 0]) + np.einsum("nik,ngk->ngi", L[:, :, 5:], dp[:, 1])
+    V, _ = grouped_covariance(delta, ok.reshape(n, 2, Gn)[:, 0] & ok.reshape(n, 2, Gn)[:, 1])
+    return V
 
 
 def _centres_and_derivatives(mode, fits, axe, ci, co_, reason):
@@ -950,15 +1092,57 @@ def _intensity_fits(wins, params, reason):
     noise = np.array([wins[i].noise for i in use])
     dot, ring = (np.array([wins[i].levels[j] for i in use]) for j in (0, 1))
     sigma = np.array([wins[i].spread / np.sqrt(2.0 * np.pi) / wins[i].r_in_px for i in use])
-    ef = fit_blurred_ellipses(x, y, val, seg, noise, conic0, ring, dot - ring, sigma)
-    ok = ef.ok & ok0
-    dual = ef.dual_params()
+    # Shaded model (a brightness gradient across the marker, e.g. vignetting) and the same held flat: the flat
+    # one is kept unless the data show the shading (:func:`_shading_matters`); the shading's two more
+    # parameters cost ~30 % in σ where there is none, and an ignored one moves the centre unseen.
+    ef_s = fit_blurred_ellipses(x, y, val, seg, noise, conic0, ring, dot - ring, sigma, shading=True)
+    ef_f = without_shading(ef_s)
+    V_s, cov_s = residual_centre_covariance(ef_s, x, y, val, seg, noise)
+    V_f, cov_f = residual_centre_covariance(ef_f, x, y, val, seg, noise)
+    shaded, bias = _shading_matters(ef_f, ef_s, np.maximum(ef_s.chi2, 1.0))
+    V_f = V_f + bias
+    cov_f = cov_f + bias
+    V, cov_noise = np.where(shaded[:, None, None], V_s, V_f), np.where(shaded[:, None, None], cov_s, cov_f)
+    ok = np.where(shaded, ef_s.ok, ef_f.ok) & ok0
+    dual = np.where(shaded[:, None], ef_s.dual_params(), ef_f.dual_params())
+    chi2 = np.where(np.isfinite(ef_s.chi2), ef_s.chi2, np.inf)
+    # the covariance of the pixel noise, inflated where the fit's own residuals say more
+    f = _misfit_factor(V, cov_noise)
     for j, i in enumerate(use):
         if ok[j]:
-            p[i], cov[i], done[i] = dual[j], ef.centre_cov[j], True
+            p[i], cov[i], done[i] = dual[j], cov_noise[j] * f[j], True
+            wins[i].misfit = float(f[j])
+            wins[i].structure = float(f[j] / max(chi2[j], 1.0))
         else:
             reason[i] = "fit"
     return p, cov, done
+
+
+_SHADING_D2 = 13.8  # χ²₂ at 99.9 %: the shading is kept where the two centres differ beyond this
+
+
+def _shading_matters(flat, shaded, misfit) -> np.ndarray:
+    """Which intensity fits need the shading ``(S,)`` bool: the centres of the flat and the shaded fit differ
+    by ``Δ``, whose covariance where there is no shading is ``V_shaded - V_flat`` (the shaded estimate is
+    efficient under either, the flat one only without shading: Hausman's test), times ``misfit`` ``(S,)``
+    (the variance inflation the residuals show: a profile the model misfits moves both fits apart too);
+    shading where ``d² = Δᵀ (V_shaded - V_flat)⁻¹ Δ / misfit > 13.8`` (χ²₂, 99.9 %). Returns that ``(S,)`` and
+    the covariance ``(S, 2, 2)`` to add to a flat centre for the shading the test may have missed."""
+    d = flat.centre - shaded.centre
+    Vd = (_shaded_cov(shaded) - flat.centre_cov) * np.asarray(misfit)[:, None, None] + 1e-30 * np.eye(2)
+    good = np.all(np.isfinite(Vd), axis=(1, 2)) & np.all(np.isfinite(d), axis=1) & (np.linalg.det(Vd) > 0)
+    d2 = np.full(d.shape[0], np.inf)
+    d2[good] = np.einsum("si,sij,sj->s", d[good], np.linalg.inv(Vd[good]), d[good])
+    # below the threshold the flat centre may still carry some of Δ: its shrunk square (James-Stein,
+    # max(0, 1 - 2/d²) Δ Δᵀ) joins the flat fit's covariance
+    keep = np.where(good & (d2 > 2.0), 1.0 - 2.0 / np.where(good & (d2 > 2.0), d2, 1.0), 0.0)
+    bias = keep[:, None, None] * np.einsum("si,sj->sij", np.where(good[:, None], d, 0.0), np.where(good[:, None], d, 0.0))
+    return (d2 > _SHADING_D2) & shaded.ok, bias
+
+
+def _shaded_cov(fits) -> np.ndarray:
+    """Noise covariance ``(S, 2, 2)`` of the centres of shaded fits (``J_c H⁻¹ J_cᵀ``, not χ²-inflated)."""
+    return fits.centre_cov / np.maximum(fits.chi2, 1.0)[:, None, None]
 
 
 def _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior, harmonics=None):
@@ -985,7 +1169,7 @@ def _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior, harmo
     return c_n, cov_in + mix
 
 
-def _outer_pencils(wins, fits, reason, p_in, cov_in, done, cones, starts, counts, harmonics):
+def _outer_pencils(wins, fits, reason, p_in, cov_in, done, cones, starts, counts, harmonics, with_refit=False):
     """Pencil centres ``(n, 2)`` of the inner conics ``p_in`` with the outer edges, and the covariances
     ``(n, 2, 2)`` of the outer edges' part (fit units), for :func:`_cone_choice`. ``cones``: the result of
     :func:`.conic.cone_centres` for ``p_in``.
@@ -1005,9 +1189,12 @@ def _outer_pencils(wins, fits, reason, p_in, cov_in, done, cones, starts, counts
     refit = np.zeros(n, bool)
     has_band = [w.outer_band is not None for w in wins]
     if any(has_band):
-        cc, _, ok_c, _ = cones
-        sep2 = np.sum((cc[:, 0] - cc[:, 1]) ** 2, axis=1)
-        sig2 = np.trace(cov_in, axis1=1, axis2=2) / 2
+        if cones is None:  # (the pole itself: every window with a band)
+            sep2, sig2, ok_c = np.ones(n), np.zeros(n), np.ones(n, bool)
+        else:
+            cc, _, ok_c, _ = cones
+            sep2 = np.sum((cc[:, 0] - cc[:, 1]) ** 2, axis=1)
+            sig2 = np.trace(cov_in, axis1=1, axis2=2) / 2
         use = [i for i in range(n) if has_band[i] and reason[i] is None and ok_p[i] and ok_c[i] and done[i]
                and sep2[i] > 0.0625 * sig2[i]]
         if use:
@@ -1017,9 +1204,15 @@ def _outer_pencils(wins, fits, reason, p_in, cov_in, done, cones, starts, counts
             x, y, val = (np.concatenate([b[j] for b in bands]) for j in range(3))
             ring, metal = (np.array([wins[i].levels[j] for i in use]) for j in (1, 2))
             sigma = np.array([wins[i].spread / np.sqrt(2.0 * np.pi) / wins[i].r_in_px for i in use])
-            ef = fit_textured_edges(x, y, val, seg, np.array([wins[i].noise for i in use]), conic0, ring, metal - ring,
+            nz = np.array([wins[i].noise for i in use])
+            ef = fit_textured_edges(x, y, val, seg, nz, conic0, ring, metal - ring,
                                     sigma, harmonics=harmonics, iterations=2)  # 1-6 steps: the same centres to 1e-5 px
             good = ef.ok & ok0
+            if with_refit:  # (the pole: this edge's centre is in the result, so is what its residuals say)
+                V, c0_ = residual_centre_covariance(ef, x, y, val, seg, nz, textured=(conic0, harmonics, 1))
+                infl = _misfit_factor(V, c0_) / np.maximum(ef.chi2, 1.0)  # conic_cov is χ²-inflated already
+                ef = EdgeFits(ef.params, ef.centre, ef.centre_cov, ef.chi2, ef.ok,
+                              ef.conic_cov * np.maximum(infl, 1.0)[:, None, None], ef.normal_matrix)
             if np.any(good):
                 gi = np.asarray(use)[good]
                 dual, Dj = _dual_params_jacobian(ef.params[good, :5])
@@ -1032,9 +1225,32 @@ def _outer_pencils(wins, fits, reason, p_in, cov_in, done, cones, starts, counts
     for i in np.flatnonzero(~ok_p):
         reason[i] = reason[i] or "fit"
     rest = [r if not f else "skip" for r, f in zip(reason, refit)]
+    if with_refit:
+        return c_p, cov_p, refit
     if not np.all(refit):
-        cov_p = np.where(refit[:, None, None], cov_p, _edge_covariances(wins, rest, fits, L_o, starts, counts))
+        cov_p = np.where(refit[:, None, None], cov_p, _edge_covariances(wins, rest, fits, L_o, starts, counts, record=False))
     return c_p, cov_p
+
+
+def _pole_by_intensity(wins, fits, axe, ci, co_, reason, starts, counts, harmonics):
+    """Pole centres ``(n, 2)`` and covariances ``(n, 2, 2)`` (fit units) from the intensity fits of both edges:
+    the inner edge by :func:`_intensity_fits`, the outer one with the textured metal beyond it modelled
+    (:func:`_outer_pencils`). The gradient fit of the outer edge is pulled by a textured background, and the
+    pole weighs the outer centre by ``1/(k² - 1)`` (a third for ``k = 2``). Where a window has no bands, the
+    gradient fits' pole. The covariance: the outer edge's part through the pencil, plus the inner centre's
+    ``(k²/(k² - 1))²`` times (the pencil moves with the inner centre by that gain, to first order)."""
+    c_n, L = _centres_and_derivatives("pole", fits, axe, ci, co_, reason)
+    p_in, cov_in, done = _intensity_fits(wins, fits.params[0::2], reason)
+    c_p, cov_p, refit = _outer_pencils(wins, fits, reason, p_in, cov_in, done, None, starts, counts, harmonics,
+                                       with_refit=True)
+    use = refit & done
+    k2 = (axe[1::2, 0] * axe[1::2, 1]) / np.maximum(axe[0::2, 0] * axe[0::2, 1], 1e-300)
+    gain2 = (k2 / np.maximum(k2 - 1.0, 1e-9)) ** 2
+    rest = [r if not u else "skip" for r, u in zip(reason, use)]
+    cov_n = _edge_covariances(wins, rest, fits, L, starts, counts) if not np.all(use) else np.zeros((len(wins), 2, 2))
+    c_n = np.where(use[:, None], c_p, c_n)
+    cov_n = np.where(use[:, None, None], gain2[:, None, None] * cov_in + cov_p, cov_n)
+    return c_n, cov_n
 
 
 def _dual_params_jacobian(c5: np.ndarray, step: float = 1e-7):
@@ -1129,6 +1345,7 @@ def _collect(img, cands, rej, cfg, intr, normals=None, tracking=False) -> Marker
         rejected_uv=np.array(rej_uv, dtype=np.float64).reshape(-1, 2),
         rejected_reason=tuple(rej_why),
         bias_correction=effective_bias_correction(cfg, intr),
+        misfit=np.array([f.misfit for f in keep]).reshape(n),
     )
 
 
