@@ -391,11 +391,14 @@ def fuzz_cli(n: int, tmp: Path, monkeypatch) -> dict:
         except _Reached:
             stats["reached"] += 1
             rc = None
-        except SystemExit as exc:  # argparse: usage line + one error line, exit 2
+        except SystemExit as exc:  # argparse usage error: one line, exit 2 (finepose.cli._Parser)
             rc = None
             stats["argparse"] += 1
             if exc.code != 2:
                 stats["escaped"].append(("SystemExit", str(exc.code), argv))
+            lines = err.getvalue().strip().splitlines()
+            if len(lines) != 1 or "error:" not in lines[0]:
+                stats["bad_message"].append((exc.code, err.getvalue()[-300:], argv))
         except Exception as exc:  # noqa: BLE001
             rc = None
             stats["escaped"].append((type(exc).__name__, str(exc)[:200], argv))

@@ -3,7 +3,10 @@
 Each sub-command lives in its own module of this package and exposes
 ``add_parser(subparsers)``, which registers the parser and sets ``func`` to a
 callable ``func(args) -> int``. Errors a user can cause print one line and
-exit with status 2; ``--debug`` shows the traceback instead.
+exit with status 2; ``--debug`` shows the traceback instead. Usage errors found by the argument
+parser (an unknown option, a missing argument, a value of the wrong type) are such errors too:
+:class:`_Parser` prints them as one line naming the command and the problem, for every
+sub-command (sub-parsers inherit the class), while ``--help`` works as usual.
 """
 
 from __future__ import annotations
@@ -30,8 +33,20 @@ _COMMAND_MODULES = [
 ]
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line on stderr and exit status 2.
+
+    argparse prints the usage block and then the error; a user (and a script reading stderr)
+    gets the problem alone, with a pointer to ``--help`` for the usage.
+    """
+
+    def error(self, message: str):  # noqa: D102 (argparse's hook)
+        text = " ".join(str(message).split())
+        self.exit(2, f"{self.prog}: error: {text} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="finepose",
         description="Camera-guided micrometre positioning of robot-held samples.",
     )
