@@ -88,6 +88,20 @@ __all__ = [
 
 
 
+#: ``(key, lo, hi, lo_open, hi_open, None allowed)`` of every real number of :class:`DetectorConfig`.
+_DETECTOR_RANGES = (
+    ("ring_ratio", 1.05, 20.0, True, False, False),
+    ("dark_fraction", 0.0, 1.0, True, True, False),
+    ("min_diameter_px", 1.0, 20000.0, False, False, False),
+    ("max_diameter_px", 1.0, 20000.0, False, False, False),
+    ("max_blur_fraction", 0.0, 10.0, True, False, False),
+    ("max_eccentricity_ratio", 1.0, 100.0, False, False, False),
+    ("max_refine_diameter_px", 8.0, 20000.0, False, False, True),
+    ("faint_fraction", 0.0, 1.0, True, True, True),
+    ("track_sampling_px", 0.0, 1000.0, True, False, True),
+)
+
+
 @dataclass(frozen=True)
 class DetectorConfig:
     """Options of the CCC detector.
@@ -156,6 +170,20 @@ class DetectorConfig:
     outer_fit_harmonics: int | None = 4
 
     def __post_init__(self):
+        from ..validate import bounded_int, number
+
+        # Every number in a physical range (issue 18: ring_ratio=1e300 overflowed in the detector).
+        where = "DetectorConfig"
+        object.__setattr__(self, "coarse", bounded_int(self.coarse, "coarse", 1, 16, where, error=InputError))
+        for key, lo, hi, lo_open, hi_open, optional in _DETECTOR_RANGES:
+            v = getattr(self, key)
+            if not (optional and v is None):
+                number(v, key, where, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, error=InputError)
+        if not self.min_diameter_px < self.max_diameter_px:
+            raise InputError(f"DetectorConfig: min_diameter_px ({self.min_diameter_px:g}) must be below "
+                             f"max_diameter_px ({self.max_diameter_px:g})")
+        if not isinstance(self.intensity_fit, (bool, np.bool_)):
+            raise InputError(f"DetectorConfig: intensity_fit must be True or False, got {self.intensity_fit!r}")
         if self.bias_correction not in ("cone", "pole", "r2", "none"):
             raise InputError(f"Unknown bias_correction {self.bias_correction!r}. Choose from: 'cone', 'pole', 'r2', 'none'")
         if not (self.ring_ratio > 1.05 and self.coarse >= 1 and 0 < self.dark_fraction < 1):

@@ -96,6 +96,7 @@ from ..geometry import (
     transform_from,
 )
 from ..utils import choose
+from ..validate import bounded_int, number
 from .error_model import LocalErrorModel
 
 __all__ = [
@@ -185,6 +186,41 @@ class PoseMeasurement:
     calibration_jacobian: np.ndarray | None = None
     covariance_image: np.ndarray | None = None
     reference_jacobian: np.ndarray | None = None
+
+
+#: ``(key, lo, hi, lo open)`` of every real number of :class:`ServoConfig` (m, rad; probabilities
+#: open at both ends). Beyond these a value is a unit mistake or nonsense, not a setting.
+_SERVO_RANGES = (
+    ("tolerance_pos", 0.0, 10e-3, True),
+    ("tolerance_ang", 0.0, float(np.radians(10.0)), True),
+    ("confidence_k", 0.0, 10.0, False),
+    ("max_correction_pos", 0.0, 50e-3, True),
+    ("max_correction_ang", 0.0, float(np.radians(20.0)), True),
+    ("approach_joint", 0.0, float(np.radians(5.0)), False),
+    ("gain", 0.0, 1.0, True),
+    ("goal_fraction", 0.0, 1.0, True),
+    ("motion_sigma_pos", 0.0, 10e-3, False),
+    ("motion_sigma_ang", 0.0, float(np.radians(5.0)), False),
+    ("motion_slack_pos", 0.0, 10e-3, False),
+    ("motion_slack_ang", 0.0, float(np.radians(5.0)), False),
+    ("motion_slack_rel", 0.0, 1.0, False),
+    ("motion_p_false", 0.0, 1.0, True),
+    ("fit_p_false", 0.0, 1.0, True),
+    ("fit_ratio_limit", 1.0, 1e6, False),
+    ("suspect_k", 0.0, 10.0, False),
+)
+_SERVO_OPTIONAL = ("approach_joint", "motion_slack_pos", "motion_slack_ang")
+#: ``(key, lo, hi)`` of every count.
+_SERVO_COUNTS = (
+    ("restart_after", 1, 1000),
+    ("max_steps", 0, 1000),
+    ("min_markers", 3, 100_000),
+    ("frames", 1, 1000),
+    ("max_frames", 1, 1000),
+    ("settle_steps", 0, 1000),
+    ("remeasure", 0, 100),
+    ("reanchor", 0, 100),
+)
 
 
 @dataclass(frozen=True)
@@ -294,33 +330,21 @@ class ServoConfig:
 
     def __post_init__(self):
         choose("controller", self.controller, CONTROLLERS)
-        for name in ("tolerance_pos", "tolerance_ang", "max_correction_pos", "max_correction_ang"):
-            v = getattr(self, name)
-            if not np.isfinite(v) or v <= 0:
-                raise InputError(f"ServoConfig.{name} must be a positive number, got {v!r}")
-        if self.restart_after < 1 or self.max_steps < 0 or self.min_markers < 3:
-            raise InputError("ServoConfig: restart_after >= 1, max_steps >= 0 and min_markers >= 3 are required")
-        if not (0 < self.gain <= 1.0):
-            raise InputError(f"ServoConfig.gain must be in (0, 1], got {self.gain}")
-        if not (0 < self.goal_fraction <= 1.0) or self.settle_steps < 0:
-            raise InputError("ServoConfig: 0 < goal_fraction <= 1 and settle_steps >= 0 are required")
-        if self.frames < 1 or self.max_frames < self.frames:
-            raise InputError("ServoConfig: 1 <= frames <= max_frames is required")
-        if self.remeasure < 0 or self.reanchor < 0:
-            raise InputError(f"ServoConfig: remeasure and reanchor must be >= 0, got {self.remeasure}, {self.reanchor}")
-        for name in ("motion_sigma_pos", "motion_sigma_ang", "motion_slack_pos", "motion_slack_ang",
-                     "motion_slack_rel"):
-            v = getattr(self, name)
-            if v is not None and (not np.isfinite(v) or v < 0):
-                raise InputError(f"ServoConfig.{name} must be a non-negative number, got {v!r}")
-        if not (np.isfinite(self.fit_ratio_limit) and self.fit_ratio_limit >= 1):
-            raise InputError(f"ServoConfig.fit_ratio_limit must be >= 1, got {self.fit_ratio_limit!r}")
-        for name in ("motion_p_false", "fit_p_false"):
-            v = getattr(self, name)
-            if not (0 < v < 1):
-                raise InputError(f"ServoConfig.{name} must be in (0, 1), got {v!r}")
-        if not (np.isfinite(self.suspect_k) and self.suspect_k >= 0):
-            raise InputError(f"ServoConfig.suspect_k must be a non-negative number, got {self.suspect_k!r}")
+        where = "ServoConfig"
+        # Every number in a physical range (SI units: a tolerance of 50 means 50 m, not 50 µm) and
+        # every count bounded (no configuration can make the loop run for hours).
+        for key, lo, hi, lo_open in _SERVO_RANGES:
+            v = getattr(self, key)
+            if not (v is None and key in _SERVO_OPTIONAL):
+                number(v, key, where, lo=lo, hi=hi, lo_open=lo_open, hi_open=key.endswith("p_false"), error=InputError)
+        for key, lo, hi in _SERVO_COUNTS:
+            object.__setattr__(self, key, bounded_int(getattr(self, key), key, lo, hi, where, error=InputError))
+        if self.max_frames < self.frames:
+            raise InputError(f"ServoConfig: 1 <= frames <= max_frames is required, got frames {self.frames}, "
+                             f"max_frames {self.max_frames}")
+        for key in ("require_stamps", "motion_check", "fit_check"):
+            if not isinstance(getattr(self, key), (bool, np.bool_)):
+                raise InputError(f"ServoConfig.{key} must be True or False, got {getattr(self, key)!r}")
 
     def motion_slack(self) -> tuple[float, float]:
         """``(slack_pos m, slack_ang rad)`` of the motion test (defaults resolved)."""

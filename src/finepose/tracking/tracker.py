@@ -333,10 +333,18 @@ class Tracker:
             if d.shape != (n,) or np.any(~(d > 0)):
                 raise ShapeError(f"diameters: expected {n} positive values (metres), got shape {d.shape}")
             self.diameters = d
-        if not tolerance > 0:
-            raise InputError(f"tolerance: must be positive metres, got {tolerance}")
-        if min_markers < 3:
+        from ..validate import bounded_int, number
+
+        # Every number in a physical range (metres, px, rad), every count bounded (issue 18).
+        for key, v, lo, hi, lo_open in (("tolerance", tolerance, 0.0, 10e-3, True),
+                                        ("reference_sigma_m", reference_sigma_m, 0.0, 1e-3, False),
+                                        ("max_epipolar_px", max_epipolar_px, 0.0, 1000.0, True),
+                                        ("max_view_angle_rad", max_view_angle_rad, 0.0, np.pi / 2, True),
+                                        ("max_size_ratio", max_size_ratio, 1.0, 100.0, False)):
+            number(v, key, "Tracker", lo=lo, hi=hi, lo_open=lo_open, error=InputError)
+        if isinstance(min_markers, (int, np.integer)) and not isinstance(min_markers, bool) and min_markers < 3:
             raise InputError(f"min_markers: a pose needs at least 3 markers, got {min_markers}")
+        min_markers = bounded_int(min_markers, "min_markers", 3, 100_000, "Tracker", error=InputError)
         self.tolerance = float(tolerance)
         self.reference_sigma_m = float(reference_sigma_m)
         self.max_epipolar_px = float(max_epipolar_px)
