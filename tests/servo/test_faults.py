@@ -455,3 +455,20 @@ def test_fault_experiment_full():
     assert sum(r["unsafe_commands"] for r in tr) == 0
     for fault, per in out["summary"]["learned"].items():
         assert per["finepose"]["mean_steps"] <= per["paper"]["mean_steps"], fault
+
+
+@pytest.mark.parametrize("controller", ["paper", "finepose"])
+def test_acceptance_keeps_the_measurements_own_margin(controller):
+    """49.5 um off as measured with σ = 1 um: 49.5 + 2 × 1 > 50, so neither controller reports success
+    before a correction (the paper's printed rule, confidence_k = 0, accepts at once: a true error
+    0.5 um further out would be a false "converged")."""
+    cell = Cell(E=transform_from_rotvec([0, 0, 0], [4.95e-5, 0, 0]))
+    res = run(cell, controller)
+    assert res.converged and res.steps == 1
+    assert res.records[0].error_pos == pytest.approx(49.5e-6, abs=3e-6) and res.records[0].decision.startswith("correct")
+    assert true_error_um(cell) < 10.0
+    assert ServoConfig.paper().confidence_k == ServoConfig().confidence_k == 2.0
+    printed = Cell(E=transform_from_rotvec([0, 0, 0], [4.95e-5, 0, 0]))
+    res0 = servo_to(printed, printed.measure, desired(), T_base_rig=T_BASE_RIG, T_flange_sample=T_FLANGE_SAMPLE,
+                    p_target_sample=P_T, config=ServoConfig.paper(confidence_k=0.0))
+    assert res0.converged and res0.steps == 0

@@ -13,8 +13,9 @@ the corrections accumulate). The paper stops when the measured position error is
 Two controllers share this loop:
 
 ``"paper"``
-    Eq. (3) as written, one camera frame per measurement, accept when the *measured*
-    position error is inside the tolerance.
+    Eq. (3) as written, one camera frame per measurement, accept when the measured position
+    error *plus its uncertainty* (``confidence_k`` standard deviations) is inside the tolerance
+    (the paper accepted on the measured error alone: ``ServoConfig.paper(confidence_k=0)``).
 ``"finepose"``
     The paper blames its 7-step cases on new errors introduced while correcting. Here:
 
@@ -235,7 +236,8 @@ class ServoConfig:
     tolerance_ang : float
         Accepted orientation error, radians (0.05°); the paper controller ignores it, as the paper did.
     confidence_k : float
-        Standard deviations added to the measured error before comparing with the tolerance (finepose).
+        Standard deviations of the measurement added to the measured error before comparing with
+        the tolerance (both controllers; the paper's printed rule is 0).
     restart_after : int
         Correction steps after which the loop goes back to the initial move (the paper's 5).
     max_steps : int
@@ -355,11 +357,16 @@ class ServoConfig:
 
     @classmethod
     def paper(cls, **changes) -> "ServoConfig":
-        """The paper's loop: Eq. (3), one frame, measured error only, no approach move."""
-        return replace(
-            cls(controller="paper", confidence_k=0.0, approach_joint=None, max_frames=1, goal_fraction=1.0),
-            **changes,
-        )
+        """The paper's loop: Eq. (3), one frame, position error only, no approach move.
+
+        Its acceptance test is the honest one every controller here uses: the measured position
+        error plus ``confidence_k`` (2) standard deviations of the measurement must be inside the
+        tolerance. The paper stopped on the measured error alone; that lets a target whose
+        measurement says 49.9 µm end 50.5 µm off (true) and be reported as a success. The
+        margin is a property of the acceptance test, not of the paper's correction law (Eq. 3),
+        which is unchanged; ``ServoConfig.paper(confidence_k=0)`` is the paper's printed rule.
+        """
+        return replace(cls(controller="paper", approach_joint=None, max_frames=1, goal_fraction=1.0), **changes)
 
 
 @dataclass(frozen=True)
