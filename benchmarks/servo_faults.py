@@ -7,6 +7,9 @@ acceptance checks.
 
     python benchmarks/servo_faults.py [--seeds 3] [--targets 5] [--rig two-camera|six-camera] [--json FILE]
                                       [--scenarios learned fresh_model] [--faults ...] [--unchecked]
+                                      [--markdown]
+
+``--markdown`` also prints the per-scenario tables of docs/servo.md ("The fault experiment").
 """
 
 from __future__ import annotations
@@ -16,6 +19,28 @@ import json
 import time
 
 from finepose.experiments.faults import FAULT_CLASSES, SCENARIOS, run_fault_experiment
+
+
+def _error_cell(d) -> str:
+    if d["mean_error_um"] > 1000.0:  # the first move failed: the arm still stands at the previous target
+        return f"{d['mean_error_um'] / 1e3:.1f} mm (arm not moved)"
+    return f"{d['mean_error_um']:.1f} ({d['max_error_um']:.1f})"
+
+
+def markdown_tables(summary) -> str:
+    """The fault tables of docs/servo.md, one per scenario."""
+    lines = []
+    for scenario, faults in summary.items():
+        lines += ["", f"Scenario `{scenario}`:", "",
+                  "| fault | controller | false conv. | steps mean (max) | re-meas. | true µm mean (max) | statuses |",
+                  "| --- | --- | ---: | ---: | ---: | ---: | --- |"]
+        for fault, per in faults.items():
+            for i, c in enumerate(("paper", "finepose")):
+                d = per[c]
+                st = ", ".join(f"{k} {v}" for k, v in sorted(d["statuses"].items(), key=lambda kv: -kv[1]))
+                lines.append(f"| {fault if i == 0 else ''} | {c} | {d['false_converged']} | "
+                             f"{d['mean_steps']:.2f} ({d['max_steps']}) | {d['remeasurements']} | {_error_cell(d)} | {st} |")
+    return "\n".join(lines)
 
 
 def main() -> None:
@@ -28,6 +53,7 @@ def main() -> None:
     ap.add_argument("--unchecked", action="store_true",
                     help="run the loop without the issue-18 checks (stamps, motion test, change detection)")
     ap.add_argument("--json", default=None, help="write every trial to this file")
+    ap.add_argument("--markdown", action="store_true", help="also print the tables of docs/servo.md")
     args = ap.parse_args()
     t0 = time.perf_counter()
     out = run_fault_experiment(seeds=range(args.seeds), rig=args.rig, targets=args.targets, faults=args.faults,
@@ -67,6 +93,8 @@ def main() -> None:
           + (", ".join(f"{f} {n}" for f, n in more.items()) or "none"))
     print("finepose needs no more mean steps than paper on every class (scenario learned): "
           + ("yes" if not worse else "NO: " + "; ".join(worse)))
+    if args.markdown:
+        print(markdown_tables(out["summary"]))
     if args.json:
         from finepose.utils import atomic_write
 

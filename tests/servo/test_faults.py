@@ -324,7 +324,10 @@ def test_every_injected_fault_in_the_twin_no_false_success(fault_run):
         assert s[sc]["robot_lag_50%"]["finepose"]["statuses"] == {"converged": 2}
     for fault in ("bump_0.3mm", "bump_1.5mm_0.5deg"):
         assert learned[fault]["finepose"]["converged"] == 2
-        assert learned[fault]["finepose"]["mean_steps"] <= learned[fault]["paper"]["mean_steps"]
+    # the acceptance line on this small run: finepose needs no more corrections than the paper's loop on
+    # any fault class (the paper's loop with its honest acceptance, error + 2 sigma)
+    for fault, per in learned.items():
+        assert per["finepose"]["mean_steps"] <= per["paper"]["mean_steps"], fault
 
 
 def test_unsafe_command_counter_counts():
