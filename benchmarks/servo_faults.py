@@ -5,7 +5,7 @@ Prints, per fault class and controller, the trials, how they ended, false "conve
 commands, mean/max correction steps, re-measurements and the true final error; then the
 acceptance checks.
 
-    python benchmarks/servo_faults.py [--seeds 3] [--targets 5] [--rig two-camera|six-camera] [--json FILE]
+    python benchmarks/servo_faults.py [--seeds 3] [--first-seed 0] [--targets 5] [--rig two-camera|six-camera] [--json FILE]
                                       [--scenarios learned fresh_model] [--faults ...] [--unchecked]
                                       [--markdown]
 
@@ -45,7 +45,8 @@ def markdown_tables(summary) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seeds", type=int, default=3, help="number of seeds")
+    ap.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1")
     ap.add_argument("--targets", type=int, default=5)
     ap.add_argument("--rig", default="two-camera", choices=("two-camera", "six-camera"))
     ap.add_argument("--faults", nargs="*", default=None, choices=list(FAULT_CLASSES))
@@ -56,10 +57,11 @@ def main() -> None:
     ap.add_argument("--markdown", action="store_true", help="also print the tables of docs/servo.md")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    out = run_fault_experiment(seeds=range(args.seeds), rig=args.rig, targets=args.targets, faults=args.faults,
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    out = run_fault_experiment(seeds=seeds, rig=args.rig, targets=args.targets, faults=args.faults,
                                scenarios=tuple(args.scenarios or SCENARIOS), checks=not args.unchecked)
     print(("UNCHECKED loop (no stamps, no motion test, no change detection); " if args.unchecked else "")
-          + f"{args.rig}: seeds 0-{args.seeds - 1}, {args.targets} targets of the 20 mm cube, "
+          + f"{args.rig}: seeds {seeds[0]}-{seeds[-1]}, {args.targets} targets of the 20 mm cube, "
           f"{len(out['trials'])} trials, {time.perf_counter() - t0:.0f} s")
     print(f"{'fault':<24} {'controller':<9} {'n':>3} {'false conv':>10} {'escaped':>7} {'unsafe':>6} "
           f"{'mean steps':>10} {'max':>4} {'remeas':>6} {'mean um':>8} {'max um':>8}  statuses")
