@@ -78,13 +78,6 @@ def _reach(scene, controller: str, offset, *, tolerance_pos: float, tolerance_an
                        T_flange_sample=scene.T_flange_sample_est, p_target_sample=scene.p_target_sample,
                        config=_config(controller, tolerance_pos, tolerance_ang), error_model=error_model)
         status, steps, restarts = res.status, res.steps, res.restarts
-        # Measurements at the approach position of a correction (finepose's lag check) are not steps:
-        # leave them out of the per-step errors (one loop record per measurement returned, in order).
-        measured = [r for r in res.records if r.measured is not None]
-        if len(measured) == len(probe.measured_errors):
-            keep = [r.kind != "approach" for r in measured]
-            probe.measured_errors[:] = [v for v, k in zip(probe.measured_errors, keep) if k]
-            probe.true_errors[:] = [v for v, k in zip(probe.true_errors, keep) if k]
     e, a = scene.true_error(offset)
     unc = None
     if uncertainty and probe.last is not None:

@@ -179,9 +179,6 @@ class LocalErrorModel:
         self._dp = np.zeros((0, 3))
         self._dth = np.zeros((0, 3))
         self._cache = None  # (n, Cholesky factors) of the current data
-        # Fractions of the commanded approach a healthy arm covered at the servo loop's approach checks
-        # (its backlash flip); a property of the arm, kept when the observations are forgotten.
-        self.approach_follow: list[float] = []
 
     def __len__(self) -> int:
         return self._p.shape[0]

@@ -54,16 +54,7 @@ sample, a lagging arm): the loop re-anchors on it, the finepose model forgets, a
 to the paper's direct move and measured Eq. (3) correction for the rest of the target (the model and
 the one-sided approach assume an arm that does what it is told); a second confirmed flag at the
 same target (a robot that does not move, a camera that lies) stops with ``inconsistent_motion``.
-A refused measurement makes the target suspect (see below).
-
-A lagging arm (one that covers only a fraction of every commanded joint change while reporting the
-commanded joints) spoils finepose's one-sided approach: the final sub-move stays a fraction of the
-approach offset short. So finepose measures once at the approach position of every correction
-(``approach_check``): a healthy arm covers ~0.9 of the commanded approach (every joint's backlash
-flips by its dead band on the way down); below ``_LAG_FOLLOW`` (0.75), confirmed by a second
-measurement, the arm lags by the measured fraction f, and the same correction is finished by one
-direct joint step stretched by 1/f; further corrections of the target are Eq. (3) steps stretched the
-same way. An arm that covered less than 20 % stops the loop with ``inconsistent_motion``. Refused measurements are retried ``remeasure`` times, then the loop stops
+A refused measurement makes the target suspect (see below). Refused measurements are retried ``remeasure`` times, then the loop stops
 with ``stale_measurement`` or ``lost_tracking``.
 
 A measurement whose own fit is implausible (the tracker's χ² far beyond its degrees of freedom:
@@ -812,11 +803,7 @@ def servo_to(
             except Exception as exc:
                 stop_record(f"stop: camera error at the approach position: {_describe(exc)}", T_a)
                 return finish("camera_error", f"camera: {_describe(exc)}", device="camera", error=_describe(exc))
-            why = "too few markers or NaN" if not usable else stale_reason(m)
-            if why is not None:  # no information here: the final sub-move and its own measurement decide
-                records.append(StepRecord(len(records), "approach", T_a, np.asarray(q_a, dtype=float), m.T_rig_sample,
-                                          m.covariance, m.n_markers, m.frames, np.nan, np.nan, np.nan, np.nan,
-                                          f"approach position: measurement not used ({why})"))
+            if not usable or stale_reason(m) is not None:
                 return None
             for st in m.stamps:
                 used_frames[st.camera] = max(used_frames.get(st.camera, -1), st.frame_id)
@@ -835,8 +822,6 @@ def servo_to(
             if first is None:
                 if f >= _LAG_FOLLOW:
                     rec(f"approach position: the arm covered {f:.2f} of the commanded motion")
-                    if finepose and hasattr(model, "approach_follow"):
-                        model.approach_follow = (list(model.approach_follow) + [f])[-50:]
                     return None
                 first = f
                 state["flag"] = (f"at the approach position the arm covered {f:.2f} of the commanded "
@@ -849,11 +834,6 @@ def servo_to(
                 rec(f"approach position: flag not confirmed (covered {f:.2f})")
                 return None
             f = 0.5 * (f + first)
-            # What a healthy arm covers here (its backlash flip), learned from earlier approach checks of
-            # this arm (the error model carries them across targets); the lag is the shortfall beyond it.
-            healthy = list(getattr(model, "approach_follow", ())) if finepose else []
-            if len(healthy) >= 3:
-                f = min(f + (1.0 - float(np.median(healthy))), 1.0)
             if f < _MIN_FOLLOW or reanchored >= cfg.reanchor:
                 rec(f"stop: the arm covered {f:.2f} of the commanded approach ({state['flag']})")
                 return finish("inconsistent_motion",
