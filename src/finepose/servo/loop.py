@@ -295,14 +295,6 @@ class ServoConfig:
     fit_ratio_limit : float
         The tracker's covariance leaves out the rig's calibration error, so χ²/dof is 1-1.5 without
         faults on the seed-000 pair and up to 3.6 on the six-camera rig; 0.8 px ghosts give 3-7.
-    approach_check : bool
-        finepose (with ``approach_joint``, ``motion_check``): measure once at the approach position of
-        every correction, before the final sub-move, and test the motion there. A lagging arm spoils the
-        one-sided approach (it stays a fraction of the approach offset short, ≈ 130 µm at 50 % lag); caught
-        at the approach, the loop falls back and finishes the same correction with one direct step
-        stretched by ``1/f − 1`` (``f`` the measured fraction of the commanded motion the arm covered),
-        instead of landing off and needing a second correction. An arm that covered less than 20 % stops
-        the loop with ``inconsistent_motion``. Costs one measurement per correction.
     suspect_k : float
         Once a target is suspect (an implausible fit, a flagged motion) every controller, the
         paper's included, accepts only when error + ``suspect_k`` σ is inside the tolerance.
@@ -337,7 +329,6 @@ class ServoConfig:
     fit_p_false: float = 1e-6
     fit_ratio_limit: float = 4.0
     suspect_k: float = 2.0
-    approach_check: bool = True
 
     def __post_init__(self):
         choose("controller", self.controller, CONTROLLERS)
@@ -353,7 +344,7 @@ class ServoConfig:
         if self.max_frames < self.frames:
             raise InputError(f"ServoConfig: 1 <= frames <= max_frames is required, got frames {self.frames}, "
                              f"max_frames {self.max_frames}")
-        for key in ("require_stamps", "motion_check", "fit_check", "approach_check"):
+        for key in ("require_stamps", "motion_check", "fit_check"):
             if not isinstance(getattr(self, key), (bool, np.bool_)):
                 raise InputError(f"ServoConfig.{key} must be True or False, got {getattr(self, key)!r}")
 
@@ -475,26 +466,12 @@ def _check_command(T_cmd, T_init, p_flange_target, cfg: ServoConfig) -> None:
         )
 
 
-def _target_joints(robot, T_cmd) -> np.ndarray:
-    """The joints (6,) the robot's nominal model gives for ``T_cmd``, nearest to where it is."""
-    q = np.asarray(robot.arm.inverse_nearest(T_cmd, robot.joints()), dtype=float)
-    if not np.all(np.isfinite(q)):
-        raise UnreachableError("no inverse-kinematics branch reaches the corrected command within the joint limits")
-    return q
-
-
-#: An arm that covered less than this fraction of a commanded approach (twice measured) does not follow
-#: its commands: the loop stops with ``inconsistent_motion`` instead of stretching its step.
-_MIN_FOLLOW = 0.2
-#: At the approach position a healthy arm covers ~0.9 of the commanded motion (the backlash of every joint
-#: flips by its dead band, ~10 % of the 0.05° approach); below this fraction the arm lags.
-_LAG_FOLLOW = 0.75
-
-
 def _move(robot, T_cmd, cfg: ServoConfig):
     if cfg.approach_joint is None:
         return robot.move_pose(T_cmd)
-    q = _target_joints(robot, T_cmd)
+    q = np.asarray(robot.arm.inverse_nearest(T_cmd, robot.joints()), dtype=float)
+    if not np.all(np.isfinite(q)):
+        raise UnreachableError("no inverse-kinematics branch reaches the corrected command within the joint limits")
     robot.move_joints(q - cfg.approach_joint)
     return robot.move_joints(q)
 
@@ -524,8 +501,6 @@ class _Obs:
     Ca: np.ndarray
     p_cmd: np.ndarray  # where the command should have put the target point (rig frame)
     move: int  # moves made before it
-    T_cmd: np.ndarray | None = None  # the flange command it was measured under
-    q: np.ndarray | None = None  # the joints commanded
 
 
 def _motion_chi2(a: _Obs, b: _Obs, cfg: ServoConfig, moves: int):
@@ -665,27 +640,28 @@ def servo_to(
     history: list[_Obs] = []  # accepted measurements since the last re-anchoring
     reanchored = 0  # confirmed motion inconsistencies the loop re-anchored on
 
-    def robot_call(fn):
-        """Run one robot call: ``(value, None)``, or ``(None, ServoResult)`` naming what failed."""
+    def send(T_new):
+        """Check and send a command; returns a ServoResult when the target must end, else None."""
+        nonlocal T_cmd, q, moves, t_still
         try:
-            return fn(), None
+            _check_command(T_new, T_init, p_flange_target, cfg)
+        except SafetyError as exc:
+            return finish("unsafe_correction", str(exc))
+        T_cmd = T_new
+        try:
+            q = _move(robot, T_cmd, move_cfg())
         except KinematicsError as exc:
             stop_record(f"stop: unreachable: {exc}")
-            return None, finish("unreachable", str(exc), device="robot", error=_describe(exc))
+            return finish("unreachable", str(exc), device="robot", error=_describe(exc))
         except DeviceError as exc:
             stop_record(f"stop: robot error: {_describe(exc)}")
-            return None, finish("robot_error", f"robot: {_describe(exc)}", device="robot", error=_describe(exc))
+            return finish("robot_error", f"robot: {_describe(exc)}", device="robot", error=_describe(exc))
         except FineposeError as exc:  # the robot refused the command (its own bounds, limits, ...)
             stop_record(f"stop: robot refused: {exc}")
-            return None, finish("robot_refused", f"robot refused the command: {exc}", device="robot",
-                                error=_describe(exc))
+            return finish("robot_refused", f"robot refused the command: {exc}", device="robot", error=_describe(exc))
         except Exception as exc:  # a driver's RuntimeError, ConnectionError, ValueError, ...
             stop_record(f"stop: robot error: {_describe(exc)}")
-            return None, finish("robot_error", f"robot: {_describe(exc)}", device="robot", error=_describe(exc))
-
-    def moved():
-        """Count a finished move and read when the robot reported still; a ServoResult if it cannot say."""
-        nonlocal moves, t_still
+            return finish("robot_error", f"robot: {_describe(exc)}", device="robot", error=_describe(exc))
         moves += 1
         try:
             t_still = getattr(robot, "still_since_s", None)
@@ -696,163 +672,6 @@ def servo_to(
             stop_record(f"stop: robot error: {_describe(exc)}")
             return finish("robot_error", f"robot: still time unavailable: {_describe(exc)}", device="robot",
                           error=_describe(exc))
-        return None
-
-    def send(T_new, *, check_approach=False):
-        """Check and send a command; returns a ServoResult when the target must end, else None.
-
-        ``check_approach`` (a finepose correction with ``approach_check``): the arm is measured at the
-        approach position before the final sub-move (see :func:`_approach_check`)."""
-        nonlocal T_cmd, q
-        try:
-            _check_command(T_new, T_init, p_flange_target, cfg)
-        except SafetyError as exc:
-            return finish("unsafe_correction", str(exc))
-        T_cmd = T_new
-        c = move_cfg()
-        if c.approach_joint is None or not (check_approach and cfg.approach_check and cfg.motion_check and history):
-            q_new, out = robot_call(lambda: _move(robot, T_cmd, c))
-            if out is not None:
-                return out
-            q = q_new
-            return moved()
-        q_t, out = robot_call(lambda: _target_joints(robot, T_cmd))
-        if out is not None:
-            return out
-        q_a = q_t - c.approach_joint
-        _, out = robot_call(lambda: robot.move_joints(q_a))
-        if out is not None:
-            return out
-        q = q_a
-        out = moved()
-        if out is not None:
-            return out
-        verdict = approach_check(q_a, q_t)
-        if isinstance(verdict, ServoResult):
-            return verdict
-        if verdict is None:  # the arm followed the approach: finish the move
-            _, out = robot_call(lambda: robot.move_joints(q_t))
-            if out is not None:
-                return out
-            q = q_t
-            return moved()
-        # The arm covered only part of the approach (a lag): the rest of the way in one step, stretched so
-        # that an arm covering the measured fraction of every move lands on the target.
-        q_step = verdict
-        T_step = robot.arm.forward(q_step)
-        try:
-            if not np.all(np.isfinite(q_step)):
-                raise SafetyError("refused: the stretched step contains NaN or infinite joints")
-            _check_command(T_step, T_init, p_flange_target, cfg)
-        except SafetyError as exc:
-            return finish("unsafe_correction", str(exc))
-        _, out = robot_call(lambda: robot.move_joints(q_step))
-        if out is not None:
-            return out
-        # Bookkeeping from here on is in where the arm is expected to be, not in the stretched command:
-        # the motion test and Eq. (3) compare against the pose the arm should have reached.
-        T_cmd = robot.arm.forward(q_t)
-        q = q_t
-        return moved()
-
-    def send_lagged(T_goal):
-        """A lagging arm (``state["lag_f"]`` = f): command the joints that bring an arm covering f of every
-        commanded change from where it is (``q``, expected) to ``T_goal``; bookkeeping in the goal."""
-        nonlocal T_cmd, q
-        f = state["lag_f"]
-        try:
-            _check_command(T_goal, T_init, p_flange_target, cfg)
-        except SafetyError as exc:
-            return finish("unsafe_correction", str(exc))
-        q_goal, out = robot_call(lambda: _target_joints(robot, T_goal))
-        if out is not None:
-            return out
-        q_c = np.asarray(q, dtype=float) + (q_goal - np.asarray(q, dtype=float)) / f
-        try:
-            if not np.all(np.isfinite(q_c)):
-                raise SafetyError("refused: the stretched command contains NaN or infinite joints")
-            _check_command(robot.arm.forward(q_c), T_init, p_flange_target, cfg)
-        except SafetyError as exc:
-            return finish("unsafe_correction", str(exc))
-        _, out = robot_call(lambda: robot.move_joints(q_c))
-        if out is not None:
-            return out
-        T_cmd, q = T_goal, q_goal
-        return moved()
-
-    def approach_check(q_a, q_t):
-        """Measure at the approach position ``q_a`` and test the motion since the last measurement.
-
-        Returns None (consistent, or no usable measurement: the final sub-move goes ahead), a
-        ServoResult (a device failed; the arm covered almost nothing), or the command of the
-        stretched direct step when a lag is confirmed by a second measurement."""
-        nonlocal history, reanchored
-        T_a = robot.arm.forward(q_a)  # where the controller believes the flange is
-        ref = history[-1]
-        first = None
-        for attempt in (0, 1):
-            try:
-                m = _as_measurement(measure(cfg.frames))
-                usable = m.n_markers >= cfg.min_markers and np.all(np.isfinite(m.T_rig_sample)) \
-                    and np.all(np.isfinite(m.covariance))
-            except DeviceError as exc:
-                stop_record(f"stop: camera error at the approach position: {_describe(exc)}", T_a)
-                return finish("camera_error", f"camera: {_describe(exc)}", device="camera", error=_describe(exc))
-            except FineposeError:
-                return None  # not measurable here: the final sub-move and its own measurement decide
-            except Exception as exc:
-                stop_record(f"stop: camera error at the approach position: {_describe(exc)}", T_a)
-                return finish("camera_error", f"camera: {_describe(exc)}", device="camera", error=_describe(exc))
-            if not usable or stale_reason(m) is not None:
-                return None
-            for st in m.stamps:
-                used_frames[st.camera] = max(used_frames.get(st.camera, -1), st.frame_id)
-            o = _Obs(m, *_observed_error(m, T_a, T_base_rig, T_flange_sample, p_target), move=moves, T_cmd=T_a, q=q_a)
-            e_pos, e_ang, s_pos, s_ang = _target_stats(m, T_des, p_target)
-
-            def rec(decision):
-                records.append(StepRecord(len(records), "approach", T_a, np.asarray(q_a, dtype=float), m.T_rig_sample,
-                                          m.covariance, m.n_markers, m.frames, e_pos, e_ang, s_pos, s_ang, decision))
-
-            # The fraction of the commanded approach the arm covered, at the target point. A healthy arm
-            # gives ~0.9 (all joints move down: each one's backlash flips by its dead band, ~10 % of the
-            # approach), a 50 % lag ~0.4, a stuck arm ~0.
-            d_cmd = o.p_cmd - ref.p_cmd
-            f = float(1.0 + (o.dp - ref.dp) @ d_cmd / max(d_cmd @ d_cmd, 1e-18))
-            if first is None:
-                if f >= _LAG_FOLLOW:
-                    rec(f"approach position: the arm covered {f:.2f} of the commanded motion")
-                    return None
-                first = f
-                state["flag"] = (f"at the approach position the arm covered {f:.2f} of the commanded "
-                                 f"{np.linalg.norm(d_cmd) * 1e6:.0f} um (below {_LAG_FOLLOW:.2f})")
-                state["suspect"] = True
-                state["remeasurements"] += 1
-                rec(f"flagged: {state['flag']}; re-measure")
-                continue
-            if f >= _LAG_FOLLOW:  # the flagged measurement was a bad one: go on as planned
-                rec(f"approach position: flag not confirmed (covered {f:.2f})")
-                return None
-            f = 0.5 * (f + first)
-            if f < _MIN_FOLLOW or reanchored >= cfg.reanchor:
-                rec(f"stop: the arm covered {f:.2f} of the commanded approach ({state['flag']})")
-                return finish("inconsistent_motion",
-                              f"the robot does not follow its commands: it covered {f:.2f} of the commanded approach "
-                              f"motion ({state['flag']})")
-            reanchored += 1
-            history = []
-            state["fallback"] = True
-            state["lag_f"] = f
-            if finepose:
-                model.forget()
-            # Joint space: the arm is at q_prev + f (q_a - q_prev); an arm that covers f of every commanded
-            # change reaches q_t from there with the command below (moving up: backlash from below again).
-            q_prev = np.asarray(ref.q, dtype=float)
-            short = (1.0 - f) * (q_a - q_prev)
-            q_step = q_a - short + (q_t - q_a + short) / f
-            rec(f"lag confirmed at the approach position: the arm covered {f:.2f} of the commanded motion; "
-                f"the rest of the way in one step stretched by 1/f (then the measured correction, Eq. 3)")
-            return q_step
         return None
 
     def stale_reason(m: PoseMeasurement):
@@ -937,7 +756,7 @@ def servo_to(
             return finish("stale_measurement", why)
         for st in m.stamps:
             used_frames[st.camera] = max(used_frames.get(st.camera, -1), st.frame_id)
-        obs = _Obs(m, *_observed_error(m, T_cmd, T_base_rig, T_flange_sample, p_target), move=moves, T_cmd=T_cmd, q=q)
+        obs = _Obs(m, *_observed_error(m, T_cmd, T_base_rig, T_flange_sample, p_target), move=moves)
 
         # ------------------------------------------------------------ motion consistent?
         note = ""
@@ -1039,10 +858,7 @@ def servo_to(
             since_restart += 1
         record(decision + note)
         kind = next_kind
-        if state.get("lag_f") and next_kind == "correction":
-            out = send_lagged(T_new)
-        else:
-            out = send(T_new, check_approach=next_kind == "correction")
+        out = send(T_new)
         if out is not None:
             return out
         steps += 1
