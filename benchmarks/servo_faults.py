@@ -5,8 +5,11 @@ Prints, per fault class and controller, the trials, how they ended, false "conve
 commands, mean/max correction steps, re-measurements and the true final error; then the
 acceptance checks.
 
-    python benchmarks/servo_faults.py [--seeds 3] [--targets 5] [--rig two-camera|six-camera] [--json FILE]
+    python benchmarks/servo_faults.py [--seeds 3] [--first-seed 0] [--targets 5] [--rig two-camera|six-camera] [--json FILE]
                                       [--scenarios learned fresh_model] [--faults ...] [--unchecked]
+                                      [--markdown]
+
+``--markdown`` also prints the per-scenario tables of docs/servo.md ("The fault experiment").
 """
 
 from __future__ import annotations
@@ -18,9 +21,32 @@ import time
 from finepose.experiments.faults import FAULT_CLASSES, SCENARIOS, run_fault_experiment
 
 
+def _error_cell(d) -> str:
+    if d["mean_error_um"] > 1000.0:  # the first move failed: the arm still stands at the previous target
+        return f"{d['mean_error_um'] / 1e3:.1f} mm (arm not moved)"
+    return f"{d['mean_error_um']:.1f} ({d['max_error_um']:.1f})"
+
+
+def markdown_tables(summary) -> str:
+    """The fault tables of docs/servo.md, one per scenario."""
+    lines = []
+    for scenario, faults in summary.items():
+        lines += ["", f"Scenario `{scenario}`:", "",
+                  "| fault | controller | false conv. | steps mean (max) | re-meas. | true µm mean (max) | statuses |",
+                  "| --- | --- | ---: | ---: | ---: | ---: | --- |"]
+        for fault, per in faults.items():
+            for i, c in enumerate(("paper", "finepose")):
+                d = per[c]
+                st = ", ".join(f"{k} {v}" for k, v in sorted(d["statuses"].items(), key=lambda kv: -kv[1]))
+                lines.append(f"| {fault if i == 0 else ''} | {c} | {d['false_converged']} | "
+                             f"{d['mean_steps']:.2f} ({d['max_steps']}) | {d['remeasurements']} | {_error_cell(d)} | {st} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seeds", type=int, default=3, help="number of seeds")
+    ap.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1")
     ap.add_argument("--targets", type=int, default=5)
     ap.add_argument("--rig", default="two-camera", choices=("two-camera", "six-camera"))
     ap.add_argument("--faults", nargs="*", default=None, choices=list(FAULT_CLASSES))
@@ -28,12 +54,14 @@ def main() -> None:
     ap.add_argument("--unchecked", action="store_true",
                     help="run the loop without the issue-18 checks (stamps, motion test, change detection)")
     ap.add_argument("--json", default=None, help="write every trial to this file")
+    ap.add_argument("--markdown", action="store_true", help="also print the tables of docs/servo.md")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    out = run_fault_experiment(seeds=range(args.seeds), rig=args.rig, targets=args.targets, faults=args.faults,
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    out = run_fault_experiment(seeds=seeds, rig=args.rig, targets=args.targets, faults=args.faults,
                                scenarios=tuple(args.scenarios or SCENARIOS), checks=not args.unchecked)
     print(("UNCHECKED loop (no stamps, no motion test, no change detection); " if args.unchecked else "")
-          + f"{args.rig}: seeds 0-{args.seeds - 1}, {args.targets} targets of the 20 mm cube, "
+          + f"{args.rig}: seeds {seeds[0]}-{seeds[-1]}, {args.targets} targets of the 20 mm cube, "
           f"{len(out['trials'])} trials, {time.perf_counter() - t0:.0f} s")
     print(f"{'fault':<24} {'controller':<9} {'n':>3} {'false conv':>10} {'escaped':>7} {'unsafe':>6} "
           f"{'mean steps':>10} {'max':>4} {'remeas':>6} {'mean um':>8} {'max um':>8}  statuses")
@@ -67,6 +95,8 @@ def main() -> None:
           + (", ".join(f"{f} {n}" for f, n in more.items()) or "none"))
     print("finepose needs no more mean steps than paper on every class (scenario learned): "
           + ("yes" if not worse else "NO: " + "; ".join(worse)))
+    if args.markdown:
+        print(markdown_tables(out["summary"]))
     if args.json:
         from finepose.utils import atomic_write
 

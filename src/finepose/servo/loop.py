@@ -13,8 +13,9 @@ the corrections accumulate). The paper stops when the measured position error is
 Two controllers share this loop:
 
 ``"paper"``
-    Eq. (3) as written, one camera frame per measurement, accept when the *measured*
-    position error is inside the tolerance.
+    Eq. (3) as written, one camera frame per measurement, accept when the measured position
+    error *plus its uncertainty* (``confidence_k`` standard deviations) is inside the tolerance
+    (the paper accepted on the measured error alone: ``ServoConfig.paper(confidence_k=0)``).
 ``"finepose"``
     The paper blames its 7-step cases on new errors introduced while correcting. Here:
 
@@ -96,6 +97,7 @@ from ..geometry import (
     transform_from,
 )
 from ..utils import choose
+from ..validate import bounded_int, number
 from .error_model import LocalErrorModel
 
 __all__ = [
@@ -187,6 +189,41 @@ class PoseMeasurement:
     reference_jacobian: np.ndarray | None = None
 
 
+#: ``(key, lo, hi, lo open)`` of every real number of :class:`ServoConfig` (m, rad; probabilities
+#: open at both ends). Beyond these a value is a unit mistake or nonsense, not a setting.
+_SERVO_RANGES = (
+    ("tolerance_pos", 0.0, 10e-3, True),
+    ("tolerance_ang", 0.0, float(np.radians(10.0)), True),
+    ("confidence_k", 0.0, 10.0, False),
+    ("max_correction_pos", 0.0, 50e-3, True),
+    ("max_correction_ang", 0.0, float(np.radians(20.0)), True),
+    ("approach_joint", 0.0, float(np.radians(5.0)), False),
+    ("gain", 0.0, 1.0, True),
+    ("goal_fraction", 0.0, 1.0, True),
+    ("motion_sigma_pos", 0.0, 10e-3, False),
+    ("motion_sigma_ang", 0.0, float(np.radians(5.0)), False),
+    ("motion_slack_pos", 0.0, 10e-3, False),
+    ("motion_slack_ang", 0.0, float(np.radians(5.0)), False),
+    ("motion_slack_rel", 0.0, 1.0, False),
+    ("motion_p_false", 0.0, 1.0, True),
+    ("fit_p_false", 0.0, 1.0, True),
+    ("fit_ratio_limit", 1.0, 1e6, False),
+    ("suspect_k", 0.0, 10.0, False),
+)
+_SERVO_OPTIONAL = ("approach_joint", "motion_slack_pos", "motion_slack_ang")
+#: ``(key, lo, hi)`` of every count.
+_SERVO_COUNTS = (
+    ("restart_after", 1, 1000),
+    ("max_steps", 0, 1000),
+    ("min_markers", 3, 100_000),
+    ("frames", 1, 1000),
+    ("max_frames", 1, 1000),
+    ("settle_steps", 0, 1000),
+    ("remeasure", 0, 100),
+    ("reanchor", 0, 100),
+)
+
+
 @dataclass(frozen=True)
 class ServoConfig:
     """Settings of the servo loop (SI units).
@@ -199,7 +236,8 @@ class ServoConfig:
     tolerance_ang : float
         Accepted orientation error, radians (0.05°); the paper controller ignores it, as the paper did.
     confidence_k : float
-        Standard deviations added to the measured error before comparing with the tolerance (finepose).
+        Standard deviations of the measurement added to the measured error before comparing with
+        the tolerance (both controllers; the paper's printed rule is 0).
     restart_after : int
         Correction steps after which the loop goes back to the initial move (the paper's 5).
     max_steps : int
@@ -294,33 +332,21 @@ class ServoConfig:
 
     def __post_init__(self):
         choose("controller", self.controller, CONTROLLERS)
-        for name in ("tolerance_pos", "tolerance_ang", "max_correction_pos", "max_correction_ang"):
-            v = getattr(self, name)
-            if not np.isfinite(v) or v <= 0:
-                raise InputError(f"ServoConfig.{name} must be a positive number, got {v!r}")
-        if self.restart_after < 1 or self.max_steps < 0 or self.min_markers < 3:
-            raise InputError("ServoConfig: restart_after >= 1, max_steps >= 0 and min_markers >= 3 are required")
-        if not (0 < self.gain <= 1.0):
-            raise InputError(f"ServoConfig.gain must be in (0, 1], got {self.gain}")
-        if not (0 < self.goal_fraction <= 1.0) or self.settle_steps < 0:
-            raise InputError("ServoConfig: 0 < goal_fraction <= 1 and settle_steps >= 0 are required")
-        if self.frames < 1 or self.max_frames < self.frames:
-            raise InputError("ServoConfig: 1 <= frames <= max_frames is required")
-        if self.remeasure < 0 or self.reanchor < 0:
-            raise InputError(f"ServoConfig: remeasure and reanchor must be >= 0, got {self.remeasure}, {self.reanchor}")
-        for name in ("motion_sigma_pos", "motion_sigma_ang", "motion_slack_pos", "motion_slack_ang",
-                     "motion_slack_rel"):
-            v = getattr(self, name)
-            if v is not None and (not np.isfinite(v) or v < 0):
-                raise InputError(f"ServoConfig.{name} must be a non-negative number, got {v!r}")
-        if not (np.isfinite(self.fit_ratio_limit) and self.fit_ratio_limit >= 1):
-            raise InputError(f"ServoConfig.fit_ratio_limit must be >= 1, got {self.fit_ratio_limit!r}")
-        for name in ("motion_p_false", "fit_p_false"):
-            v = getattr(self, name)
-            if not (0 < v < 1):
-                raise InputError(f"ServoConfig.{name} must be in (0, 1), got {v!r}")
-        if not (np.isfinite(self.suspect_k) and self.suspect_k >= 0):
-            raise InputError(f"ServoConfig.suspect_k must be a non-negative number, got {self.suspect_k!r}")
+        where = "ServoConfig"
+        # Every number in a physical range (SI units: a tolerance of 50 means 50 m, not 50 µm) and
+        # every count bounded (no configuration can make the loop run for hours).
+        for key, lo, hi, lo_open in _SERVO_RANGES:
+            v = getattr(self, key)
+            if not (v is None and key in _SERVO_OPTIONAL):
+                number(v, key, where, lo=lo, hi=hi, lo_open=lo_open, hi_open=key.endswith("p_false"), error=InputError)
+        for key, lo, hi in _SERVO_COUNTS:
+            object.__setattr__(self, key, bounded_int(getattr(self, key), key, lo, hi, where, error=InputError))
+        if self.max_frames < self.frames:
+            raise InputError(f"ServoConfig: 1 <= frames <= max_frames is required, got frames {self.frames}, "
+                             f"max_frames {self.max_frames}")
+        for key in ("require_stamps", "motion_check", "fit_check"):
+            if not isinstance(getattr(self, key), (bool, np.bool_)):
+                raise InputError(f"ServoConfig.{key} must be True or False, got {getattr(self, key)!r}")
 
     def motion_slack(self) -> tuple[float, float]:
         """``(slack_pos m, slack_ang rad)`` of the motion test (defaults resolved)."""
@@ -331,11 +357,16 @@ class ServoConfig:
 
     @classmethod
     def paper(cls, **changes) -> "ServoConfig":
-        """The paper's loop: Eq. (3), one frame, measured error only, no approach move."""
-        return replace(
-            cls(controller="paper", confidence_k=0.0, approach_joint=None, max_frames=1, goal_fraction=1.0),
-            **changes,
-        )
+        """The paper's loop: Eq. (3), one frame, position error only, no approach move.
+
+        Its acceptance test is the honest one every controller here uses: the measured position
+        error plus ``confidence_k`` (2) standard deviations of the measurement must be inside the
+        tolerance. The paper stopped on the measured error alone; that lets a target whose
+        measurement says 49.9 µm end 50.5 µm off (true) and be reported as a success. The
+        margin is a property of the acceptance test, not of the paper's correction law (Eq. 3),
+        which is unchanged; ``ServoConfig.paper(confidence_k=0)`` is the paper's printed rule.
+        """
+        return replace(cls(controller="paper", approach_joint=None, max_frames=1, goal_fraction=1.0), **changes)
 
 
 @dataclass(frozen=True)
