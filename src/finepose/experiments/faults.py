@@ -128,8 +128,10 @@ def _trial(base_scene, base_model, controller: str, fault: str, offset, *, scena
         if model is not None:
             model.change_p_false = 0.0  # limit = inf: never forgets
 
-        def measure(frames):
+        def measure_unstamped(frames):
             return replace(scene.measure(frames), stamps=())
+
+        measure = measure_unstamped
     T_des = scene.desired_from_gauge(offset)
     opts = FAULT_CLASSES[fault]
     injected = None
