@@ -11,13 +11,35 @@ from finepose.planning import Box, PlanConfig, Planner
 from .conftest import box_task
 
 
+def reference_pair_distance(world, q, k):
+    """Distance of pair k at joints q by a second implementation: the numpy closed forms for a
+    capsule (arm link, holder) against a box or a capsule, fcl for the rest (meshes)."""
+    from finepose.planning.distance import segment_box_distance, segment_segment_distance
+
+    if not world._exact_mask[k]:
+        return world._exact_pair(q, k)
+    b = world.bodies(q)
+    caps = np.concatenate([b.seg, b.hold[None]])
+    r = np.append(world.links.radii, world.holder_radius)
+    A, S, Bm = world._pair_lists
+    a = A[k]
+    if S[k] is None:
+        c = Bm[k]
+        return float(segment_segment_distance(*caps[a], *caps[c])) - r[a] - r[c]
+    mi, si = world._ms_idx
+    j = list(world._box_idx).index(int(si[k]))
+    E = (caps[a] - world._box_c[j]) @ world._box_R[j]
+    return float(segment_box_distance(E[0], E[1], world._box_h[j])) - r[a]
+
+
 def _sampled_min_distance(world, q0, q1, clearance, max_motion=1e-4):
-    """Smallest pair distance along q0 -> q1 sampled at <= max_motion of any body point (exact fcl
-    distance for every pair whose bounding boxes come within clearance + 5 mm)."""
+    """Smallest pair distance along q0 -> q1 sampled at <= max_motion of any body point (an exact
+    distance by a second implementation, :func:`reference_pair_distance`, for every pair whose
+    bound comes within clearance + 5 mm)."""
     q0, q1 = np.asarray(q0), np.asarray(q1)
 
     def points(S):
-        seg, hold, T_rs = world.bodies(q0 + S[:, None] * (q1 - q0))
+        seg, hold, T_rs, _ = world.bodies(q0 + S[:, None] * (q1 - q0))
         C = np.einsum("nij,kj->nki", T_rs[:, :3, :3], world._sample_corners) + T_rs[:, None, :3, 3]
         return np.concatenate([seg.reshape(len(S), -1, 3), hold, C], axis=1)
 
@@ -36,7 +58,7 @@ def _sampled_min_distance(world, q0, q1, clearance, max_motion=1e-4):
         for i, s in enumerate(Sk):
             near = np.nonzero(d[i] < clearance + 5e-3)[0]
             for j in near:
-                d[i, j] = world._exact_pair(q0 + s * (q1 - q0), int(j))
+                d[i, j] = reference_pair_distance(world, q0 + s * (q1 - q0), int(j))
         d_all.append(d.min(axis=1))
     return float(np.min(np.concatenate(d_all))), len(S)
 
@@ -53,7 +75,7 @@ def _blocking_box(make_world, qa, qb, clearance):
     c = 0.5 * (lo + hi)
     probes = np.array([[x, y, z] for x in (lo[0], c[0], hi[0]) for y in (lo[1], c[1], hi[1]) for z in (lo[2], hi[2])])
     for s in (0.5, 0.4, 0.6):
-        _, _, T_rs = world.bodies(qa + s * (qb - qa))
+        T_rs = world.bodies(qa + s * (qb - qa)).T_rs
         for p in probes @ T_rs[:3, :3].T + T_rs[:3, 3]:
             T = np.eye(4)
             T[:3, 3] = p

@@ -31,7 +31,7 @@ from ..errors import InputError
 from ..geometry import invert, rotation_between_vectors
 from .pathlength import beam_path_lengths
 from .visibility import Visibility, VisibilityConfig
-from .world import CollisionWorld
+from .world import CollisionWorld, _node
 
 __all__ = ["PlanConfig", "PlanSetup", "PlanTask", "PlannedPoint", "Plan", "Planner", "plan_task"]
 
@@ -298,8 +298,7 @@ class Planner:
             if float(np.min(dd)) < self.clearance:
                 return False, 4, None, None, None, None, None
             dists = (dd, names)  # no early exit: the same distances as the full query
-        seg, hold, _ = bodies
-        caps = np.vstack([seg, hold[None]])
+        caps = np.vstack([bodies.seg, bodies.hold[None]])
         radii = np.append(self.world.links.radii, self.world.holder_radius)
         seen = self.vis.occluded_by_robot(seen, T_rs, caps, radii)
         n, tre = self.vis.summary(seen, p)
@@ -376,11 +375,11 @@ class Planner:
                 opt = (round((pathd[c] - first_ok_path) / tie), round(tre0 / self.cfg.tre_tie_um), float(np.min(mots)))
                 if not opt < best[0]:
                     continue
-            seg_all, hold_all, T_all = self.world.bodies(q[c, bs])
+            b_all = self.world.bodies(q[c, bs])
             for ib, b in enumerate(bs):
                 checks += 1
                 ok, stage, reason, n, tre, d, pair = self._check(T[c], q[c, b], p, seen_all[kk],
-                                                                 (seg_all[ib], hold_all[ib], T_all[ib]),
+                                                                 _node(b_all, ib),
                                                                  fail_floor=best_fail[0])
                 if not ok:
                     if stage > best_fail[0]:

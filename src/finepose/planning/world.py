@@ -17,14 +17,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from ..errors import InputError
 from ..geometry import invert
-from ..robot.collision import capsule_segments, link_capsules, link_sweep_radii
+from ..robot.collision import LinkCapsules, capsule_segments, link_capsules, link_sweep_radii
+from .distance import pair_bounds
 
-__all__ = ["CollisionWorld", "Box"]
+__all__ = ["CollisionWorld", "Box", "Bodies"]
 
 
 @dataclass(frozen=True)
@@ -64,6 +66,18 @@ def _box_aabb(T, size):
     return np.stack([T[:3, 3] - ext, T[:3, 3] + ext])
 
 
+class Bodies(NamedTuple):
+    """The moving bodies at some joints, plan frame, metres (leading axes as the joints'):
+    ``seg`` (..., L, 2, 3) the arm bodies' capsules (the enclosing capsules of a URDF's links),
+    ``hold`` (..., 2, 3) the holder axis, ``T_rs`` (..., 4, 4) ``T_rig_sample``, ``T_links``
+    (..., L, 4, 4) the URDF links' poses (None for the capsule model)."""
+
+    seg: np.ndarray
+    hold: np.ndarray
+    T_rs: np.ndarray
+    T_links: np.ndarray | None = None
+
+
 class CollisionWorld:
     """See the module docstring.
 
@@ -87,17 +101,29 @@ class CollisionWorld:
         Extra fixed boxes (plan frame).
     link_radius_scale : float
         Scales the arm's capsule radii.
+    robot_urdf : UrdfCollisionModel or path, optional
+        The arm's links as the URDF's collision meshes (fcl BVH) instead of the capsules. The
+        URDF's flange must follow ``arm.forward`` (checked: same base, zeros and signs).
     """
 
     def __init__(self, arm, T_base_rig, T_flange_sample, sample, instrument, *, rig=None, holder_radius=0.015,
-                 floor=True, obstacles=(), link_radius_scale=1.0):
+                 floor=True, obstacles=(), link_radius_scale=1.0, robot_urdf=None):
         fcl = _fcl()
         self.arm = arm
         self.T_base_rig = np.asarray(T_base_rig, dtype=float)
         self.T_rig_base = invert(self.T_base_rig)
         self.T_flange_sample = np.asarray(T_flange_sample, dtype=float)
         self.sample = sample
-        self.links = link_capsules(arm, scale=link_radius_scale)
+        self.urdf = None
+        if robot_urdf is not None:
+            from ..robot.collision import UrdfCollisionModel, urdf_collision_model
+
+            self.urdf = robot_urdf if isinstance(robot_urdf, UrdfCollisionModel) else urdf_collision_model(robot_urdf)
+            self.urdf.check_against(arm)
+            self.links = LinkCapsules(tuple(self.urdf.links), self.urdf.capsule_radii.copy(),
+                                      self.urdf.last_joint.copy())
+        else:
+            self.links = link_capsules(arm, scale=link_radius_scale)
         # holder: a post from the flange to the sample's nearest point along the flange z axis
         V_f = sample.mesh.vertices @ self.T_flange_sample[:3, :3].T + self.T_flange_sample[:3, 3]
         z_attach = float(np.min(V_f[:, 2]))
@@ -106,8 +132,15 @@ class CollisionWorld:
         self.holder_length = z_attach
         self.holder_radius = float(holder_radius)
         # distance of any sample/holder point from the flange, for the sweep bound
-        extra = max(float(np.max(np.linalg.norm(V_f, axis=1))), z_attach) + float(np.max(self.links.radii))
-        self.sweep_radii = link_sweep_radii(arm, extra)
+        tool_ext = max(float(np.max(np.linalg.norm(V_f, axis=1))), z_attach) + self.holder_radius
+        if self.urdf is None:
+            self.sweep_radii = link_sweep_radii(arm, tool_ext + float(np.max(self.links.radii)))
+            self._j1 = (self.T_rig_base[:3, 3].copy(), self.T_rig_base[:3, 2].copy())  # J1 axis: point, direction
+        else:
+            self.sweep_radii = self._urdf_sweep_radii(tool_ext)
+            o, ax = self.urdf.joint_frames(np.zeros((1, 6)))
+            R, t = self.T_rig_base[:3, :3], self.T_rig_base[:3, 3]
+            self._j1 = (R @ o[0, 0] + t, R @ ax[0, 0])
 
         # ---- static bodies
         self.static_names: list[str] = []
@@ -125,12 +158,8 @@ class CollisionWorld:
             aabbs.append(_box_aabb(T, size))
 
         def add_mesh(name, mesh):
-            m = fcl.BVHModel()
-            m.beginModel(len(mesh.vertices), len(mesh.faces))
-            m.addSubModel(np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=np.int32))
-            m.endModel()
             self.static_names.append(name)
-            self.static_objs.append(fcl.CollisionObject(m, fcl.Transform()))
+            self.static_objs.append(fcl.CollisionObject(_bvh(mesh), fcl.Transform()))
             aabbs.append(np.asarray(mesh.bounds, dtype=float))
 
         for part in instrument.hardware:
@@ -166,92 +195,182 @@ class CollisionWorld:
         self._box_c = np.array([b[2] for b in boxes]).reshape(-1, 3)
         self._box_h = np.array([b[3] for b in boxes]).reshape(-1, 3)
 
-        # ---- moving bodies: link capsules, holder, sample
+        # ---- moving bodies: arm links, holder, sample
+        n_links = len(self.links.names)
         self.moving_names = list(self.links.names) + ["holder", "sample"]
-        sm = fcl.BVHModel()
-        sm.beginModel(len(sample.mesh.vertices), len(sample.mesh.faces))
-        sm.addSubModel(np.asarray(sample.mesh.vertices, dtype=float), np.asarray(sample.mesh.faces, dtype=np.int32))
-        sm.endModel()
-        self._sample_geom = sm
+        self._sample_geom = _bvh(sample.mesh)
         self._holder_geom = fcl.Capsule(self.holder_radius, max(self.holder_length, 1e-6))
         self._sample_corners = _corners(sample.mesh.bounds)
-        seg0 = capsule_segments(arm, arm.home)
+        lo_s, hi_s = np.asarray(sample.mesh.bounds, dtype=float)
+        self._sample_box = (0.5 * (lo_s + hi_s), 0.5 * (hi_s - lo_s))  # centre, half extents (sample frame)
         mov = []
-        for r, (p0, p1) in zip(self.links.radii, seg0):
-            L = float(np.linalg.norm(p1 - p0))  # link lengths do not depend on the joints
-            mov.append(fcl.CollisionObject(fcl.Capsule(float(r), L) if L > 1e-9 else fcl.Sphere(float(r))))
+        if self.urdf is None:
+            seg0 = capsule_segments(arm, arm.home)
+            for r, (p0, p1) in zip(self.links.radii, seg0):
+                L = float(np.linalg.norm(p1 - p0))  # link lengths do not depend on the joints
+                mov.append(fcl.CollisionObject(fcl.Capsule(float(r), L) if L > 1e-9 else fcl.Sphere(float(r))))
+        else:
+            mov += [fcl.CollisionObject(_bvh(m)) for m in self.urdf.link_meshes]
         mov.append(fcl.CollisionObject(self._holder_geom))
         mov.append(fcl.CollisionObject(self._sample_geom))
         self._mov_objs = mov
         n_mov = len(self.moving_names)
-        # which (moving, static) pairs are checked
+        last = self.links.last_joint
+        # which (moving, static) pairs are checked: all but the base and turret on the floor
         ms = np.ones((n_mov, len(self.static_names)), dtype=bool)
         if self.floor_index is not None:
-            ms[0, self.floor_index] = False  # the turret stands on the floor
+            ms[:n_links][last <= 0, self.floor_index] = False
         self.pair_ms = ms
         name = {n: i for i, n in enumerate(self.moving_names)}
-        self.pair_mm = [(name[a], name[b]) for a, b in (
-            ("sample", "turret"), ("sample", "upper_arm"), ("sample", "forearm_offset"), ("sample", "forearm"),
-            ("holder", "turret"), ("holder", "upper_arm"), ("wrist", "turret"), ("forearm", "turret"),
-        )]
+        if self.urdf is None:
+            self.pair_mm = [(name[a], name[b]) for a, b in (
+                ("sample", "turret"), ("sample", "upper_arm"), ("sample", "forearm_offset"), ("sample", "forearm"),
+                ("holder", "turret"), ("holder", "upper_arm"), ("wrist", "turret"), ("forearm", "turret"),
+            )]
+        else:  # the same rule on the URDF's links: sample/holder against the links before the wrist
+            # (up to J3 / J2), and links at least two joints apart against the base and J1 links
+            hs, hh = name["sample"], name["holder"]
+            self.pair_mm = ([(hs, k) for k in range(n_links) if last[k] <= 2]
+                            + [(hh, k) for k in range(n_links) if last[k] <= 1]
+                            + [(a, b) for a in range(n_links) for b in range(n_links)
+                               if last[b] <= 0 and last[a] >= last[b] + 2])
+        self._setup_pairs()
         self._req = fcl.DistanceRequest(enable_signed_distance=True)
         self.n_exact = 0  # fcl distance calls made (statistics)
 
+    def _urdf_sweep_radii(self, tool_ext: float) -> np.ndarray:
+        """Per joint, a bound on the distance of any moving point from the joint's axis point (URDF links).
+
+        Body k (rigid behind joint L_k) keeps its distance e_k from that joint's point; joint points
+        are a fixed distance apart along the chain, so ``|x - o_i| <= e_k + sum_{i<=j<L_k} |o_j+1 - o_j|``.
+        """
+        u = self.urdf
+        o, _ = u.joint_frames(np.zeros((1, 6)))
+        o = o[0]
+        gaps = np.linalg.norm(np.diff(o, axis=0), axis=1)  # (5,) constant: o_j+1 is fixed behind joint j
+        T_l = u.link_poses(np.zeros((1, 6)))[0]
+        flange = u.flange_pose(np.zeros((1, 6)))[0][:3, 3]
+        ext, last = [], []
+        for k in range(len(u.links)):
+            Lk = int(u.last_joint[k])
+            if Lk < 0:
+                continue
+            ends = u.link_capsules_local[k] @ T_l[k][:3, :3].T + T_l[k][:3, 3]
+            ext.append(float(np.max(np.linalg.norm(ends - o[Lk], axis=1))) + float(u.capsule_radii[k]))
+            last.append(Lk)
+        ext.append(float(np.linalg.norm(flange - o[5])) + tool_ext)  # holder and sample, behind J6
+        last.append(5)
+        r = np.zeros(6)
+        for e, Lk in zip(ext, last):
+            for i in range(Lk + 1):
+                r[i] = max(r[i], e + float(np.sum(gaps[i:Lk])))
+        return r
+
+    def _setup_pairs(self):
+        """Pair index arrays and which pairs have a closed-form distance (:mod:`.distance`)."""
+        n_links = len(self.links.names)
+        i_hold, i_samp = n_links, n_links + 1
+        mi, si = np.nonzero(self.pair_ms)
+        self._ms_cache = (mi, si)
+        a_idx = np.array([p[0] for p in self.pair_mm], dtype=int)
+        b_idx = np.array([p[1] for p in self.pair_mm], dtype=int)
+        self._mm_cache = (a_idx, b_idx)
+        n1 = len(mi)
+        box_of = {int(s_): j for j, s_ in enumerate(self._box_idx)}
+        cap_exact = np.append(np.full(n_links, self.urdf is None), True)  # capsule-like body: exact capsule?
+        exact = np.zeros(n1 + len(a_idx), dtype=bool)
+        cb, sb, cc, sc = [], [], [], []
+        for k in range(n1):
+            a, s_ = int(mi[k]), int(si[k])
+            if s_ not in box_of:
+                continue
+            if a == i_samp:
+                sb.append((k, box_of[s_]))
+            else:
+                cb.append((k, a, box_of[s_]))
+                exact[k] = cap_exact[a]
+        for m, (a, b) in enumerate(zip(a_idx, b_idx)):
+            k = n1 + m
+            a, b = int(a), int(b)
+            if a == i_samp or b == i_samp:
+                sc.append((k, b if a == i_samp else a))
+            else:
+                cc.append((k, a, b))
+                exact[k] = cap_exact[a] and cap_exact[b]
+        arr = lambda rows, w: np.ascontiguousarray(np.array(rows, dtype=np.int64).reshape(-1, w).T)  # noqa: E731
+        self._cb, self._sb, self._cc, self._sc = arr(cb, 3), arr(sb, 2), arr(cc, 3), arr(sc, 2)
+        self._exact_mask = exact
+        self._cap_radii = np.append(self.links.radii, self.holder_radius)
+        self._slo = np.ascontiguousarray(self.static_aabb[:, 0])
+        self._shi = np.ascontiguousarray(self.static_aabb[:, 1])
+        mi, si = self._ms_cache
+        self._ms_cache = (mi.astype(np.int64), si.astype(np.int64))
+
     # ------------------------------------------------------------------ geometry at q
-    def bodies(self, q):
-        """Moving bodies at joints ``q`` (..., 6): capsule segments (..., 5, 2, 3), holder (..., 2, 3)
-        and ``T_rig_sample`` (..., 4, 4), plan frame."""
+    def _geometry(self, Q, with_joints=False):
+        """Bodies at joints Q (n, 6), plan frame; with the joint-axis points (n, 6, 3) if asked."""
         R, t = self.T_rig_base[:3, :3], self.T_rig_base[:3, 3]
-        T_base_flange = self.arm.forward(q)
-        seg = capsule_segments(self.arm, q, flange=T_base_flange[..., :3, 3]) @ R.T + t
-        T_rig_flange = self.T_rig_base @ T_base_flange
-        T_rig_sample = T_rig_flange @ self.T_flange_sample
-        h0 = T_rig_flange[..., :3, 3]
-        h1 = h0 + T_rig_flange[..., :3, 2] * self.holder_length
-        return seg, np.stack([h0, h1], axis=-2), T_rig_sample
+        T_bf = self.arm.forward(Q)
+        T_rf = self.T_rig_base @ T_bf
+        T_rs = T_rf @ self.T_flange_sample
+        h0 = T_rf[:, :3, 3]
+        hold = np.stack([h0, h0 + T_rf[:, :3, 2] * self.holder_length], axis=1)
+        O = None
+        if self.urdf is None:
+            seg = capsule_segments(self.arm, Q, flange=T_bf[..., :3, 3]) @ R.T + t  # (n, 5, 2, 3)
+            T_links = None
+            if with_joints:
+                O = np.stack([np.broadcast_to(t, h0.shape), seg[:, 1, 0], seg[:, 1, 1], seg[:, 4, 0], seg[:, 4, 0],
+                              seg[:, 4, 0]], axis=1)
+        else:
+            T_links = self.T_rig_base @ self.urdf.link_poses(Q)  # (n, L, 4, 4)
+            caps = self.urdf.link_capsules_local  # (L, 2, 3)
+            seg = np.einsum("nlij,lkj->nlki", T_links[..., :3, :3], caps) + T_links[:, :, None, :3, 3]
+            if with_joints:
+                O = self.urdf.joint_frames(Q)[0] @ R.T + t
+        return Bodies(seg, hold, T_rs, T_links), O
 
-    def _moving_aabbs(self, seg, hold, T_rs):
-        lo = np.minimum(seg[:, 0], seg[:, 1]) - self.links.radii[:, None]
-        hi = np.maximum(seg[:, 0], seg[:, 1]) + self.links.radii[:, None]
-        hl = np.minimum(hold[0], hold[1]) - self.holder_radius
-        hh = np.maximum(hold[0], hold[1]) + self.holder_radius
-        C = self._sample_corners @ T_rs[:3, :3].T + T_rs[:3, 3]
-        lo = np.vstack([lo, hl, C.min(axis=0)])
-        hi = np.vstack([hi, hh, C.max(axis=0)])
-        return lo, hi
+    def bodies(self, q) -> Bodies:
+        """Moving bodies at joints ``q`` (..., 6), plan frame (:class:`Bodies`)."""
+        q = np.asarray(q, dtype=float)
+        lead = q.shape[:-1]
+        b, _ = self._geometry(q.reshape(-1, 6))
+        return Bodies(*(None if x is None else x.reshape(lead + x.shape[1:]) for x in b))
 
-    def _box_frame_bounds(self, seg, hold, C):
-        """Distance lower bounds (n, M, B) of the moving bodies to the box obstacles, each bounded in
-        the box's own frame (the bodies' bounding points there, grown by their radii, against the box)
-        — much tighter than world-axis boxes for a tilted box. seg (n, L, 2, 3), hold (n, 2, 3), C (n, 8, 3)."""
-        n, L = seg.shape[0], seg.shape[1]
-        # bodies as point sets: capsules and holder by their 2 end points, the sample by 8 corners
-        P2 = np.concatenate([seg, hold[:, None]], axis=1)  # (n, L+1, 2, 3)
-        r = np.append(self.links.radii, self.holder_radius)
-        if len(self._box_idx) == 0:
-            return np.zeros((n, L + 2, 0))
-        # (n, B, L+1, 2, 3) in box frames
-        Q2 = (P2[:, None, :, :, :] - self._box_c[None, :, None, None, :]) @ self._box_R[None, :, None]
-        lo = Q2.min(axis=3) - r[None, None, :, None]
-        hi = Q2.max(axis=3) + r[None, None, :, None]
-        QC = (C[:, None, :, :] - self._box_c[None, :, None, :]) @ self._box_R[None]
-        lo = np.concatenate([lo, QC.min(axis=2)[:, :, None]], axis=2)  # (n, B, M, 3)
-        hi = np.concatenate([hi, QC.max(axis=2)[:, :, None]], axis=2)
-        h = self._box_h[None, :, None, :]
-        gap = np.maximum(0.0, np.maximum(lo - h, -h - hi))
-        return np.swapaxes(np.sqrt(np.sum(gap * gap, axis=-1)), 1, 2)  # (n, M, B)
+    def _bounds(self, b: Bodies, C=None) -> np.ndarray:
+        """Distance lower bounds (n, P) of every pair for bodies with a leading axis n
+        (:func:`.distance.pair_bounds`): bounding boxes, tightened by closed forms — capsule-like
+        bodies (arm capsules, holder) against boxes and each other (exact for the pairs of
+        ``_exact_mask``, the capsule model), against the sample's bounding box in the sample frame,
+        and the sample's corners against each box in the box frame."""
+        seg, hold, T_rs = b.seg, b.hold, b.T_rs
+        caps = np.ascontiguousarray(np.concatenate([seg, hold[:, None]], axis=1))  # (n, L+1, 2, 3)
+        if C is None:
+            C = T_rs[:, None, :3, :3] @ self._sample_corners[None, :, :, None]
+            C = C[..., 0] + T_rs[:, None, :3, 3]  # (n, 8, 3)
+        out = np.empty((caps.shape[0], len(self._exact_mask)))
+        mi, si = self._ms_cache
+        a_idx, b_idx = self._mm_cache
+        cs, hs = self._sample_box
+        return pair_bounds(caps, self._cap_radii, np.ascontiguousarray(C), np.ascontiguousarray(T_rs),
+                           self._slo, self._shi, mi, si, a_idx, b_idx, self._cb, self._box_R, self._box_c,
+                           self._box_h, self._cc, self._sc, cs, hs, self._sb, self._exact_mask, out)
 
-    def _moving_obj(self, i, seg, hold, T_rs):
-        """The persistent fcl object of moving body i, placed for the given geometry."""
+    def _moving_obj(self, i, b: Bodies):
+        """The persistent fcl object of moving body i, placed for the bodies ``b`` (one configuration)."""
         fcl = _fcl()
         n_links = len(self.links.names)
         if i < n_links:
-            p0, p1 = seg[i]
-            tf = fcl.Transform(_frame_z_to(p1 - p0), 0.5 * (p0 + p1))
+            if b.T_links is not None:
+                T = b.T_links[i]
+                tf = fcl.Transform(T[:3, :3], T[:3, 3])
+            else:
+                p0, p1 = b.seg[i]
+                tf = fcl.Transform(_frame_z_to(p1 - p0), 0.5 * (p0 + p1))
         elif i == n_links:
-            tf = fcl.Transform(_frame_z_to(hold[1] - hold[0]), 0.5 * (hold[0] + hold[1]))
+            tf = fcl.Transform(_frame_z_to(b.hold[1] - b.hold[0]), 0.5 * (b.hold[0] + b.hold[1]))
         else:
-            tf = fcl.Transform(T_rs[:3, :3], T_rs[:3, 3])
+            tf = fcl.Transform(b.T_rs[:3, :3], b.T_rs[:3, 3])
         obj = self._mov_objs[i]
         obj.setTransform(tf)
         return obj
@@ -261,47 +380,46 @@ class CollisionWorld:
         """Lower bounds (exact below ``cutoff``) of every checked pair's distance at joints ``q``.
 
         Returns ``(d, names)``: (P,) float metres and the P pair names ``"<moving>-<static>"``.
-        ``bodies``: the result of :meth:`bodies` for ``q`` if already computed. ``stop_below``:
-        return as soon as one exact distance is below it (pairs taken closest bound first; the
-        other pairs then keep their bounds) — a quick collision test. ``min_only``: only the
-        smallest distance and its pair are wanted: pairs are taken closest bound first and the
-        query stops when the next bound exceeds the smallest exact distance found (the minimum and
-        its pair are the same as with every pair exact below ``cutoff``).
+        Capsule pairs (arm capsules and holder against boxes and each other) are exact in closed
+        form; the others are fcl distances where their bound is below ``cutoff`` (``exact_all``:
+        fcl for every pair, the reference). ``bodies``: the result of :meth:`bodies` for ``q`` if
+        already computed. ``stop_below``: return as soon as one exact distance is below it (pairs
+        taken closest bound first; the other pairs then keep their bounds) — a quick collision
+        test. ``min_only``: only the smallest distance and its pair are wanted: pairs are taken
+        closest bound first and the query stops when the next bound exceeds the smallest exact
+        distance found (the minimum and its pair are the same as with every pair exact below
+        ``cutoff``).
         """
         fcl = _fcl()
-        seg, hold, T_rs = self.bodies(q) if bodies is None else bodies
-        lo, hi = self._moving_aabbs(seg, hold, T_rs)
-        slo, shi = self.static_aabb[:, 0], self.static_aabb[:, 1]
-        mi, si = self._ms_idx
-        a_idx, b_idx = self._mm_idx
-        g1 = np.maximum(0.0, np.maximum(slo[si] - hi[mi], lo[mi] - shi[si]))
-        g2 = np.maximum(0.0, np.maximum(lo[b_idx] - hi[a_idx], lo[a_idx] - hi[b_idx]))
-        d = np.sqrt(np.concatenate([np.sum(g1 * g1, axis=1), np.sum(g2 * g2, axis=1)]))
-        if len(self._box_idx):
-            C = self._sample_corners @ T_rs[:3, :3].T + T_rs[:3, 3]
-            db = self._box_frame_bounds(seg[None], hold[None], C[None])[0]  # (M, B)
-            k, mb, jb = self._box_pairs
-            d[k] = np.maximum(d[k], db[mb, jb])
+        b = self.bodies(q) if bodies is None else bodies
+        d = self._bounds(Bodies(*(None if x is None else x[None] for x in b)))[0]
         names = self.pair_names()
-        n1 = len(mi)
-        near = np.nonzero((d < cutoff) | exact_all)[0]
+        A, S, Bm = self._pair_lists
+        ex = self._exact_mask
+        if exact_all:
+            near = np.arange(len(d))
+        else:
+            near = np.nonzero((d < cutoff) & ~ex)[0]
+            best = float(np.min(d[ex])) if ex.any() else np.inf
+            if stop_below is not None and best < stop_below:
+                return d, names
         if stop_below is not None or min_only:
             near = near[np.argsort(d[near], kind="stable")]
         placed = set()
-        best = np.inf
+        if exact_all:
+            best = np.inf
         for k in near:
             if min_only and d[k] > best:
                 break
-            if k < n1:
-                a, other = int(mi[k]), self.static_objs[int(si[k])]
-            else:
-                a, b = int(a_idx[k - n1]), int(b_idx[k - n1])
-                if b not in placed:
-                    self._moving_obj(b, seg, hold, T_rs)
-                    placed.add(b)
-                other = self._mov_objs[b]
+            a, other = A[k], S[k]
+            if other is None:
+                bm = Bm[k]
+                if bm not in placed:
+                    self._moving_obj(bm, b)
+                    placed.add(bm)
+                other = self._mov_objs[bm]
             if a not in placed:
-                self._moving_obj(a, seg, hold, T_rs)
+                self._moving_obj(a, b)
                 placed.add(a)
             d[k] = fcl.distance(self._mov_objs[a], other, self._req, fcl.DistanceResult())
             self.n_exact += 1
@@ -327,88 +445,37 @@ class CollisionWorld:
         """Configuration-free B (m per unit path parameter) of the joint segment q0 -> q1."""
         return 2.0 * float(np.sum(np.abs(np.asarray(q1) - np.asarray(q0)) * self.sweep_radii))
 
-    def _body_speeds(self, q, dq, slack):
-        """Per moving body, an upper bound (m per unit s) on how fast any of its points moves.
-
-        Joint ``i`` turns body ``k`` (if ``k`` comes after it in the chain) about an axis through
-        the joint centre ``o_i``, so a point ``x`` moves by at most ``|dq_i| |x - o_i|``; ``|x - o_i|``
-        is taken at ``q`` over the body's bounding points plus ``slack`` (the largest motion allowed
-        in the step, which the points can move meanwhile).
-        """
-        seg, hold, T_rs = self.bodies(q)
-        # joint centres on their axes (plan frame): base origin, shoulder, elbow, wrist centre x3
-        o = np.vstack([self.T_rig_base[:3, 3], seg[1, 0], seg[1, 1], seg[4, 0], seg[4, 0], seg[4, 0]])
-        C = self._sample_corners @ T_rs[:3, :3].T + T_rs[:3, 3]
-        pts = [seg[i] for i in range(len(self.links.names))] + [hold, C]
-        rad = list(self.links.radii) + [self.holder_radius, 0.0]
-        last = list(self.links.last_joint) + [5, 5]
-        adq = np.abs(dq)
-        v = np.zeros(len(pts))
-        for k, (P, r, L) in enumerate(zip(pts, rad, last)):
-            dist = np.max(np.linalg.norm(P[None, :, :] - o[: L + 1, None, :], axis=-1), axis=1) + r + slack
-            v[k] = float(np.sum(adq[: L + 1] * dist))
-        return v
-
     # ---- batched geometry along a joint segment
     def _along(self, q0, dq, S, with_bodies=False):
-        """AABB distance bounds (n, P) and per-body speed terms at path parameters S (n,)."""
+        """Distance bounds (n, P) and per-body speed terms (n, M, 6) at path parameters S (n,).
+
+        Speed term ``[m, i]``: the largest distance of a point of body m from joint i's axis
+        (J1: the fixed axis line; the others: a point on the axis).
+        """
         Q = q0 + S[:, None] * dq
-        R, t = self.T_rig_base[:3, :3], self.T_rig_base[:3, 3]
-        T_bf = self.arm.forward(Q)
-        seg = capsule_segments(self.arm, Q, flange=T_bf[..., :3, 3]) @ R.T + t  # (n, 5, 2, 3)
-        T_rf = self.T_rig_base @ T_bf
-        T_rs = T_rf @ self.T_flange_sample
-        h0 = T_rf[:, :3, 3]
-        h1 = h0 + T_rf[:, :3, 2] * self.holder_length
-        C = np.einsum("nij,kj->nki", T_rs[:, :3, :3], self._sample_corners) + T_rs[:, None, :3, 3]  # (n, 8, 3)
-        r = self.links.radii
-        lo = np.concatenate([np.minimum(seg[:, :, 0], seg[:, :, 1]) - r[:, None],
-                             (np.minimum(h0, h1) - self.holder_radius)[:, None], C.min(axis=1)[:, None]], axis=1)
-        hi = np.concatenate([np.maximum(seg[:, :, 0], seg[:, :, 1]) + r[:, None],
-                             (np.maximum(h0, h1) + self.holder_radius)[:, None], C.max(axis=1)[:, None]], axis=1)
-        slo, shi = self.static_aabb[:, 0], self.static_aabb[:, 1]
-        mi, si = self._ms_idx
-        a_idx, b_idx = self._mm_idx
-        g1 = np.maximum(0.0, np.maximum(slo[si][None] - hi[:, mi], lo[:, mi] - shi[si][None]))
-        g2 = np.maximum(0.0, np.maximum(lo[:, b_idx] - hi[:, a_idx], lo[:, a_idx] - hi[:, b_idx]))
-        d = np.concatenate([np.linalg.norm(g1, axis=-1), np.linalg.norm(g2, axis=-1)], axis=1)
-        if len(self._box_idx):
-            db = self._box_frame_bounds(seg, np.stack([h0, h1], axis=1), C)  # (n, M, B)
-            k, mb, jb = self._box_pairs
-            d[:, k] = np.maximum(d[:, k], db[:, mb, jb])
-        # speed terms: max distance of each body's bounding points from each joint centre
-        o = np.stack([np.broadcast_to(t, h0.shape), seg[:, 1, 0], seg[:, 1, 1], seg[:, 4, 0], seg[:, 4, 0],
-                      seg[:, 4, 0]], axis=1)  # (n, 6, 3)
-        pts = [seg[:, i] for i in range(seg.shape[1])] + [np.stack([h0, h1], axis=1), C]
-        rad = list(r) + [self.holder_radius, 0.0]
-        dist = np.stack([np.max(np.linalg.norm(P[:, None, :, :] - o[:, :, None, :], axis=-1), axis=2) + rr
-                         for P, rr in zip(pts, rad)], axis=1)  # (n, M, 6)
+        b, O = self._geometry(Q, with_joints=True)
+        C = b.T_rs[:, None, :3, :3] @ self._sample_corners[None, :, :, None]
+        C = C[..., 0] + b.T_rs[:, None, :3, 3]  # (n, 8, 3)
+        d = self._bounds(b, C)
+        n = len(S)
+        caps = np.concatenate([b.seg, b.hold[:, None]], axis=1)  # (n, L+1, 2, 3)
+        X = np.concatenate([np.repeat(caps, 4, axis=2), C[:, None]], axis=1)  # (n, M, 8, 3)
+        r = np.append(self._cap_radii, 0.0)
+        V = X[:, :, None, :, :] - O[:, None, :, None, :]  # (n, M, 6, 8, 3)
+        p1, a1 = self._j1
+        V[:, :, 0] = X - p1
+        V[:, :, 0] -= np.sum(V[:, :, 0] * a1, axis=-1, keepdims=True) * a1  # off the J1 axis line
+        dist = np.sqrt(np.max(np.sum(V * V, axis=-1), axis=-1)) + r[None, :, None]
         if with_bodies:
-            return d, dist, (seg, np.stack([h0, h1], axis=1), T_rs)
+            return d, dist, b
         return d, dist
 
     @property
     def _ms_idx(self):
-        if not hasattr(self, "_ms_cache"):
-            self._ms_cache = np.nonzero(self.pair_ms)
         return self._ms_cache
 
     @property
-    def _box_pairs(self):
-        """(pair index, moving index, box number) of every checked (moving, box obstacle) pair."""
-        if not hasattr(self, "_box_pairs_cache"):
-            mi, si = self._ms_idx
-            where = {int(s_): j for j, s_ in enumerate(self._box_idx)}
-            ks = [k for k in range(len(mi)) if int(si[k]) in where]
-            self._box_pairs_cache = (np.array(ks, dtype=int), mi[ks].astype(int),
-                                     np.array([where[int(si[k])] for k in ks], dtype=int))
-        return self._box_pairs_cache
-
-    @property
     def _mm_idx(self):
-        if not hasattr(self, "_mm_cache"):
-            self._mm_cache = (np.array([p[0] for p in self.pair_mm], dtype=int),
-                              np.array([p[1] for p in self.pair_mm], dtype=int))
         return self._mm_cache
 
     def pair_names(self) -> list:
@@ -434,22 +501,22 @@ class CollisionWorld:
         """Exact (fcl) distance of pair k at q. ``placed`` (dict body -> token), ``token``: skip
         re-placing a moving body already placed for the same geometry (the caller's token)."""
         fcl = _fcl()
-        seg, hold, T_rs = self.bodies(q) if bodies is None else bodies
+        b = self.bodies(q) if bodies is None else bodies
         self.n_exact += 1
         A, S, Bm = self._pair_lists
         a = A[k]
         if placed is None or placed.get(a) != token:
-            self._moving_obj(a, seg, hold, T_rs)
+            self._moving_obj(a, b)
             if placed is not None:
                 placed[a] = token
         other = S[k]
         if other is None:
-            b = Bm[k]
-            if placed is None or placed.get(b) != token:
-                self._moving_obj(b, seg, hold, T_rs)
+            bm = Bm[k]
+            if placed is None or placed.get(bm) != token:
+                self._moving_obj(bm, b)
                 if placed is not None:
-                    placed[b] = token
-            other = self._mov_objs[b]
+                    placed[bm] = token
+            other = self._mov_objs[bm]
         return float(fcl.distance(self._mov_objs[a], other, self._req, fcl.DistanceResult()))
 
     def check_segment(self, q0, q1, clearance: float, *, min_motion: float = 1e-4, grid: int = 16,
@@ -486,8 +553,8 @@ class CollisionWorld:
         d0, dist0, b0 = self._along(q0, dq, np.array(S), with_bodies=True)
         D = [row.copy() for row in d0]
         DIST = [row for row in dist0]
-        EX = [np.zeros(d0.shape[1], dtype=bool) for _ in S]
-        BOD = [(b0[0][i], b0[1][i], b0[2][i]) for i in range(len(S))]
+        EX = [self._exact_mask.copy() for _ in S]
+        BOD = [_node(b0, i) for i in range(len(S))]
 
         placed = {}  # moving body -> the path node it is placed at (fcl objects are shared)
 
@@ -543,12 +610,12 @@ class CollisionWorld:
             ja, jb = ia[fail], ib[fail]
             mids = 0.5 * (np.array(S)[ja] + np.array(S)[jb])
             dm, distm, bm = self._along(q0, dq, mids, with_bodies=True)
-            BOD.extend((bm[0][i], bm[1][i], bm[2][i]) for i in range(len(mids)))
+            BOD.extend(_node(bm, i) for i in range(len(mids)))
             new = np.arange(len(S), len(S) + len(mids))
             S.extend(mids.tolist())
             D.extend(row.copy() for row in dm)
             DIST.extend(row for row in distm)
-            EX.extend(np.zeros(dm.shape[1], dtype=bool) for _ in mids)
+            EX.extend(self._exact_mask.copy() for _ in mids)
             hit = settle(new)
             if hit:
                 return False, *hit
@@ -559,6 +626,19 @@ class CollisionWorld:
         dd = np.stack(D)
         i, k = np.unravel_index(int(np.argmin(dd)), dd.shape)
         return True, float(dd[i, k]), names[k], S[i]
+
+
+def _node(b: Bodies, i: int) -> Bodies:
+    return Bodies(b.seg[i], b.hold[i], b.T_rs[i], None if b.T_links is None else b.T_links[i])
+
+
+def _bvh(mesh):
+    fcl = _fcl()
+    m = fcl.BVHModel()
+    m.beginModel(len(mesh.vertices), len(mesh.faces))
+    m.addSubModel(np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=np.int32))
+    m.endModel()
+    return m
 
 
 def _corners(bounds) -> np.ndarray:

@@ -109,19 +109,39 @@ def link_sweep_radii(arm: OPWArm, extra: float) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- URDF
+def _rot_axis(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """(n, 4, 4) rotations by ``angles`` (n,) about the unit ``axis`` (3,)."""
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    s, c = np.sin(angles)[:, None, None], np.cos(angles)[:, None, None]
+    T = np.zeros((len(angles), 4, 4))
+    T[:, :3, :3] = np.eye(3) + s * K + (1 - c) * (K @ K)
+    T[:, 3, 3] = 1.0
+    return T
+
+
 class UrdfCollisionModel:
     """Collision meshes of a vendor URDF (yourdfpy), posed by our joint vector.
 
     The URDF's first six actuated joints are taken as J1..J6, in the file's order; joint values
     are passed through unchanged (the URDF and the OPW model must use the same zero and sign
-    convention: compare :meth:`link_pose` of the flange link with ``arm.forward(q)``).
+    convention: :meth:`check_against` compares the flange link with ``arm.forward(q)``).
+
+    For the planner's collision world each link with collision geometry becomes one body: its
+    collision geometries merged into one mesh in the link frame (``link_meshes``), posed by
+    :meth:`link_poses` (a vectorised forward kinematics of the URDF chain, revolute, continuous
+    and fixed joints), plus an enclosing capsule in the link frame (``link_capsules_local``,
+    radii ``capsule_radii``) that the world uses for its distance and motion bounds and the
+    visibility for occlusion (conservative: every mesh point is inside it).
     """
 
-    def __init__(self, path):
+    def __init__(self, path, *, flange_link: str | None = None):
         try:
             import yourdfpy
         except ImportError as exc:  # pragma: no cover - declared dependency
             raise InputError(f"URDF support needs yourdfpy: {exc}") from None
+        self.path = str(path)
+        if not __import__("pathlib").Path(path).is_file():
+            raise InputError(f"URDF {path}: no such file")
         try:
             self.urdf = yourdfpy.URDF.load(str(path), build_collision_scene_graph=True, load_collision_meshes=True)
         except Exception as exc:  # yourdfpy raises many types on bad files
@@ -133,18 +153,142 @@ class UrdfCollisionModel:
         self.links = [name for name, link in self.urdf.link_map.items() if link.collisions]
         if not self.links:
             raise FileFormatError(f"URDF {path}: no link has collision geometry")
+        self._build_chain(flange_link)
+        self._build_link_meshes()
+
+    # ---- kinematic chain (numpy, batched)
+    def _build_chain(self, flange_link):
+        u = self.urdf
+        jmap = {j.child: j for j in u.robot.joints}
+        self.base_link = u.base_link
+        index = {n: i for i, n in enumerate(self.joint_names)}
+        for j in u.robot.joints:
+            if j.type not in ("revolute", "continuous", "fixed"):
+                raise FileFormatError(f"URDF {self.path}: joint {j.name!r} is {j.type}; only revolute, continuous "
+                                      "and fixed joints are supported")
+            if getattr(j, "mimic", None) is not None:
+                raise FileFormatError(f"URDF {self.path}: joint {j.name!r} mimics another joint; not supported")
+
+        def chain(link):
+            steps = []
+            while link != self.base_link:
+                j = jmap.get(link)
+                if j is None:
+                    raise FileFormatError(f"URDF {self.path}: link {link!r} is not connected to the base "
+                                          f"{self.base_link!r}")
+                origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=float)
+                k = index.get(j.name, -1)
+                if j.type != "fixed" and k < 0:
+                    raise FileFormatError(f"URDF {self.path}: joint {j.name!r} is actuated but not among the first "
+                                          "six (a seventh axis is not supported)")
+                axis = np.asarray(j.axis if j.axis is not None else (1.0, 0.0, 0.0), dtype=float)
+                steps.append((origin, k if j.type != "fixed" else -1, axis / np.linalg.norm(axis)))
+                link = j.parent
+            return steps[::-1]
+
+        self._chains = {name: chain(name) for name in self.links}
+        # the flange: the named link, else the end of the chain after J6 (through fixed joints)
+        if flange_link is None:
+            children = {}
+            for j in u.robot.joints:
+                children.setdefault(j.parent, []).append(j)
+            link = next(j.child for j in u.robot.joints if j.name == self.joint_names[5])
+            while len(children.get(link, [])) == 1 and children[link][0].type == "fixed":
+                link = children[link][0].child
+            flange_link = link
+        if flange_link not in u.link_map:
+            raise FileFormatError(f"URDF {self.path}: no link {flange_link!r} (the flange)")
+        self.flange_link = flange_link
+        self._flange_chain = chain(flange_link)
+        # joint frames: the child link of each of J1..J6 (its origin lies on the joint axis)
+        self._joint_chains = [chain(next(j.child for j in u.robot.joints if j.name == n)) for n in self.joint_names]
+        self._joint_axes = [next(j for j in u.robot.joints if j.name == n).axis for n in self.joint_names]
+        self.last_joint = np.array([max([k for _, k, _ in self._chains[n]], default=-1) for n in self.links])
+
+    def _pose(self, steps, q):
+        q = np.asarray(q, dtype=float).reshape(-1, 6)
+        T = np.broadcast_to(np.eye(4), (len(q), 4, 4)).copy()
+        for origin, k, axis in steps:
+            T = T @ origin
+            if k >= 0:
+                T = T @ _rot_axis(axis, q[:, k])
+        return T
+
+    def link_poses(self, q) -> np.ndarray:
+        """``T_base_link`` (n, L, 4, 4) of the collision links (``links`` order) at joints ``q`` (n, 6)."""
+        return np.stack([self._pose(self._chains[n], q) for n in self.links], axis=1)
+
+    def flange_pose(self, q) -> np.ndarray:
+        """``T_base_flange`` (n, 4, 4) of the flange link at joints ``q`` (n, 6)."""
+        return self._pose(self._flange_chain, q)
+
+    def joint_frames(self, q) -> tuple:
+        """Points (n, 6, 3) on the six joint axes and the axes (n, 6, 3), base frame, at joints ``q``."""
+        T = np.stack([self._pose(c, q) for c in self._joint_chains], axis=1)
+        ax = np.einsum("nkij,kj->nki", T[..., :3, :3], np.asarray(self._joint_axes, dtype=float))
+        return T[..., :3, 3], ax / np.linalg.norm(ax, axis=-1, keepdims=True)
+
+    def check_against(self, arm, *, n: int = 24, tol_m: float = 1e-4, tol_rad: float = 1e-3) -> None:
+        """Raise InputError unless the flange link follows ``arm.forward`` (same zeros, signs, base)."""
+        rng = np.random.default_rng(0)
+        q = rng.uniform(arm.limits[:, 0], arm.limits[:, 1], (n, 6))
+        A, B = arm.forward(q), self.flange_pose(q)
+        dp = float(np.max(np.linalg.norm(A[:, :3, 3] - B[:, :3, 3], axis=1)))
+        c = np.clip((np.einsum("nij,nij->n", A[:, :3, :3], B[:, :3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        da = float(np.max(np.arccos(c)))
+        if dp > tol_m or da > tol_rad:
+            raise InputError(f"URDF {self.path}: its flange link {self.flange_link!r} is up to {dp * 1e3:.1f} mm and "
+                             f"{np.degrees(da):.2f} deg from robot {arm.name}'s flange at the same joints; the URDF "
+                             "must describe the scene's robot (same base, joint zeros and signs)")
+
+    # ---- collision meshes per link
+    def _build_link_meshes(self):
+        import trimesh
+
+        scene = self.urdf.collision_scene
+        parents = scene.graph.transforms.parents
+        q0 = np.zeros((1, 6))
+        self.urdf.update_cfg({n: 0.0 for n in self.joint_names})
+        T_links = self.link_poses(q0)[0]
+        meshes, caps, radii = [], [], []
+        for i, name in enumerate(self.links):
+            parts = []
+            for node in scene.graph.nodes_geometry:
+                if parents.get(node) != name:
+                    continue
+                T, geom = scene.graph[node]
+                m = scene.geometry[geom].copy()
+                m.apply_transform(np.linalg.inv(T_links[i]) @ np.asarray(T, dtype=float))  # into the link frame
+                parts.append(m)
+            n_geoms = len(self.urdf.link_map[name].collisions)
+            if len(parts) < n_geoms:
+                files = [c.geometry.mesh.filename for c in self.urdf.link_map[name].collisions
+                         if c.geometry.mesh is not None]
+                raise FileFormatError(f"URDF {self.path}: link {name!r}: collision mesh "
+                                      f"{', '.join(map(repr, files)) or '(geometry)'} not found or unreadable")
+            m = trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
+            if len(m.faces) == 0:
+                raise FileFormatError(f"URDF {self.path}: link {name!r}: empty collision mesh")
+            meshes.append(m)
+            p0, p1, r = _enclosing_capsule(np.asarray(m.vertices, dtype=float))
+            caps.append(np.stack([p0, p1]))
+            radii.append(r)
+        self.link_meshes = meshes
+        self.link_capsules_local = np.array(caps)  # (L, 2, 3) link frames
+        self.capsule_radii = np.array(radii)
 
     def _update(self, q):
         q = np.asarray(q, dtype=float).reshape(6)
         self.urdf.update_cfg({n: float(v) for n, v in zip(self.joint_names, q)})
 
     def link_pose(self, q, link: str) -> np.ndarray:
-        """``T_base_link`` (4, 4) of a URDF link at joints ``q`` (6,) rad."""
+        """``T_base_link`` (4, 4) of a URDF link at joints ``q`` (6,) rad (yourdfpy's own kinematics)."""
         self._update(q)
         return np.asarray(self.urdf.get_transform(link, self.urdf.base_link), dtype=float)
 
     def meshes(self, q) -> list:
-        """``[(geometry name, trimesh in the base frame)]`` of every collision geometry at joints ``q``."""
+        """``[(geometry name, trimesh in the base frame)]`` of every collision geometry at joints ``q``
+        (yourdfpy's own scene graph)."""
         self._update(q)
         scene = self.urdf.collision_scene
         out = []
@@ -154,6 +298,22 @@ class UrdfCollisionModel:
             m.apply_transform(T)
             out.append((node, m))
         return out
+
+
+def _enclosing_capsule(V: np.ndarray):
+    """A capsule (p0, p1, r) containing the points V (k, 3): axis along their principal direction."""
+    c = V.mean(axis=0)
+    _, _, Wt = np.linalg.svd(V - c, full_matrices=False)
+    a = Wt[0]
+    t = (V - c) @ a
+    radial = np.linalg.norm((V - c) - t[:, None] * a, axis=1)
+    r = float(radial.max()) * (1.0 + 1e-9) + 1e-9
+    # the shortest axis segment [t0, t1] that keeps every point within r (the end caps are spheres)
+    s = np.sqrt(np.maximum(r * r - radial ** 2, 0.0))
+    t0, t1 = float(np.min(t + s)), float(np.max(t - s))
+    if t0 > t1:  # every point is within r of one axis point
+        t0 = t1 = 0.5 * (t0 + t1)
+    return c + t0 * a, c + t1 * a, r
 
 
 def urdf_collision_model(path, **kwargs) -> UrdfCollisionModel:

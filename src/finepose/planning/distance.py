@@ -1,0 +1,269 @@
+"""Closed-form distances of segments to boxes and to segments, batched (numpy), metres.
+
+A capsule is a segment grown by its radius, so capsule-box and capsule-capsule distances are
+these minus the radii. They replace one fcl query per pair and node in the planner's collision
+world (:mod:`.world`) where the bodies are capsules; fcl stays the reference (the tests compare).
+
+* :func:`segment_box_distance`: the squared distance of ``p(t) = P0 + t D`` to an axis-aligned
+  box ``[-h, h]`` is convex and piecewise quadratic in ``t``, with breakpoints where a coordinate
+  crosses a face plane (at most 6). On each piece the set of violated faces is fixed, so its
+  minimum is the clamped vertex of one quadratic; the smallest over the pieces and the
+  breakpoints is the exact distance (0 when the segment enters the box).
+* :func:`segment_segment_distance`: the closest points of two segments (Ericson, *Real-Time
+  Collision Detection*, 5.1.9), and, for (near-)parallel segments where that is ill-conditioned,
+  the four end-point-to-segment distances; the smallest.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["segment_box_distance", "segment_segment_distance", "point_segment_distance", "pair_bounds"]
+
+
+def segment_box_distance(P0: np.ndarray, P1: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Distance (...,) of segments ``P0 -> P1`` (..., 3) to the boxes ``[-h, h]`` (..., 3) (box frame)."""
+    P0, P1, h = np.broadcast_arrays(np.asarray(P0, float), np.asarray(P1, float), np.asarray(h, float))
+    lead = P0.shape[:-1]
+    P0, P1, h = P0.reshape(-1, 3), P1.reshape(-1, 3), h.reshape(-1, 3)
+    D = P1 - P0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tb = np.concatenate([(h - P0) / D, (-h - P0) / D], axis=1)  # (N, 6) face-plane crossings
+    tb = np.where(np.isfinite(tb), np.clip(tb, 0.0, 1.0), 0.0)
+    N = len(P0)
+    T = np.sort(np.concatenate([np.zeros((N, 1)), np.ones((N, 1)), tb], axis=1), axis=1)  # (N, 8)
+    ta, tc = T[:, :-1], T[:, 1:]
+    mid = 0.5 * (ta + tc)  # (N, 7): one point inside each piece
+    Pm = P0[:, None] + mid[..., None] * D[:, None]
+    hh = h[:, None]
+    s = np.where(Pm > hh, 1.0, np.where(Pm < -hh, -1.0, 0.0))  # violated face per axis on the piece
+    Da = np.where(s != 0, D[:, None], 0.0)
+    A = np.sum(Da * Da, axis=-1)
+    B = np.sum(Da * (P0[:, None] - s * hh), axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tv = np.where(A > 0, -B / np.where(A > 0, A, 1.0), mid)
+    tv = np.clip(tv, ta, tc)
+    cand = np.concatenate([T, tv], axis=1)  # (N, 15)
+    Pc = P0[:, None] + cand[..., None] * D[:, None]
+    g = np.maximum(np.abs(Pc) - hh, 0.0)
+    return np.sqrt(np.min(np.sum(g * g, axis=-1), axis=1)).reshape(lead)
+
+
+def point_segment_distance(X: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Distance (...,) of points X (..., 3) to the segments A -> B (..., 3)."""
+    d = B - A
+    dd = np.sum(d * d, axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(dd > 0, np.sum((X - A) * d, axis=-1) / np.where(dd > 0, dd, 1.0), 0.0)
+    t = np.clip(t, 0.0, 1.0)
+    return np.linalg.norm(X - (A + t[..., None] * d), axis=-1)
+
+
+def segment_segment_distance(P1: np.ndarray, Q1: np.ndarray, P2: np.ndarray, Q2: np.ndarray) -> np.ndarray:
+    """Distance (...,) between the segments ``P1 -> Q1`` and ``P2 -> Q2`` (..., 3)."""
+    P1, Q1, P2, Q2 = np.broadcast_arrays(*(np.asarray(x, float) for x in (P1, Q1, P2, Q2)))
+    d1, d2, r = Q1 - P1, Q2 - P2, P1 - P2
+    a = np.sum(d1 * d1, axis=-1)
+    e = np.sum(d2 * d2, axis=-1)
+    f = np.sum(d2 * r, axis=-1)
+    c = np.sum(d1 * r, axis=-1)
+    b = np.sum(d1 * d2, axis=-1)
+    denom = a * e - b * b
+    safe = lambda x: np.where(x > 0, x, 1.0)  # noqa: E731
+    s = np.where(denom > 1e-12 * a * e, np.clip((b * f - c * e) / safe(denom), 0.0, 1.0), 0.0)
+    t = np.where(e > 0, (b * s + f) / safe(e), 0.0)
+    lo, hi = t < 0.0, t > 1.0
+    t = np.clip(t, 0.0, 1.0)
+    s = np.where(lo, np.clip(-c / safe(a), 0.0, 1.0), np.where(hi, np.clip((b - c) / safe(a), 0.0, 1.0), s))
+    s = np.where(a > 0, s, 0.0)
+    t = np.where((a > 0) | (e <= 0), t, np.clip(f / safe(e), 0.0, 1.0))
+    d = np.linalg.norm((P1 + s[..., None] * d1) - (P2 + t[..., None] * d2), axis=-1)
+    # the end points (exact for parallel segments, where the interior solution is ill-conditioned)
+    ends = np.stack([point_segment_distance(P1, P2, Q2), point_segment_distance(Q1, P2, Q2),
+                     point_segment_distance(P2, P1, Q1), point_segment_distance(Q2, P1, Q1)], axis=-1)
+    return np.minimum(d, np.min(ends, axis=-1))
+
+
+# --------------------------------------------------------------------------- compiled (numba)
+# The same two distances, one pair at a time, and the collision world's batched pair bounds: the
+# numpy versions above are the reference the tests compare with. Compiled on first use and cached
+# on disk (numba's ``cache=True``).
+
+
+@njit(cache=True, nogil=True)
+def _seg_box(p0x, p0y, p0z, p1x, p1y, p1z, hx, hy, hz):
+    P0 = (p0x, p0y, p0z)
+    D = (p1x - p0x, p1y - p0y, p1z - p0z)
+    h = (hx, hy, hz)
+    T = np.empty(8)
+    T[0], T[1] = 0.0, 1.0
+    m = 2
+    for a in range(3):
+        if D[a] != 0.0:
+            for sgn in (1.0, -1.0):
+                t = (sgn * h[a] - P0[a]) / D[a]
+                T[m] = min(max(t, 0.0), 1.0)
+                m += 1
+    Ts = np.sort(T[:m])
+    best = np.inf
+    for i in range(m):  # the breakpoints
+        g2 = 0.0
+        for a in range(3):
+            v = abs(P0[a] + Ts[i] * D[a]) - h[a]
+            if v > 0.0:
+                g2 += v * v
+        best = min(best, g2)
+    for i in range(m - 1):  # the vertex of each piece's quadratic
+        ta, tc = Ts[i], Ts[i + 1]
+        tm = 0.5 * (ta + tc)
+        A = 0.0
+        B = 0.0
+        for a in range(3):
+            pm = P0[a] + tm * D[a]
+            s = 1.0 if pm > h[a] else (-1.0 if pm < -h[a] else 0.0)
+            if s != 0.0:
+                A += D[a] * D[a]
+                B += D[a] * (P0[a] - s * h[a])
+        tv = -B / A if A > 0.0 else tm
+        tv = min(max(tv, ta), tc)
+        g2 = 0.0
+        for a in range(3):
+            v = abs(P0[a] + tv * D[a]) - h[a]
+            if v > 0.0:
+                g2 += v * v
+        best = min(best, g2)
+    return math.sqrt(best)
+
+
+@njit(cache=True, nogil=True)
+def _pt_seg(x, y, z, ax, ay, az, bx, by, bz):
+    dx, dy, dz = bx - ax, by - ay, bz - az
+    dd = dx * dx + dy * dy + dz * dz
+    t = 0.0
+    if dd > 0.0:
+        t = min(max(((x - ax) * dx + (y - ay) * dy + (z - az) * dz) / dd, 0.0), 1.0)
+    ex, ey, ez = x - (ax + t * dx), y - (ay + t * dy), z - (az + t * dz)
+    return math.sqrt(ex * ex + ey * ey + ez * ez)
+
+
+@njit(cache=True, nogil=True)
+def _seg_seg(p, q, u, v):
+    """Distance of the segments p -> q and u -> v (3-arrays)."""
+    d1 = q - p
+    d2 = v - u
+    r = p - u
+    a = d1 @ d1
+    e = d2 @ d2
+    f = d2 @ r
+    c = d1 @ r
+    b = d1 @ d2
+    s = 0.0
+    t = 0.0
+    if a > 0.0 and e > 0.0:
+        den = a * e - b * b
+        if den > 1e-12 * a * e:
+            s = min(max((b * f - c * e) / den, 0.0), 1.0)
+        t = (b * s + f) / e
+        if t < 0.0:
+            t = 0.0
+            s = min(max(-c / a, 0.0), 1.0)
+        elif t > 1.0:
+            t = 1.0
+            s = min(max((b - c) / a, 0.0), 1.0)
+    elif a > 0.0:
+        s = min(max(-c / a, 0.0), 1.0)
+    elif e > 0.0:
+        t = min(max(f / e, 0.0), 1.0)
+    w = (p + s * d1) - (u + t * d2)
+    best = math.sqrt(w @ w)
+    best = min(best, _pt_seg(p[0], p[1], p[2], u[0], u[1], u[2], v[0], v[1], v[2]))
+    best = min(best, _pt_seg(q[0], q[1], q[2], u[0], u[1], u[2], v[0], v[1], v[2]))
+    best = min(best, _pt_seg(u[0], u[1], u[2], p[0], p[1], p[2], q[0], q[1], q[2]))
+    best = min(best, _pt_seg(v[0], v[1], v[2], p[0], p[1], p[2], q[0], q[1], q[2]))
+    return best
+
+
+@njit(cache=True, nogil=True)
+def _local(x, c, R):
+    """R^T (x - c) for a 3-point x, box centre c, rotation R (columns: the box axes)."""
+    y = np.empty(3)
+    for j in range(3):
+        y[j] = (x[0] - c[0]) * R[0, j] + (x[1] - c[1]) * R[1, j] + (x[2] - c[2]) * R[2, j]
+    return y
+
+
+@njit(cache=True, nogil=True)
+def pair_bounds(caps, rc, C, T_rs, slo, shi, mi, si, ma, mb, cb, box_R, box_c, box_h, cc, sc, samp_c, samp_h,
+                sb, exact, out):
+    """Distance lower bounds ``out`` (n, P) of the collision world's pairs (see ``CollisionWorld._bounds``).
+
+    caps (n, K, 2, 3) capsule-like bodies (arm, holder), radii rc (K,); C (n, 8, 3) the sample's
+    box corners, T_rs (n, 4, 4); static AABBs slo/shi (S, 3); pairs: static (mi, si), moving (ma, mb);
+    cb (3, ·) capsule-box (pair, capsule, box), cc (3, ·) capsule-capsule, sc (2, ·) sample-capsule,
+    sb (2, ·) sample-box; ``exact[k]``: the closed form is the distance (else it raises the bound).
+    """
+    n, K = caps.shape[0], caps.shape[1]
+    n1 = mi.shape[0]
+    lo = np.empty((K + 1, 3))
+    hi = np.empty((K + 1, 3))
+    for i in range(n):
+        for k in range(K):
+            for j in range(3):
+                lo[k, j] = min(caps[i, k, 0, j], caps[i, k, 1, j]) - rc[k]
+                hi[k, j] = max(caps[i, k, 0, j], caps[i, k, 1, j]) + rc[k]
+        for j in range(3):
+            lo[K, j] = C[i, 0, j]
+            hi[K, j] = C[i, 0, j]
+            for m in range(1, 8):
+                lo[K, j] = min(lo[K, j], C[i, m, j])
+                hi[K, j] = max(hi[K, j], C[i, m, j])
+        for k in range(n1):  # axis-aligned boxes
+            a, s = mi[k], si[k]
+            g2 = 0.0
+            for j in range(3):
+                g = max(0.0, max(slo[s, j] - hi[a, j], lo[a, j] - shi[s, j]))
+                g2 += g * g
+            out[i, k] = math.sqrt(g2)
+        for m in range(ma.shape[0]):
+            a, b = ma[m], mb[m]
+            g2 = 0.0
+            for j in range(3):
+                g = max(0.0, max(lo[b, j] - hi[a, j], lo[a, j] - hi[b, j]))
+                g2 += g * g
+            out[i, n1 + m] = math.sqrt(g2)
+        for m in range(cb.shape[1]):  # capsule against box, in the box frame
+            k, a, j = cb[0, m], cb[1, m], cb[2, m]
+            e0 = _local(caps[i, a, 0], box_c[j], box_R[j])
+            e1 = _local(caps[i, a, 1], box_c[j], box_R[j])
+            d = _seg_box(e0[0], e0[1], e0[2], e1[0], e1[1], e1[2], box_h[j, 0], box_h[j, 1], box_h[j, 2]) - rc[a]
+            out[i, k] = d if exact[k] else max(out[i, k], d)
+        for m in range(cc.shape[1]):
+            k, a, b = cc[0, m], cc[1, m], cc[2, m]
+            d = _seg_seg(caps[i, a, 0], caps[i, a, 1], caps[i, b, 0], caps[i, b, 1]) - rc[a] - rc[b]
+            out[i, k] = d if exact[k] else max(out[i, k], d)
+        R = T_rs[i, :3, :3]
+        t = T_rs[i, :3, 3]
+        for m in range(sc.shape[1]):  # capsule against the sample's box, in the sample frame
+            k, b = sc[0, m], sc[1, m]
+            e0 = _local(caps[i, b, 0], t, R) - samp_c
+            e1 = _local(caps[i, b, 1], t, R) - samp_c
+            d = _seg_box(e0[0], e0[1], e0[2], e1[0], e1[1], e1[2], samp_h[0], samp_h[1], samp_h[2]) - rc[b]
+            out[i, k] = max(out[i, k], d)
+        for m in range(sb.shape[1]):  # the sample's corners against a box, in the box frame
+            k, j = sb[0, m], sb[1, m]
+            lq = np.full(3, np.inf)
+            hq = np.full(3, -np.inf)
+            for c in range(8):
+                y = _local(C[i, c], box_c[j], box_R[j])
+                for a in range(3):
+                    lq[a] = min(lq[a], y[a])
+                    hq[a] = max(hq[a], y[a])
+            g2 = 0.0
+            for a in range(3):
+                g = max(0.0, max(lq[a] - box_h[j, a], -box_h[j, a] - hq[a]))
+                g2 += g * g
+            out[i, k] = max(out[i, k], math.sqrt(g2))
+    return out
