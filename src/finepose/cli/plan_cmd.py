@@ -34,6 +34,9 @@ def add_parser(sub) -> None:
     p.add_argument("--scene", default=None, metavar="TOML",
                    help="twin scene file giving the robot, its base, the sample mount and the cameras "
                         "(default: the shipped stress-spec.toml)")
+    p.add_argument("--robot-urdf", default=None, metavar="FILE.urdf",
+                   help="the arm's collision meshes from a vendor URDF (yourdfpy) instead of the capsules; "
+                        "it must describe the scene's robot (same base, joint zeros and signs)")
     p.add_argument("--order", choices=("keep", "shortest"), default="keep",
                    help="keep the file order (default) or a short joint-space tour")
     p.add_argument("--clearance-mm", type=float, default=5.0, help="collision clearance (default 5 mm)")
@@ -85,6 +88,8 @@ def _plan(args) -> int:
         _need_file(path, flag)
     if args.scene is not None:
         _need_file(args.scene, "--scene")
+    if args.robot_urdf is not None:
+        _need_file(args.robot_urdf, "--robot-urdf")
     for v, flag in ((args.clearance_mm, "--clearance-mm"), (args.max_tre_um, "--max-tre-um"),
                     (args.free_angle_step, "--free-angle-step")):
         if not (np.isfinite(v) and v > 0):
@@ -116,7 +121,7 @@ def _plan(args) -> int:
         notes.append(f"{far.size} marker(s) more than 2 mm from the sample surface (worst {d_mark.max() * 1e3:.1f} mm): "
                      "check that markers and mesh share the sample frame")
     task = PlanTask(solid, markers, pts, inst, notes=notes)
-    setup = PlanSetup.from_scene(args.scene)
+    setup = PlanSetup.from_scene(args.scene, robot_urdf=args.robot_urdf)
     cfg = PlanConfig(free_angle_step_deg=args.free_angle_step, clearance_mm=args.clearance_mm,
                      transitions=not args.no_transitions,
                      visibility=VisibilityConfig(min_markers=args.min_markers, max_tre_um=args.max_tre_um))
@@ -124,8 +129,9 @@ def _plan(args) -> int:
     n = len(pts) * pts.n_alignments
     progress = _Progress(n * (1 if args.no_transitions else 2), enabled=not args.json and sys.stderr.isatty())
     if not args.json:
+        links = "capsules" if planner.world.urdf is None else f"URDF meshes of {len(planner.world.links.names)} links"
         print(f"finepose plan: {inst.name}, {len(pts)} points x {pts.n_alignments} alignment(s), "
-              f"{len(markers)} markers, robot {setup.arm.name} -> {out}/")
+              f"{len(markers)} markers, robot {setup.arm.name} ({links}) -> {out}/")
         for line in inst.notes + tuple(solid.notes) + tuple(notes):
             print(f"  note: {line}")
     try:

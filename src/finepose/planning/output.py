@@ -43,6 +43,7 @@ def plan_to_dict(plan) -> dict:
     """The JSON-ready plan (see docs/planning.md for every key)."""
     inst = plan.task.instrument
     setup = plan.setup
+    urdf = plan_world_urdf(setup)
     pts = []
     for e in plan.points:
         pts.append({
@@ -88,6 +89,7 @@ def plan_to_dict(plan) -> dict:
                       for d in inst.detectors},
         "instrument": inst.name,
         "robot": setup.arm.name,
+        "robot_collision": "capsules" if urdf is None else f"urdf {urdf}",
         "scene": setup.source,
         "T_base_rig": _T_mm(setup.T_base_rig),
         "T_flange_sample": _T_mm(setup.T_flange_sample),
@@ -147,3 +149,9 @@ def write_plan(plan, out_dir, *, figures: bool = True) -> dict:
 
         paths.update(plan_figures(plan, out))
     return paths
+
+
+def plan_world_urdf(setup):
+    """The URDF path the set-up's collision world uses, or None (capsules)."""
+    u = getattr(setup, "robot_urdf", None)
+    return None if u is None else str(getattr(u, "path", u))

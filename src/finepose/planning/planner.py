@@ -84,6 +84,8 @@ class PlanSetup:
     ``T_base_rig`` places the plan (rig) frame in the robot base; ``T_flange_sample`` the sample
     in the flange. :meth:`from_scene` takes them from the twin's scene file (CAD-nominal values,
     the ones the twin is built from), so a plan runs unchanged on ``finepose run``.
+    ``robot_urdf``: a vendor URDF whose collision meshes replace the arm's capsules in the
+    collision world (:class:`~finepose.planning.CollisionWorld`); its flange must follow ``arm``.
     """
 
     arm: object
@@ -92,14 +94,15 @@ class PlanSetup:
     rig: object
     q_start: np.ndarray
     source: str = ""
+    robot_urdf: object = None  # URDF path or UrdfCollisionModel: the links' collision meshes (else capsules)
 
     @classmethod
-    def from_scene(cls, scene=None) -> "PlanSetup":
+    def from_scene(cls, scene=None, *, robot_urdf=None) -> "PlanSetup":
         from ..sim.scene import Scene
 
         sc = scene if isinstance(scene, Scene) else Scene(scene)
         return cls(sc.robot.arm, sc.T_base_rig_true.copy(), sc.T_flange_sample_true.copy(), sc.rig_true,
-                   sc.robot.joints().copy(), source=sc.config.source)
+                   sc.robot.joints().copy(), source=sc.config.source, robot_urdf=robot_urdf)
 
 
 @dataclass
@@ -187,7 +190,8 @@ class Planner:
             raise InputError(f"the .vecs file has {task.points.n_detectors} detector column(s) but instrument "
                              f"{inst.name} has {len(inst.detectors)} detector(s) ({', '.join(inst.detector_names)})")
         self.world = CollisionWorld(setup.arm, setup.T_base_rig, setup.T_flange_sample, task.sample, inst,
-                                    rig=setup.rig, holder_radius=config.holder_radius_mm * 1e-3, obstacles=obstacles)
+                                    rig=setup.rig, holder_radius=config.holder_radius_mm * 1e-3, obstacles=obstacles,
+                                    robot_urdf=setup.robot_urdf)
         normals = task.markers.normals
         if normals is None:
             normals = task.sample.surface_normals(task.markers.P_sample)

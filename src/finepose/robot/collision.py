@@ -243,29 +243,11 @@ class UrdfCollisionModel:
 
     # ---- collision meshes per link
     def _build_link_meshes(self):
-        import trimesh
-
-        scene = self.urdf.collision_scene
-        parents = scene.graph.transforms.parents
-        q0 = np.zeros((1, 6))
-        self.urdf.update_cfg({n: 0.0 for n in self.joint_names})
-        T_links = self.link_poses(q0)[0]
         meshes, caps, radii = [], [], []
-        for i, name in enumerate(self.links):
-            parts = []
-            for node in scene.graph.nodes_geometry:
-                if parents.get(node) != name:
-                    continue
-                T, geom = scene.graph[node]
-                m = scene.geometry[geom].copy()
-                m.apply_transform(np.linalg.inv(T_links[i]) @ np.asarray(T, dtype=float))  # into the link frame
-                parts.append(m)
-            n_geoms = len(self.urdf.link_map[name].collisions)
-            if len(parts) < n_geoms:
-                files = [c.geometry.mesh.filename for c in self.urdf.link_map[name].collisions
-                         if c.geometry.mesh is not None]
-                raise FileFormatError(f"URDF {self.path}: link {name!r}: collision mesh "
-                                      f"{', '.join(map(repr, files)) or '(geometry)'} not found or unreadable")
+        for name in self.links:
+            parts = [self._collision_mesh(name, c) for c in self.urdf.link_map[name].collisions]
+            import trimesh
+
             m = trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
             if len(m.faces) == 0:
                 raise FileFormatError(f"URDF {self.path}: link {name!r}: empty collision mesh")
@@ -276,6 +258,42 @@ class UrdfCollisionModel:
         self.link_meshes = meshes
         self.link_capsules_local = np.array(caps)  # (L, 2, 3) link frames
         self.capsule_radii = np.array(radii)
+
+    def _collision_mesh(self, link: str, c):
+        """One collision element as a trimesh in the link frame (primitives circumscribed)."""
+        import trimesh
+
+        g = c.geometry
+        if g.box is not None:
+            m = trimesh.creation.box(extents=np.asarray(g.box.size, dtype=float))
+        elif g.cylinder is not None:  # the polygon's faces touch the cylinder from outside
+            n = 32
+            m = trimesh.creation.cylinder(radius=g.cylinder.radius / np.cos(np.pi / n), height=g.cylinder.length,
+                                          sections=n)
+        elif g.sphere is not None:
+            m = trimesh.creation.icosphere(subdivisions=3, radius=g.sphere.radius * 1.01)  # faces outside the sphere
+        elif g.mesh is not None:
+            fname = g.mesh.filename
+            try:
+                path = self.urdf._filename_handler(fname)
+            except Exception:  # noqa: BLE001 - yourdfpy's handlers raise various types
+                path = fname
+            if not __import__("os").path.isfile(str(path)):
+                raise FileFormatError(f"URDF {self.path}: link {link!r}: collision mesh {fname!r} not found")
+            try:
+                m = trimesh.load(str(path), force="mesh")
+            except Exception as exc:  # noqa: BLE001 - trimesh raises various types on bad files
+                raise FileFormatError(f"URDF {self.path}: link {link!r}: collision mesh {fname!r} unreadable "
+                                      f"({type(exc).__name__})") from None
+            if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0:
+                raise FileFormatError(f"URDF {self.path}: link {link!r}: collision mesh {fname!r} has no triangles")
+            if g.mesh.scale is not None:
+                m.apply_scale(np.broadcast_to(np.asarray(g.mesh.scale, dtype=float), (3,)))
+        else:
+            raise FileFormatError(f"URDF {self.path}: link {link!r}: a collision element without geometry")
+        if c.origin is not None:
+            m.apply_transform(np.asarray(c.origin, dtype=float))
+        return m
 
     def _update(self, q):
         q = np.asarray(q, dtype=float).reshape(6)
@@ -307,13 +325,13 @@ def _enclosing_capsule(V: np.ndarray):
     a = Wt[0]
     t = (V - c) @ a
     radial = np.linalg.norm((V - c) - t[:, None] * a, axis=1)
-    r = float(radial.max()) * (1.0 + 1e-9) + 1e-9
+    r = float(radial.max())
     # the shortest axis segment [t0, t1] that keeps every point within r (the end caps are spheres)
     s = np.sqrt(np.maximum(r * r - radial ** 2, 0.0))
     t0, t1 = float(np.min(t + s)), float(np.max(t - s))
     if t0 > t1:  # every point is within r of one axis point
         t0 = t1 = 0.5 * (t0 + t1)
-    return c + t0 * a, c + t1 * a, r
+    return c + t0 * a, c + t1 * a, r * (1.0 + 1e-9) + 1e-9  # grown so that rounding keeps every point inside
 
 
 def urdf_collision_model(path, **kwargs) -> UrdfCollisionModel:
