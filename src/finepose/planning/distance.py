@@ -196,19 +196,29 @@ def _local(x, c, R):
 
 
 @njit(cache=True, nogil=True)
-def pair_bounds(caps, rc, C, T_rs, slo, shi, mi, si, ma, mb, cb, box_R, box_c, box_h, cc, sc, samp_c, samp_h,
-                sb, exact, out):
+def pair_bounds(seg, hold, rc, corners, T_rs, slo, shi, mi, si, ma, mb, cb, box_R, box_c, box_h, cc, sc, samp_c,
+                samp_h, sb, exact, out):
     """Distance lower bounds ``out`` (n, P) of the collision world's pairs (see ``CollisionWorld._bounds``).
 
-    caps (n, K, 2, 3) capsule-like bodies (arm, holder), radii rc (K,); C (n, 8, 3) the sample's
-    box corners, T_rs (n, 4, 4); static AABBs slo/shi (S, 3); pairs: static (mi, si), moving (ma, mb);
+    seg (n, L, 2, 3) and hold (n, 2, 3): the capsule-like bodies (arm, holder; K = L + 1), radii
+    rc (K,); corners (8, 3) of the sample's box (sample frame), T_rs (n, 4, 4); static AABBs slo/shi (S, 3); pairs: static (mi, si), moving (ma, mb);
     cb (3, ·) capsule-box (pair, capsule, box), cc (3, ·) capsule-capsule, sc (2, ·) sample-capsule,
     sb (2, ·) sample-box; ``exact[k]``: the closed form is the distance (else it raises the bound).
     """
-    n, K = caps.shape[0], caps.shape[1]
+    n, L = seg.shape[0], seg.shape[1]
+    K = L + 1
     n1 = mi.shape[0]
     lo = np.empty((K + 1, 3))
     hi = np.empty((K + 1, 3))
+    caps = np.empty((n, K, 2, 3))
+    caps[:, :L] = seg
+    caps[:, L] = hold
+    C = np.empty((n, 8, 3))
+    for i in range(n):
+        for m in range(8):
+            for j in range(3):
+                C[i, m, j] = (T_rs[i, j, 0] * corners[m, 0] + T_rs[i, j, 1] * corners[m, 1]
+                              + T_rs[i, j, 2] * corners[m, 2] + T_rs[i, j, 3])
     for i in range(n):
         for k in range(K):
             for j in range(3):

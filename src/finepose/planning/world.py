@@ -337,24 +337,20 @@ class CollisionWorld:
         b, _ = self._geometry(q.reshape(-1, 6))
         return Bodies(*(None if x is None else x.reshape(lead + x.shape[1:]) for x in b))
 
-    def _bounds(self, b: Bodies, C=None) -> np.ndarray:
+    def _bounds(self, b: Bodies) -> np.ndarray:
         """Distance lower bounds (n, P) of every pair for bodies with a leading axis n
         (:func:`.distance.pair_bounds`): bounding boxes, tightened by closed forms — capsule-like
         bodies (arm capsules, holder) against boxes and each other (exact for the pairs of
         ``_exact_mask``, the capsule model), against the sample's bounding box in the sample frame,
         and the sample's corners against each box in the box frame."""
-        seg, hold, T_rs = b.seg, b.hold, b.T_rs
-        caps = np.ascontiguousarray(np.concatenate([seg, hold[:, None]], axis=1))  # (n, L+1, 2, 3)
-        if C is None:
-            C = T_rs[:, None, :3, :3] @ self._sample_corners[None, :, :, None]
-            C = C[..., 0] + T_rs[:, None, :3, 3]  # (n, 8, 3)
-        out = np.empty((caps.shape[0], len(self._exact_mask)))
+        out = np.empty((b.seg.shape[0], len(self._exact_mask)))
         mi, si = self._ms_cache
         a_idx, b_idx = self._mm_cache
         cs, hs = self._sample_box
-        return pair_bounds(caps, self._cap_radii, np.ascontiguousarray(C), np.ascontiguousarray(T_rs),
-                           self._slo, self._shi, mi, si, a_idx, b_idx, self._cb, self._box_R, self._box_c,
-                           self._box_h, self._cc, self._sc, cs, hs, self._sb, self._exact_mask, out)
+        return pair_bounds(np.ascontiguousarray(b.seg), np.ascontiguousarray(b.hold), self._cap_radii,
+                           self._sample_corners, np.ascontiguousarray(b.T_rs), self._slo, self._shi, mi, si, a_idx,
+                           b_idx, self._cb, self._box_R, self._box_c, self._box_h, self._cc, self._sc, cs, hs,
+                           self._sb, self._exact_mask, out)
 
     def _moving_obj(self, i, b: Bodies):
         """The persistent fcl object of moving body i, placed for the bodies ``b`` (one configuration)."""
@@ -456,7 +452,7 @@ class CollisionWorld:
         b, O = self._geometry(Q, with_joints=True)
         C = b.T_rs[:, None, :3, :3] @ self._sample_corners[None, :, :, None]
         C = C[..., 0] + b.T_rs[:, None, :3, 3]  # (n, 8, 3)
-        d = self._bounds(b, C)
+        d = self._bounds(b)
         n = len(S)
         caps = np.concatenate([b.seg, b.hold[:, None]], axis=1)  # (n, L+1, 2, 3)
         X = np.concatenate([np.repeat(caps, 4, axis=2), C[:, None]], axis=1)  # (n, M, 8, 3)
