@@ -84,3 +84,30 @@ def test_world_pair_bounds_against_fcl(setup, box_solid, box_markers):
             n_close += 1
             assert abs(bound[k] - reference_pair_distance(w, q, int(k))) < 1e-12
     assert n_close > 5
+
+
+@pytest.mark.parametrize("name", ["tx2-60l", "rx160"])
+def test_compiled_chain_matches_the_kinematics(name, box_solid):
+    """The capsule model's compiled chain against robot.forward_kinematics and capsule_segments."""
+    from finepose.instrument import instrument_preset
+    from finepose.planning import CollisionWorld
+    from finepose.robot import preset
+    from finepose.robot.collision import capsule_segments
+
+    arm = preset(name)
+    rng = np.random.default_rng(3)
+    T_base_rig = np.eye(4)
+    T_base_rig[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0] * np.array([1, 1, 1])
+    if np.linalg.det(T_base_rig[:3, :3]) < 0:
+        T_base_rig[:3, 0] *= -1
+    T_base_rig[:3, 3] = [0.6, 0.1, 0.7]
+    T_fs = np.eye(4)
+    T_fs[:3, 3] = [0.0, 0.0, 0.08]
+    w = CollisionWorld(arm, T_base_rig, T_fs, box_solid, instrument_preset("stress-spec"), floor=False)
+    Q = rng.uniform(arm.limits[:, 0], arm.limits[:, 1], (50, 6))
+    b = w.bodies(Q)
+    T_rb = np.linalg.inv(T_base_rig)
+    T_bf = arm.forward(Q)
+    np.testing.assert_allclose(b.T_rs, T_rb @ T_bf @ T_fs, atol=1e-12)
+    np.testing.assert_allclose(b.seg, capsule_segments(arm, Q) @ T_rb[:3, :3].T + T_rb[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(b.hold[:, 0], (T_rb @ T_bf)[:, :3, 3], atol=1e-12)

@@ -277,3 +277,85 @@ def pair_bounds(seg, hold, rc, corners, T_rs, slo, shi, mi, si, ma, mb, cb, box_
                 g2 += g * g
             out[i, k] = max(out[i, k], math.sqrt(g2))
     return out
+
+
+@njit(cache=True, nogil=True)
+def opw_bodies(Q, opw, signs, offsets, T_l6f, T_rig_base, T_fs, holder_length, base_h):
+    """The capsule model's bodies along the OPW chain (``robot.forward_kinematics`` and
+    ``robot.collision.capsule_segments`` in one pass), plan frame.
+
+    Q (n, 6) joints; opw (a1, a2, b, c1, c2, c3, c4); T_l6f ``T_link6_flange``; T_fs
+    ``T_flange_sample``. Returns seg (n, 5, 2, 3), hold (n, 2, 3), T_rs (n, 4, 4) and points on
+    the six joint axes (n, 6, 3): base origin, shoulder, elbow, wrist centre x 3.
+    """
+    a1, a2, b, c1, c2, c3, c4 = opw[0], opw[1], opw[2], opw[3], opw[4], opw[5], opw[6]
+    n = Q.shape[0]
+    seg = np.empty((n, 5, 2, 3))
+    hold = np.empty((n, 2, 3))
+    T_rs = np.empty((n, 4, 4))
+    O = np.empty((n, 6, 3))
+    P = np.empty((6, 3))  # base, shoulder, elbow, mid, wrist, flange (robot base frame)
+    T = np.zeros((4, 4))
+    Rc = np.empty((3, 3))
+    Re = np.empty((3, 3))
+    for i in range(n):
+        t1 = Q[i, 0] * signs[0] - offsets[0]
+        t2 = Q[i, 1] * signs[1] - offsets[1]
+        t3 = Q[i, 2] * signs[2] - offsets[2]
+        t4 = Q[i, 3] * signs[3] - offsets[3]
+        t5 = Q[i, 4] * signs[4] - offsets[4]
+        t6 = Q[i, 5] * signs[5] - offsets[5]
+        s1, co1 = math.sin(t1), math.cos(t1)
+        s2, co2 = math.sin(t2), math.cos(t2)
+        t23 = t2 + t3
+        s23, c23 = math.sin(t23), math.cos(t23)
+        s4, co4 = math.sin(t4), math.cos(t4)
+        s5, co5 = math.sin(t5), math.cos(t5)
+        s6, co6 = math.sin(t6), math.cos(t6)
+        # arm-plane x and z of the chain points, then Rz(t1) (y = b for all but the base)
+        xs = (0.0, a1, a1 + c2 * s2, a1 + c2 * s2 + a2 * c23, a1 + c2 * s2 + a2 * c23 + c3 * s23)
+        zs = (base_h, c1, c1 + c2 * co2, c1 + c2 * co2 - a2 * s23, c1 + c2 * co2 - a2 * s23 + c3 * c23)
+        for k in range(5):
+            y = 0.0 if k == 0 else b
+            P[k, 0] = xs[k] * co1 - y * s1
+            P[k, 1] = xs[k] * s1 + y * co1
+            P[k, 2] = zs[k]
+        Rc[0, 0], Rc[0, 1], Rc[0, 2] = co1 * c23, -s1, co1 * s23
+        Rc[1, 0], Rc[1, 1], Rc[1, 2] = s1 * c23, co1, s1 * s23
+        Rc[2, 0], Rc[2, 1], Rc[2, 2] = -s23, 0.0, c23
+        Re[0, 0] = co4 * co5 * co6 - s4 * s6
+        Re[0, 1] = -co4 * co5 * s6 - s4 * co6
+        Re[0, 2] = co4 * s5
+        Re[1, 0] = s4 * co5 * co6 + co4 * s6
+        Re[1, 1] = -s4 * co5 * s6 + co4 * co6
+        Re[1, 2] = s4 * s5
+        Re[2, 0] = -s5 * co6
+        Re[2, 1] = s5 * s6
+        Re[2, 2] = co5
+        R = Rc @ Re
+        T[:3, :3] = R
+        for j in range(3):
+            T[j, 3] = P[4, j] + c4 * R[j, 2]
+        T[3, 3] = 1.0
+        T_bf = T @ T_l6f
+        for j in range(3):
+            P[5, j] = T_bf[j, 3]
+        T_rf = T_rig_base @ T_bf
+        T_rs[i] = T_rf @ T_fs
+        Pr = P @ T_rig_base[:3, :3].T
+        for k in range(6):
+            for j in range(3):
+                Pr[k, j] += T_rig_base[j, 3]
+        for k in range(5):
+            seg[i, k, 0] = Pr[k]
+            seg[i, k, 1] = Pr[k + 1]
+        for j in range(3):
+            hold[i, 0, j] = T_rf[j, 3]
+            hold[i, 1, j] = T_rf[j, 3] + T_rf[j, 2] * holder_length
+            O[i, 0, j] = T_rig_base[j, 3]
+            O[i, 1, j] = Pr[1, j]
+            O[i, 2, j] = Pr[2, j]
+            O[i, 3, j] = Pr[4, j]
+            O[i, 4, j] = Pr[4, j]
+            O[i, 5, j] = Pr[4, j]
+    return seg, hold, T_rs, O

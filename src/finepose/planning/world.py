@@ -24,7 +24,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry import invert
 from ..robot.collision import LinkCapsules, capsule_segments, link_capsules, link_sweep_radii
-from .distance import pair_bounds
+from .distance import opw_bodies, pair_bounds
 
 __all__ = ["CollisionWorld", "Box", "Bodies"]
 
@@ -235,7 +235,13 @@ class CollisionWorld:
                             + [(a, b) for a in range(n_links) for b in range(n_links)
                                if last[b] <= 0 and last[a] >= last[b] + 2])
         self._setup_pairs()
+        a = self.arm
+        self._opw_args = (np.array(a.opw, dtype=float), np.asarray(a.signs, dtype=float),
+                          np.asarray(a.offsets, dtype=float), np.ascontiguousarray(a.T_link6_flange, dtype=float),
+                          np.ascontiguousarray(self.T_rig_base), np.ascontiguousarray(self.T_flange_sample),
+                          float(self.holder_length), float(min(0.15 * a.c1, 0.1)))
         self._req = fcl.DistanceRequest(enable_signed_distance=True)
+        self._bounds(self._geometry(np.asarray(a.home, dtype=float)[None])[0])  # load the numba kernels now
         self.n_exact = 0  # fcl distance calls made (statistics)
 
     def _urdf_sweep_radii(self, tool_ext: float) -> np.ndarray:
@@ -310,24 +316,18 @@ class CollisionWorld:
     def _geometry(self, Q, with_joints=False):
         """Bodies at joints Q (n, 6), plan frame; with the joint-axis points (n, 6, 3) if asked."""
         R, t = self.T_rig_base[:3, :3], self.T_rig_base[:3, 3]
+        if self.urdf is None:
+            seg, hold, T_rs, O = opw_bodies(np.ascontiguousarray(Q, dtype=float), *self._opw_args)
+            return Bodies(seg, hold, T_rs, None), (O if with_joints else None)
         T_bf = self.arm.forward(Q)
         T_rf = self.T_rig_base @ T_bf
         T_rs = T_rf @ self.T_flange_sample
         h0 = T_rf[:, :3, 3]
         hold = np.stack([h0, h0 + T_rf[:, :3, 2] * self.holder_length], axis=1)
-        O = None
-        if self.urdf is None:
-            seg = capsule_segments(self.arm, Q, flange=T_bf[..., :3, 3]) @ R.T + t  # (n, 5, 2, 3)
-            T_links = None
-            if with_joints:
-                O = np.stack([np.broadcast_to(t, h0.shape), seg[:, 1, 0], seg[:, 1, 1], seg[:, 4, 0], seg[:, 4, 0],
-                              seg[:, 4, 0]], axis=1)
-        else:
-            T_links = self.T_rig_base @ self.urdf.link_poses(Q)  # (n, L, 4, 4)
-            caps = self.urdf.link_capsules_local  # (L, 2, 3)
-            seg = np.einsum("nlij,lkj->nlki", T_links[..., :3, :3], caps) + T_links[:, :, None, :3, 3]
-            if with_joints:
-                O = self.urdf.joint_frames(Q)[0] @ R.T + t
+        T_links = self.T_rig_base @ self.urdf.link_poses(Q)  # (n, L, 4, 4)
+        caps = self.urdf.link_capsules_local  # (L, 2, 3)
+        seg = np.einsum("nlij,lkj->nlki", T_links[..., :3, :3], caps) + T_links[:, :, None, :3, 3]
+        O = self.urdf.joint_frames(Q)[0] @ R.T + t if with_joints else None
         return Bodies(seg, hold, T_rs, T_links), O
 
     def bodies(self, q) -> Bodies:
