@@ -142,6 +142,22 @@ class UrdfCollisionModel:
         self.path = str(path)
         if not __import__("pathlib").Path(path).is_file():
             raise InputError(f"URDF {path}: no such file")
+        import logging
+        import xml.etree.ElementTree as ET
+
+        try:
+            ET.parse(str(path))
+        except ET.ParseError as exc:
+            raise FileFormatError(f"URDF {path}: not valid XML ({exc})") from None
+        log = logging.getLogger("yourdfpy")
+        level = log.level
+        log.setLevel(logging.CRITICAL)  # its own messages on stderr; problems become one error below
+        try:
+            self._load(yourdfpy, path, flange_link)
+        finally:
+            log.setLevel(level)
+
+    def _load(self, yourdfpy, path, flange_link):
         try:
             self.urdf = yourdfpy.URDF.load(str(path), build_collision_scene_graph=True, load_collision_meshes=True)
         except Exception as exc:  # yourdfpy raises many types on bad files
