@@ -408,7 +408,8 @@ class Planner:
         Rc, qc, Tc = R[c], q[c, b], T[c]
         ang = None if angles is None else float(angles[c])
         if angles is not None and self.cfg.refine and self.task.sample.watertight and not self._flat(c, len(R), pathd):
-            Rc, qc, Tc, ang, n, tre, d, pair = self._refine(dets, p, flips[c], ang, b, (Rc, qc, Tc, n, tre, d, pair))
+            Rc, qc, Tc, ang, n, tre, d, pair = self._refine(dets, p, flips[c], ang, b, (Rc, qc, Tc, n, tre, d, pair),
+                                                            pathd[c])
         entry.status, entry.reason = "ok", None
         entry.T_rig_sample, entry.joints, entry.branch = Tc, qc, int(b)
         entry.free_angle_deg = None if ang is None else float(ang % 360.0)
@@ -430,7 +431,7 @@ class Planner:
         nb = [base + (i - 1) % n_phi, base + (i + 1) % n_phi]
         return all(k in pathd and abs(pathd[k] - pathd[c]) < 1e-12 for k in nb)
 
-    def _refine(self, dets, p, flip, ang, b, current):
+    def _refine(self, dets, p, flip, ang, b, current, cur_path):
         """2° grid around the coarse free angle, a parabola through the best three; keep if feasible."""
         (j,) = list(dets)
         inst = self.task.instrument
@@ -450,9 +451,8 @@ class Planner:
                 h = fine[1] - fine[0]
                 phi = fine[k] + 0.5 * h * (y0 - y2) / den
         Rp = _rot_about(q_vec, np.array([phi])) @ R0
-        cur_path, _ = self._path(current[0][None], p, [j])
-        new_path, _ = self._path(Rp, p, [j])
-        if not new_path[0] < cur_path[0] - 1e-9:
+        new_path, _ = self._path(Rp, p, [j])  # cur_path: the coarse candidate's, computed the same way
+        if not new_path[0] < cur_path - 1e-9:
             Rc, qc, Tc, n, tre, d, pair = current
             return Rc, qc, Tc, ang, n, tre, d, pair
         T, T_bf = self._poses(Rp, p)
