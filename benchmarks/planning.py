@@ -110,8 +110,16 @@ def main() -> None:
 
     print(f"finepose plan: {args.points} points x 3 directions = {n} entries on the weld plate (stress-spec, "
           f"two-camera scene)")
-    print(f"  wall {wall:.1f} s (points {t_pts:.1f} s, transitions {t_tr:.1f} s), cpu {cpu:.1f} s; "
-          f"{1e3 * t_pts / n:.1f} ms per entry for the poses")
+    c_pts, c_tr = plan.timing_s["points_cpu_s"], plan.timing_s["transitions_cpu_s"]
+    print(f"  wall {wall:.1f} s (points {t_pts:.1f} s, transitions {t_tr:.1f} s), cpu {cpu:.1f} s (points "
+          f"{c_pts:.1f} s, transitions {c_tr:.1f} s); {1e3 * t_pts / n:.1f} ms wall, {1e3 * c_pts / n:.1f} ms cpu "
+          "per entry for the poses")
+    try:
+        import os
+
+        print(f"  load average at the end: {os.getloadavg()[0]:.1f} (2 cores shared: wall > cpu when loaded)")
+    except OSError:
+        pass
     print(f"  feasible {ok}/{n}; not: {dict(Counter(e.status for e in plan.points if e.status != 'ok'))}")
     if plan.transitions:
         tc = Counter(t.status for t in plan.transitions)

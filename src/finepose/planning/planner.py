@@ -557,7 +557,7 @@ class Planner:
 
         if order not in ("keep", "shortest"):
             raise InputError(f"order must be 'keep' or 'shortest', got {order!r}")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         entries = self.entries()
         q_prev = self.setup.q_start
         for e in entries:
@@ -567,7 +567,7 @@ class Planner:
                     q_prev = e.joints
             if progress is not None:
                 progress(1)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         ok = [e.index for e in entries if e.status == "ok"]
         seq = ok if order == "keep" else self.shortest_order(entries, ok)
         transitions = []
@@ -581,10 +581,11 @@ class Planner:
                     progress(1)
         if progress is not None and self.cfg.transitions:
             progress(len(entries) - len(seq))  # entries without a transition: the bar ends at 100 %
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         notes = list(self.task.notes) + list(self.task.sample.notes) + list(self.task.instrument.notes)
         return Plan(self.task, self.setup, self.cfg, entries, seq, transitions, notes,
-                    {"points_s": t1 - t0, "transitions_s": t2 - t1})
+                    {"points_s": t1 - t0, "transitions_s": t2 - t1, "points_cpu_s": c1 - c0,
+                     "transitions_cpu_s": c2 - c1})
 
     def _start_pose(self):
         T_bf = self.setup.arm.forward(self.setup.q_start)
