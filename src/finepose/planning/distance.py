@@ -150,16 +150,21 @@ def _pt_seg(x, y, z, ax, ay, az, bx, by, bz):
 
 
 @njit(cache=True, nogil=True)
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@njit(cache=True, nogil=True)
 def _seg_seg(p, q, u, v):
     """Distance of the segments p -> q and u -> v (3-arrays)."""
     d1 = q - p
     d2 = v - u
     r = p - u
-    a = d1 @ d1
-    e = d2 @ d2
-    f = d2 @ r
-    c = d1 @ r
-    b = d1 @ d2
+    a = _dot(d1, d1)
+    e = _dot(d2, d2)
+    f = _dot(d2, r)
+    c = _dot(d1, r)
+    b = _dot(d1, d2)
     s = 0.0
     t = 0.0
     if a > 0.0 and e > 0.0:
@@ -178,7 +183,7 @@ def _seg_seg(p, q, u, v):
     elif e > 0.0:
         t = min(max(f / e, 0.0), 1.0)
     w = (p + s * d1) - (u + t * d2)
-    best = math.sqrt(w @ w)
+    best = math.sqrt(_dot(w, w))
     best = min(best, _pt_seg(p[0], p[1], p[2], u[0], u[1], u[2], v[0], v[1], v[2]))
     best = min(best, _pt_seg(q[0], q[1], q[2], u[0], u[1], u[2], v[0], v[1], v[2]))
     best = min(best, _pt_seg(u[0], u[1], u[2], p[0], p[1], p[2], q[0], q[1], q[2]))
@@ -280,6 +285,20 @@ def pair_bounds(seg, hold, rc, corners, T_rs, slo, shi, mi, si, ma, mb, cb, box_
 
 
 @njit(cache=True, nogil=True)
+def _mm(A, B):
+    """A @ B for small matrices (explicit loops: no BLAS call to compile)."""
+    n, k, m = A.shape[0], A.shape[1], B.shape[1]
+    C = np.zeros((n, m))
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for t in range(k):
+                acc += A[i, t] * B[t, j]
+            C[i, j] = acc
+    return C
+
+
+@njit(cache=True, nogil=True)
 def opw_bodies(Q, opw, signs, offsets, T_l6f, T_rig_base, T_fs, holder_length, base_h):
     """The capsule model's bodies along the OPW chain (``robot.forward_kinematics`` and
     ``robot.collision.capsule_segments`` in one pass), plan frame.
@@ -332,17 +351,17 @@ def opw_bodies(Q, opw, signs, offsets, T_l6f, T_rig_base, T_fs, holder_length, b
         Re[2, 0] = -s5 * co6
         Re[2, 1] = s5 * s6
         Re[2, 2] = co5
-        R = Rc @ Re
+        R = _mm(Rc, Re)
         T[:3, :3] = R
         for j in range(3):
             T[j, 3] = P[4, j] + c4 * R[j, 2]
         T[3, 3] = 1.0
-        T_bf = T @ T_l6f
+        T_bf = _mm(T, T_l6f)
         for j in range(3):
             P[5, j] = T_bf[j, 3]
-        T_rf = T_rig_base @ T_bf
-        T_rs[i] = T_rf @ T_fs
-        Pr = P @ T_rig_base[:3, :3].T
+        T_rf = _mm(T_rig_base, T_bf)
+        T_rs[i] = _mm(T_rf, T_fs)
+        Pr = _mm(P, T_rig_base[:3, :3].T.copy())
         for k in range(6):
             for j in range(3):
                 Pr[k, j] += T_rig_base[j, 3]
