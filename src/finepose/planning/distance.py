@@ -95,19 +95,28 @@ def segment_segment_distance(P1: np.ndarray, Q1: np.ndarray, P2: np.ndarray, Q2:
 
 @njit(cache=True, nogil=True)
 def _seg_box(p0x, p0y, p0z, p1x, p1y, p1z, hx, hy, hz):
+    """Distance of the segment p0 -> p1 to the box [-h, h] (see :func:`segment_box_distance`)."""
+    return _seg_box_w(p0x, p0y, p0z, p1x, p1y, p1z, hx, hy, hz, np.empty(8))
+
+
+@njit(cache=True, nogil=True)
+def _seg_box_w(p0x, p0y, p0z, p1x, p1y, p1z, hx, hy, hz, Ts):
+    """:func:`_seg_box` with a scratch array ``Ts`` (8,) for the sorted breakpoints."""
     P0 = (p0x, p0y, p0z)
     D = (p1x - p0x, p1y - p0y, p1z - p0z)
     h = (hx, hy, hz)
-    T = np.empty(8)
-    T[0], T[1] = 0.0, 1.0
+    Ts[0], Ts[1] = 0.0, 1.0
     m = 2
     for a in range(3):
         if D[a] != 0.0:
             for sgn in (1.0, -1.0):
-                t = (sgn * h[a] - P0[a]) / D[a]
-                T[m] = min(max(t, 0.0), 1.0)
+                t = min(max((sgn * h[a] - P0[a]) / D[a], 0.0), 1.0)
+                k = m  # insertion into the sorted prefix
+                while k > 0 and Ts[k - 1] > t:
+                    Ts[k] = Ts[k - 1]
+                    k -= 1
+                Ts[k] = t
                 m += 1
-    Ts = np.sort(T[:m])
     best = np.inf
     for i in range(m):  # the breakpoints
         g2 = 0.0
@@ -150,21 +159,16 @@ def _pt_seg(x, y, z, ax, ay, az, bx, by, bz):
 
 
 @njit(cache=True, nogil=True)
-def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-@njit(cache=True, nogil=True)
-def _seg_seg(p, q, u, v):
-    """Distance of the segments p -> q and u -> v (3-arrays)."""
-    d1 = q - p
-    d2 = v - u
-    r = p - u
-    a = _dot(d1, d1)
-    e = _dot(d2, d2)
-    f = _dot(d2, r)
-    c = _dot(d1, r)
-    b = _dot(d1, d2)
+def _seg_seg_s(px, py, pz, qx, qy, qz, ux, uy, uz, vx, vy, vz):
+    """Distance of the segments p -> q and u -> v, scalar coordinates (no allocation)."""
+    d1x, d1y, d1z = qx - px, qy - py, qz - pz
+    d2x, d2y, d2z = vx - ux, vy - uy, vz - uz
+    rx, ry, rz = px - ux, py - uy, pz - uz
+    a = d1x * d1x + d1y * d1y + d1z * d1z
+    e = d2x * d2x + d2y * d2y + d2z * d2z
+    f = d2x * rx + d2y * ry + d2z * rz
+    c = d1x * rx + d1y * ry + d1z * rz
+    b = d1x * d2x + d1y * d2y + d1z * d2z
     s = 0.0
     t = 0.0
     if a > 0.0 and e > 0.0:
@@ -182,22 +186,30 @@ def _seg_seg(p, q, u, v):
         s = min(max(-c / a, 0.0), 1.0)
     elif e > 0.0:
         t = min(max(f / e, 0.0), 1.0)
-    w = (p + s * d1) - (u + t * d2)
-    best = math.sqrt(_dot(w, w))
-    best = min(best, _pt_seg(p[0], p[1], p[2], u[0], u[1], u[2], v[0], v[1], v[2]))
-    best = min(best, _pt_seg(q[0], q[1], q[2], u[0], u[1], u[2], v[0], v[1], v[2]))
-    best = min(best, _pt_seg(u[0], u[1], u[2], p[0], p[1], p[2], q[0], q[1], q[2]))
-    best = min(best, _pt_seg(v[0], v[1], v[2], p[0], p[1], p[2], q[0], q[1], q[2]))
+    wx = (px + s * d1x) - (ux + t * d2x)
+    wy = (py + s * d1y) - (uy + t * d2y)
+    wz = (pz + s * d1z) - (uz + t * d2z)
+    best = math.sqrt(wx * wx + wy * wy + wz * wz)
+    # the end points (exact for parallel segments, where the interior solution is ill-conditioned)
+    best = min(best, _pt_seg(px, py, pz, ux, uy, uz, vx, vy, vz))
+    best = min(best, _pt_seg(qx, qy, qz, ux, uy, uz, vx, vy, vz))
+    best = min(best, _pt_seg(ux, uy, uz, px, py, pz, qx, qy, qz))
+    best = min(best, _pt_seg(vx, vy, vz, px, py, pz, qx, qy, qz))
     return best
 
 
 @njit(cache=True, nogil=True)
-def _local(x, c, R):
-    """R^T (x - c) for a 3-point x, box centre c, rotation R (columns: the box axes)."""
-    y = np.empty(3)
+def _seg_seg(p, q, u, v):
+    """Distance of the segments p -> q and u -> v (3-arrays)."""
+    return _seg_seg_s(p[0], p[1], p[2], q[0], q[1], q[2], u[0], u[1], u[2], v[0], v[1], v[2])
+
+
+@njit(cache=True, nogil=True)
+def _local(x, c, R, y):
+    """y = R^T (x - c) for a 3-point x, box centre c, rotation R (columns: the box axes)."""
+    x0, x1, x2 = x[0] - c[0], x[1] - c[1], x[2] - c[2]
     for j in range(3):
-        y[j] = (x[0] - c[0]) * R[0, j] + (x[1] - c[1]) * R[1, j] + (x[2] - c[2]) * R[2, j]
-    return y
+        y[j] = x0 * R[0, j] + x1 * R[1, j] + x2 * R[2, j]
 
 
 @njit(cache=True, nogil=True)
@@ -215,6 +227,12 @@ def pair_bounds(seg, hold, rc, corners, T_rs, slo, shi, mi, si, ma, mb, cb, box_
     n1 = mi.shape[0]
     lo = np.empty((K + 1, 3))
     hi = np.empty((K + 1, 3))
+    e0 = np.empty(3)
+    e1 = np.empty(3)
+    scratch = np.empty(8)
+    y = np.empty(3)
+    lq = np.empty(3)
+    hq = np.empty(3)
     caps = np.empty((n, K, 2, 3))
     caps[:, :L] = seg
     caps[:, L] = hold
@@ -251,28 +269,32 @@ def pair_bounds(seg, hold, rc, corners, T_rs, slo, shi, mi, si, ma, mb, cb, box_
             out[i, n1 + m] = math.sqrt(g2)
         for m in range(cb.shape[1]):  # capsule against box, in the box frame
             k, a, j = cb[0, m], cb[1, m], cb[2, m]
-            e0 = _local(caps[i, a, 0], box_c[j], box_R[j])
-            e1 = _local(caps[i, a, 1], box_c[j], box_R[j])
-            d = _seg_box(e0[0], e0[1], e0[2], e1[0], e1[1], e1[2], box_h[j, 0], box_h[j, 1], box_h[j, 2]) - rc[a]
+            _local(caps[i, a, 0], box_c[j], box_R[j], e0)
+            _local(caps[i, a, 1], box_c[j], box_R[j], e1)
+            d = _seg_box_w(e0[0], e0[1], e0[2], e1[0], e1[1], e1[2], box_h[j, 0], box_h[j, 1], box_h[j, 2],
+                           scratch) - rc[a]
             out[i, k] = d if exact[k] else max(out[i, k], d)
         for m in range(cc.shape[1]):
             k, a, b = cc[0, m], cc[1, m], cc[2, m]
-            d = _seg_seg(caps[i, a, 0], caps[i, a, 1], caps[i, b, 0], caps[i, b, 1]) - rc[a] - rc[b]
+            d = _seg_seg_s(caps[i, a, 0, 0], caps[i, a, 0, 1], caps[i, a, 0, 2], caps[i, a, 1, 0], caps[i, a, 1, 1],
+                           caps[i, a, 1, 2], caps[i, b, 0, 0], caps[i, b, 0, 1], caps[i, b, 0, 2], caps[i, b, 1, 0],
+                           caps[i, b, 1, 1], caps[i, b, 1, 2]) - rc[a] - rc[b]
             out[i, k] = d if exact[k] else max(out[i, k], d)
         R = T_rs[i, :3, :3]
         t = T_rs[i, :3, 3]
         for m in range(sc.shape[1]):  # capsule against the sample's box, in the sample frame
             k, b = sc[0, m], sc[1, m]
-            e0 = _local(caps[i, b, 0], t, R) - samp_c
-            e1 = _local(caps[i, b, 1], t, R) - samp_c
-            d = _seg_box(e0[0], e0[1], e0[2], e1[0], e1[1], e1[2], samp_h[0], samp_h[1], samp_h[2]) - rc[b]
+            _local(caps[i, b, 0], t, R, e0)
+            _local(caps[i, b, 1], t, R, e1)
+            d = _seg_box_w(e0[0] - samp_c[0], e0[1] - samp_c[1], e0[2] - samp_c[2], e1[0] - samp_c[0],
+                           e1[1] - samp_c[1], e1[2] - samp_c[2], samp_h[0], samp_h[1], samp_h[2], scratch) - rc[b]
             out[i, k] = max(out[i, k], d)
         for m in range(sb.shape[1]):  # the sample's corners against a box, in the box frame
             k, j = sb[0, m], sb[1, m]
-            lq = np.full(3, np.inf)
-            hq = np.full(3, -np.inf)
+            lq[:] = np.inf
+            hq[:] = -np.inf
             for c in range(8):
-                y = _local(C[i, c], box_c[j], box_R[j])
+                _local(C[i, c], box_c[j], box_R[j], y)
                 for a in range(3):
                     lq[a] = min(lq[a], y[a])
                     hq[a] = max(hq[a], y[a])
