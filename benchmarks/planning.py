@@ -110,7 +110,8 @@ def main() -> None:
 
     print(f"finepose plan: {args.points} points x 3 directions = {n} entries on the weld plate (stress-spec, "
           f"two-camera scene)")
-    c_pts, c_tr = plan.timing_s["points_cpu_s"], plan.timing_s["transitions_cpu_s"]
+    nan = float("nan")  # (older code without the CPU split)
+    c_pts, c_tr = plan.timing_s.get("points_cpu_s", nan), plan.timing_s.get("transitions_cpu_s", nan)
     print(f"  wall {wall:.1f} s (points {t_pts:.1f} s, transitions {t_tr:.1f} s), cpu {cpu:.1f} s (points "
           f"{c_pts:.1f} s, transitions {c_tr:.1f} s); {1e3 * t_pts / n:.1f} ms wall, {1e3 * c_pts / n:.1f} ms cpu "
           "per entry for the poses")
