@@ -31,7 +31,7 @@ from ..errors import InputError
 from ..geometry import invert, rotation_between_vectors
 from .pathlength import beam_path_lengths
 from .visibility import Visibility, VisibilityConfig
-from .world import CollisionWorld
+from .world import CollisionWorld, _node
 
 __all__ = ["PlanConfig", "PlanSetup", "PlanTask", "PlannedPoint", "Plan", "Planner", "plan_task"]
 
@@ -84,6 +84,8 @@ class PlanSetup:
     ``T_base_rig`` places the plan (rig) frame in the robot base; ``T_flange_sample`` the sample
     in the flange. :meth:`from_scene` takes them from the twin's scene file (CAD-nominal values,
     the ones the twin is built from), so a plan runs unchanged on ``finepose run``.
+    ``robot_urdf``: a vendor URDF whose collision meshes replace the arm's capsules in the
+    collision world (:class:`~finepose.planning.CollisionWorld`); its flange must follow ``arm``.
     """
 
     arm: object
@@ -92,14 +94,15 @@ class PlanSetup:
     rig: object
     q_start: np.ndarray
     source: str = ""
+    robot_urdf: object = None  # URDF path or UrdfCollisionModel: the links' collision meshes (else capsules)
 
     @classmethod
-    def from_scene(cls, scene=None) -> "PlanSetup":
+    def from_scene(cls, scene=None, *, robot_urdf=None) -> "PlanSetup":
         from ..sim.scene import Scene
 
         sc = scene if isinstance(scene, Scene) else Scene(scene)
         return cls(sc.robot.arm, sc.T_base_rig_true.copy(), sc.T_flange_sample_true.copy(), sc.rig_true,
-                   sc.robot.joints().copy(), source=sc.config.source)
+                   sc.robot.joints().copy(), source=sc.config.source, robot_urdf=robot_urdf)
 
 
 @dataclass
@@ -187,7 +190,8 @@ class Planner:
             raise InputError(f"the .vecs file has {task.points.n_detectors} detector column(s) but instrument "
                              f"{inst.name} has {len(inst.detectors)} detector(s) ({', '.join(inst.detector_names)})")
         self.world = CollisionWorld(setup.arm, setup.T_base_rig, setup.T_flange_sample, task.sample, inst,
-                                    rig=setup.rig, holder_radius=config.holder_radius_mm * 1e-3, obstacles=obstacles)
+                                    rig=setup.rig, holder_radius=config.holder_radius_mm * 1e-3, obstacles=obstacles,
+                                    robot_urdf=setup.robot_urdf)
         normals = task.markers.normals
         if normals is None:
             normals = task.sample.surface_normals(task.markers.P_sample)
@@ -298,8 +302,7 @@ class Planner:
             if float(np.min(dd)) < self.clearance:
                 return False, 4, None, None, None, None, None
             dists = (dd, names)  # no early exit: the same distances as the full query
-        seg, hold, _ = bodies
-        caps = np.vstack([seg, hold[None]])
+        caps = np.vstack([bodies.seg, bodies.hold[None]])
         radii = np.append(self.world.links.radii, self.world.holder_radius)
         seen = self.vis.occluded_by_robot(seen, T_rs, caps, radii)
         n, tre = self.vis.summary(seen, p)
@@ -376,11 +379,11 @@ class Planner:
                 opt = (round((pathd[c] - first_ok_path) / tie), round(tre0 / self.cfg.tre_tie_um), float(np.min(mots)))
                 if not opt < best[0]:
                     continue
-            seg_all, hold_all, T_all = self.world.bodies(q[c, bs])
+            b_all = self.world.bodies(q[c, bs])
             for ib, b in enumerate(bs):
                 checks += 1
                 ok, stage, reason, n, tre, d, pair = self._check(T[c], q[c, b], p, seen_all[kk],
-                                                                 (seg_all[ib], hold_all[ib], T_all[ib]),
+                                                                 _node(b_all, ib),
                                                                  fail_floor=best_fail[0])
                 if not ok:
                     if stage > best_fail[0]:
@@ -405,7 +408,8 @@ class Planner:
         Rc, qc, Tc = R[c], q[c, b], T[c]
         ang = None if angles is None else float(angles[c])
         if angles is not None and self.cfg.refine and self.task.sample.watertight and not self._flat(c, len(R), pathd):
-            Rc, qc, Tc, ang, n, tre, d, pair = self._refine(dets, p, flips[c], ang, b, (Rc, qc, Tc, n, tre, d, pair))
+            Rc, qc, Tc, ang, n, tre, d, pair = self._refine(dets, p, flips[c], ang, b, (Rc, qc, Tc, n, tre, d, pair),
+                                                            pathd[c])
         entry.status, entry.reason = "ok", None
         entry.T_rig_sample, entry.joints, entry.branch = Tc, qc, int(b)
         entry.free_angle_deg = None if ang is None else float(ang % 360.0)
@@ -427,7 +431,7 @@ class Planner:
         nb = [base + (i - 1) % n_phi, base + (i + 1) % n_phi]
         return all(k in pathd and abs(pathd[k] - pathd[c]) < 1e-12 for k in nb)
 
-    def _refine(self, dets, p, flip, ang, b, current):
+    def _refine(self, dets, p, flip, ang, b, current, cur_path):
         """2° grid around the coarse free angle, a parabola through the best three; keep if feasible."""
         (j,) = list(dets)
         inst = self.task.instrument
@@ -447,9 +451,8 @@ class Planner:
                 h = fine[1] - fine[0]
                 phi = fine[k] + 0.5 * h * (y0 - y2) / den
         Rp = _rot_about(q_vec, np.array([phi])) @ R0
-        cur_path, _ = self._path(current[0][None], p, [j])
-        new_path, _ = self._path(Rp, p, [j])
-        if not new_path[0] < cur_path[0] - 1e-9:
+        new_path, _ = self._path(Rp, p, [j])  # cur_path: the coarse candidate's, computed the same way
+        if not new_path[0] < cur_path - 1e-9:
             Rc, qc, Tc, n, tre, d, pair = current
             return Rc, qc, Tc, ang, n, tre, d, pair
         T, T_bf = self._poses(Rp, p)
@@ -554,7 +557,7 @@ class Planner:
 
         if order not in ("keep", "shortest"):
             raise InputError(f"order must be 'keep' or 'shortest', got {order!r}")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         entries = self.entries()
         q_prev = self.setup.q_start
         for e in entries:
@@ -564,7 +567,7 @@ class Planner:
                     q_prev = e.joints
             if progress is not None:
                 progress(1)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         ok = [e.index for e in entries if e.status == "ok"]
         seq = ok if order == "keep" else self.shortest_order(entries, ok)
         transitions = []
@@ -578,10 +581,11 @@ class Planner:
                     progress(1)
         if progress is not None and self.cfg.transitions:
             progress(len(entries) - len(seq))  # entries without a transition: the bar ends at 100 %
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         notes = list(self.task.notes) + list(self.task.sample.notes) + list(self.task.instrument.notes)
         return Plan(self.task, self.setup, self.cfg, entries, seq, transitions, notes,
-                    {"points_s": t1 - t0, "transitions_s": t2 - t1})
+                    {"points_s": t1 - t0, "transitions_s": t2 - t1, "points_cpu_s": c1 - c0,
+                     "transitions_cpu_s": c2 - c1})
 
     def _start_pose(self):
         T_bf = self.setup.arm.forward(self.setup.q_start)
