@@ -781,13 +781,23 @@ def _clear_of_neighbours(u, v, neighbours, pad_px) -> np.ndarray:
     return keep
 
 
-def _neighbours_of(cands, j, half_px) -> np.ndarray | None:
-    """Other candidates ``(m, 3)`` (u, v, outer radius px) whose ring reaches into the window of candidate ``j``."""
+def _outer_rings(cands) -> np.ndarray:
+    """Every candidate's outer ring ``(n, 3)``: u, v, radius (px, geometric mean of the axes)."""
+    if not cands:
+        return np.zeros((0, 3))
+    c = np.array([o["outer_centre"] for o in cands], dtype=np.float64).reshape(-1, 2)
+    ax = np.array([o["outer_axes"] for o in cands], dtype=np.float64).reshape(-1, 2)
+    return np.column_stack([c, np.sqrt(ax[:, 0] * ax[:, 1])])
+
+
+def _neighbours_of(cands, j, half_px, rings: np.ndarray | None = None) -> np.ndarray | None:
+    """Other candidates ``(m, 3)`` (u, v, outer radius px) whose ring reaches into the window of candidate ``j``
+    (``rings``: :func:`_outer_rings` of ``cands``, computed once per frame by the caller)."""
+    rings = _outer_rings(cands) if rings is None else rings
     c = cands[j]["centre"]
-    out = [(o["outer_centre"][0], o["outer_centre"][1], float(np.sqrt(np.prod(o["outer_axes"]))))
-           for i, o in enumerate(cands) if i != j]
-    near = [t for t in out if math.hypot(t[0] - c[0], t[1] - c[1]) < half_px + t[2]]
-    return np.array(near) if near else None
+    near = np.hypot(rings[:, 0] - c[0], rings[:, 1] - c[1]) < half_px + rings[:, 2]
+    near[j] = False
+    return rings[near] if np.any(near) else None
 
 
 def _window_edges(img: np.ndarray, cand: dict, cfg: DetectorConfig, intr: Intrinsics | None, lens,
@@ -869,11 +879,12 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
     inner_only = prior_all and mode == "cone" and cfg.intensity_fit and cfg.max_refine_diameter_px is None
     lenses = _LensPatch.for_candidates(intr, cands, cfg) if intr is not None else [None] * len(cands)
     wins, rej, kept = [], [], []
+    rings = _outer_rings(cands)
     for j, (cand, lens) in enumerate(zip(cands, lenses)):
         try:
             wins.append(_window_edges(img, cand, cfg, intr, lens, outer=not inner_only,
                                       step=_track_step(cand, cfg) if tracking else 1,
-                                      neighbours=_neighbours_of(cands, j, _window_half(cand, cfg)[1])))
+                                      neighbours=_neighbours_of(cands, j, _window_half(cand, cfg)[1], rings)))
             kept.append(j)
         except _Reject as r:
             rej.append((cand["centre"], r.reason))
@@ -1125,12 +1136,18 @@ def _intensity_fits(wins, params, reason):
     # parameters cost ~30 % in σ where there is none, and an ignored one moves the centre unseen.
     ef_s = fit_blurred_ellipses(x, y, val, seg, noise, conic0, ring, dot - ring, sigma, shading=True)
     ef_f = without_shading(ef_s)
-    V_s, cov_s = residual_centre_covariance(ef_s, x, y, val, seg, noise)
-    V_f, cov_f = residual_centre_covariance(ef_f, x, y, val, seg, noise)
     shaded, bias = _shading_matters(ef_f, ef_s, np.maximum(ef_s.chi2, 1.0))
-    V_f = V_f + bias
-    cov_f = cov_f + bias
-    V, cov_noise = np.where(shaded[:, None, None], V_s, V_f), np.where(shaded[:, None, None], cov_s, cov_f)
+    # the residual covariance of the model kept, per window (the other one's is not needed)
+    V, cov_noise = np.empty((len(use), 2, 2)), np.empty((len(use), 2, 2))
+    for keep_shaded, ef in ((True, ef_s), (False, ef_f)):
+        which = np.flatnonzero(shaded == keep_shaded)
+        if which.size:
+            ef_w, px = _fits_subset(ef, which, seg)
+            V[which], cov_noise[which] = residual_centre_covariance(ef_w, x[px], y[px], val[px],
+                                                                    np.searchsorted(which, seg[px]), noise[which])
+    flat = ~shaded
+    V[flat] += bias[flat]
+    cov_noise[flat] += bias[flat]
     ok = np.where(shaded, ef_s.ok, ef_f.ok) & ok0
     dual = np.where(shaded[:, None], ef_s.dual_params(), ef_f.dual_params())
     chi2 = np.where(np.isfinite(ef_s.chi2), ef_s.chi2, np.inf)
@@ -1144,6 +1161,16 @@ def _intensity_fits(wins, params, reason):
         else:
             reason[i] = "fit"
     return p, cov, done
+
+
+def _fits_subset(ef, which, seg):
+    """The fits ``which`` (sorted indices) of ``ef`` and the mask of their pixels (``seg``: each pixel's fit)."""
+    def take(a):
+        return None if a is None else a[which]
+
+    sub = type(ef)(ef.params[which], ef.centre[which], ef.centre_cov[which], ef.chi2[which], ef.ok[which],
+                   take(ef.conic_cov), take(ef.normal_matrix))
+    return sub, np.isin(seg, which)
 
 
 _SHADING_D2 = 13.8  # χ²₂ at 99.9 %: the shading is kept where the two centres differ beyond this
