@@ -53,10 +53,14 @@ __all__ = [
     "BoardView",
     "CharucoBoardSpec",
     "IntrinsicCalibration",
+    "MARKER_REFINE_INTRINSICS",
+    "MarkerRigRefinement",
+    "MarkerView",
     "RigCalibration",
     "calibrate_intrinsics",
     "calibrate_rig",
     "detect_board",
+    "refine_rig_with_markers",
 ]
 
 BOARD_FORMAT = "finepose-board"
@@ -652,3 +656,293 @@ def _sparse_jac(fun, S):
         return J
 
     return jac
+
+
+# --------------------------------------------------------------------------- rig refinement with the sample's markers
+MARKER_REFINE_INTRINSICS = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2")
+_INTRINSIC_INDEX = {"fx": 0, "fy": 1, "cx": 2, "cy": 3, "k1": 5, "k2": 6, "p1": 7, "p2": 8, "k3": 9}
+
+
+@dataclass(frozen=True)
+class MarkerView:
+    """One pose of a rigid marker set seen by the rig (:func:`refine_rig_with_markers`).
+
+    ``T_rig_sample`` (4, 4) is the starting pose (the tracker's measurement); ``cameras`` has one
+    ``(marker_ids (k,) int, uv (k, 2) px, sigma_px (k,))`` per camera of the rig (k may be 0).
+    Several frames of one pose may be stacked in one view (repeated ids are independent frames).
+    """
+
+    T_rig_sample: np.ndarray
+    cameras: tuple
+
+
+@dataclass(frozen=True)
+class MarkerRigRefinement:
+    """Result of :func:`refine_rig_with_markers`.
+
+    ``rig`` the refined cameras (datum: the rigid transform that keeps the cameras closest to the
+    starting rig, so the rig frame does not move); ``T_rig_sample`` (V, 4, 4) the views' poses in
+    it; ``rms_px`` the weighted reprojection RMS before and after (per coordinate, in units of each
+    detection's σ); ``n_observations`` the marker images used; ``camera_covariance`` the refined
+    cameras' covariance in the :mod:`finepose.camera.uncertainty` layout (23 per camera),
+    ``(JᵀJ)⁻¹`` scaled by the a-posteriori variance factor ``sigma0²`` (at least 1); ``P_sample``
+    the adjusted marker positions (sample frame; the scan when they were held) and
+    ``points_covariance`` (3N, 3N) theirs (None when held).
+    """
+
+    rig: CameraRig
+    T_rig_sample: np.ndarray
+    rms_before: float
+    rms_after: float
+    n_observations: int
+    n_views: int
+    sigma0: float
+    camera_covariance: np.ndarray
+    free: tuple
+    P_sample: np.ndarray | None = None
+    points_covariance: np.ndarray | None = None
+
+
+def _align_datum(rig_from: CameraRig, rig_to: CameraRig) -> np.ndarray:
+    """``T`` (4, 4) with ``rig_to`` ≈ ``rig_from`` moved by ``T`` (rig frame change ``p_old = T p_new``):
+    Kabsch on each camera's centre and points 1 m along its axes (its rays into the workspace)."""
+    from ..geometry import kabsch
+
+    def pts(rig):
+        out = []
+        for cam in rig:
+            Ti = invert(cam.T_cam_rig)
+            for p in ([0, 0, 0], [0, 0, 1.0], [0.2, 0, 1.0], [0, 0.2, 1.0]):
+                out.append(Ti[:3, :3] @ np.array(p) + Ti[:3, 3])
+        return np.array(out)
+
+    return kabsch(pts(rig_from), pts(rig_to)).T
+
+
+def refine_rig_with_markers(rig: CameraRig, views, P_sample, *, normals=None, diameters=None,
+                            free=MARKER_REFINE_INTRINSICS, reference: int = 0, points_sigma_m: float | None = None,
+                            min_views: int = 6, max_iter: int = 30) -> MarkerRigRefinement:
+    """Refine a calibrated rig with the sample's own markers seen at many poses (a bundle adjustment).
+
+    The sample's marker set is the calibration object. Over every view (:class:`MarkerView`: the
+    detections the tracker labelled with reference markers) the reprojection error, weighted by
+    each detection's σ, is minimised in the intrinsics named by ``free`` of every camera, every
+    camera's ``T_cam_rig`` except the ``reference`` camera's and every view's ``T_rig_sample``;
+    with ``points_sigma_m`` (the reference scan's σ per axis) the marker positions too, tied to
+    their scan ``P_sample`` (N, 3) by that prior (a self-calibrating bundle: a scan 8 µm off is
+    0.17 px at 1 m, more than a marker centre's noise), else they are held at the scan. With
+    ``normals`` and ``diameters`` (sample frame, metres) the model point is the exact image-ellipse
+    centre (the perspective bias of a circle's centre), as a detector without that correction
+    reports it. Levenberg-Marquardt on the analytic Jacobian.
+
+    The result's rig frame is moved back onto the starting rig's by the rigid transform that keeps
+    the cameras closest to it (:func:`_align_datum`), so transforms calibrated in the old frame
+    stay nearly valid.
+
+    Raises :class:`CalibrationError` with fewer than ``min_views`` views or a singular problem;
+    :class:`InputError` for an unknown ``free`` name.
+    """
+    from .model import _to_pixels, distort, project_intrinsics_jacobian, project_jacobian
+    from .simulate import ellipse_centres
+
+    if not isinstance(rig, CameraRig):
+        raise InputError(f"rig: expected a CameraRig, got {type(rig).__name__}")
+    bad = [f for f in free if f not in _INTRINSIC_INDEX]
+    if bad:
+        raise InputError(f"free: unknown intrinsic(s) {bad}; choose from {', '.join(_INTRINSIC_INDEX)}")
+    P_scan = np.asarray(P_sample, dtype=np.float64)
+    N = P_scan.shape[0]
+    views = [v for v in views if sum(len(c[0]) for c in v.cameras) > 0]
+    if len(views) < min_views:
+        raise CalibrationError(f"refine_rig_with_markers: {len(views)} views with detections (need {min_views})")
+    C = len(rig)
+    if not 0 <= reference < C:
+        raise InputError(f"reference: expected a camera index in [0, {C}), got {reference}")
+    Nrm = None if normals is None else np.asarray(normals, float) / np.linalg.norm(normals, axis=1, keepdims=True)
+    rad = None if diameters is None else 0.5 * np.asarray(diameters, float)
+    fidx = [_INTRINSIC_INDEX[f] for f in free]
+    q, V = len(fidx), len(views)
+    others = [c for c in range(C) if c != reference]
+    ni, no, nv = q * C, 6 * len(others), 6 * V
+    npnt = 3 * N if points_sigma_m else 0
+    n = ni + no + nv + npnt
+    cpos = {c: ni + 6 * i for i, c in enumerate(others)}
+    # observations, flattened per camera
+    obs = []
+    for c in range(C):
+        vi, ids, uv, w = [], [], [], []
+        for k, v in enumerate(views):
+            if len(v.cameras) != C:
+                raise ShapeError(f"views[{k}]: expected {C} cameras, got {len(v.cameras)}")
+            i_, uv_, s_ = v.cameras[c]
+            i_ = np.asarray(i_, dtype=int)
+            vi.append(np.full(i_.size, k))
+            ids.append(i_)
+            uv.append(np.asarray(uv_, float).reshape(-1, 2))
+            w.append(1.0 / np.asarray(s_, float).reshape(-1))
+        obs.append((np.concatenate(vi), np.concatenate(ids), np.concatenate(uv), np.concatenate(w)))
+    m = 2 * sum(o[0].size for o in obs)
+    intr = [cam.intrinsics for cam in rig]
+    Rc = [cam.T_cam_rig[:3, :3].copy() for cam in rig]
+    tc = [cam.T_cam_rig[:3, 3].copy() for cam in rig]
+    Rv = np.stack([np.asarray(v.T_rig_sample, float)[:3, :3] for v in views])
+    tv = np.stack([np.asarray(v.T_rig_sample, float)[:3, 3] for v in views])
+    Pm = P_scan.copy()
+
+    def evaluate(intr, Rc, tc, Rv, tv, Pm, with_jac):
+        res, jac = [], []
+        for c in range(C):
+            vi, ids, uv, w = obs[c]
+            if not vi.size:
+                continue
+            RP = np.einsum("kij,kj->ki", Rv[vi], Pm[ids])
+            X = RP + tv[vi]
+            RX = X @ Rc[c].T
+            Pc = RX + tc[c]
+            if np.any(Pc[:, 2] <= 0):
+                raise CalibrationError("refine_rig_with_markers: a marker fell behind a camera")
+            up, Jp = project_jacobian(intr[c], Pc)
+            if Nrm is not None and rad is not None:
+                R = np.einsum("ij,kjl->kil", Rc[c], Rv[vi])
+                xe, _ = ellipse_centres(Pc, np.einsum("kij,kj->ki", R, Nrm[ids]), rad[ids])
+                up = up + (_to_pixels(intr[c], distort(intr[c], xe)) - _to_pixels(intr[c], distort(intr[c], Pc[:, :2] / Pc[:, 2:3])))
+            res.append(((up - uv) * w[:, None]).ravel())
+            if not with_jac:
+                continue
+            J = np.zeros((vi.size, 2, n))
+            J[:, :, q * c : q * c + q] = project_intrinsics_jacobian(intr[c], Pc)[:, :, fidx]
+            if c in cpos:
+                o = cpos[c]
+                J[:, :, o : o + 3] = -Jp @ skew_batch(RX)
+                J[:, :, o + 3 : o + 6] = Jp
+            JR = Jp @ Rc[c]  # d uv / d X
+            JRs = -JR @ skew_batch(RP)
+            for k in range(V):
+                sel = vi == k
+                o = ni + no + 6 * k
+                J[sel, :, o : o + 3] = JRs[sel]
+                J[sel, :, o + 3 : o + 6] = JR[sel]
+            if npnt:
+                JP = JR @ Rv[vi]
+                cols = ni + no + nv + 3 * ids[:, None] + np.arange(3)
+                for a in range(3):
+                    J[np.arange(vi.size), :, cols[:, a]] = JP[:, :, a]
+            jac.append((J * w[:, None, None]).reshape(-1, n))
+        if npnt:
+            res.append(((Pm - P_scan) / points_sigma_m).ravel())
+            if with_jac:
+                Jp_ = np.zeros((3 * N, n))
+                Jp_[:, ni + no + nv:] = np.eye(3 * N) / points_sigma_m
+                jac.append(Jp_)
+        r = np.concatenate(res)
+        return r, (np.vstack(jac) if with_jac else None)
+
+    def step(state, d):
+        intr, Rc, tc, Rv, tv, Pm = state
+        intr = [_intr_plus(intr[c], fidx, d[q * c : q * c + q]) for c in range(C)]
+        Rc, tc = list(Rc), list(tc)
+        for c in others:
+            o = cpos[c]
+            Rc[c] = matrix_from_rotvec(d[o : o + 3]) @ Rc[c]
+            tc[c] = tc[c] + d[o + 3 : o + 6]
+        dv = d[ni + no : ni + no + nv].reshape(V, 6)
+        Rv = np.stack([matrix_from_rotvec(dv[k, :3]) @ Rv[k] for k in range(V)])
+        tv = tv + dv[:, 3:]
+        if npnt:
+            Pm = Pm + d[ni + no + nv:].reshape(N, 3)
+        return intr, Rc, tc, Rv, tv, Pm
+
+    state = (intr, Rc, tc, Rv, tv, Pm)
+    r, J = evaluate(*state, True)
+    cost0 = cost = float(r @ r)
+    lam = 1e-3
+    for _ in range(int(max_iter)):
+        H = J.T @ J
+        g = J.T @ r
+        dH = np.diag(H).copy()
+        dH[dH <= 0] = 1.0
+        improved = False
+        for _ in range(10):
+            try:
+                d = -np.linalg.solve(H + lam * np.diag(dH), g)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            cand = step(state, d)
+            try:
+                r1, _ = evaluate(*cand, False)
+            except CalibrationError:
+                lam *= 10.0
+                continue
+            c1 = float(r1 @ r1)
+            if c1 < cost:
+                state, lam, improved = cand, max(lam / 10.0, 1e-9), True
+                done = cost - c1 < 1e-7 * cost
+                cost = c1
+                break
+            lam *= 10.0
+        if not improved:
+            break
+        r, J = evaluate(*state, True)
+        if done:
+            break
+    dof = m + npnt - n
+    if dof <= 0:
+        raise CalibrationError(f"refine_rig_with_markers: {m} residuals do not determine {n} parameters")
+    sigma0 = float(np.sqrt(cost / dof))
+    try:
+        cov = np.linalg.inv(J.T @ J) * max(sigma0, 1.0) ** 2
+    except np.linalg.LinAlgError:
+        raise CalibrationError("refine_rig_with_markers: singular normal matrix (the views do not determine "
+                               "every free parameter)") from None
+    intr, Rc, tc, Rv, tv, Pm = state
+    refined = CameraRig([Camera(rig[c].name, intr[c], transform_from(Rc[c], tc[c]), rig[c].optics) for c in range(C)],
+                        name=rig.name)
+    D = _align_datum(refined, rig)  # p_old = D p_new
+    Di = invert(D)
+    out_rig = CameraRig([Camera(cam.name, cam.intrinsics, cam.T_cam_rig @ Di, cam.optics) for cam in refined],
+                        name=rig.name)
+    T_views = np.stack([D @ transform_from(Rv[k], tv[k]) for k in range(V)])
+    cam_cov = _marker_bundle_camera_cov(out_rig, fidx, reference, cov[: ni + no, : ni + no])
+    return MarkerRigRefinement(out_rig, T_views, float(np.sqrt(cost0 / (m + npnt))), float(np.sqrt(cost / (m + npnt))),
+                               m // 2, V, sigma0, cam_cov, tuple(free), Pm, cov[ni + no + nv:, ni + no + nv:] if npnt else None)
+
+
+def skew_batch(v) -> np.ndarray:
+    """(k, 3, 3) cross-product matrices of the rows of ``v`` (k, 3)."""
+    v = np.asarray(v, float)
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def _intr_plus(intr: Intrinsics, fidx, d) -> Intrinsics:
+    p = intr.params()
+    p[fidx] = p[fidx] + d
+    return intr.with_params(p)
+
+
+def _marker_bundle_camera_cov(rig: CameraRig, fidx, reference: int, cov_cams: np.ndarray) -> np.ndarray:
+    """The camera block of :func:`refine_rig_with_markers` in the 23-parameter layout of
+    :mod:`finepose.camera.uncertainty` (intrinsics at their ``INTRINSIC_NAMES`` index, then the
+    camera-side orientation and the centre), correlations kept."""
+    from .uncertainty import N_CAMERA_PARAMS
+
+    C = len(rig)
+    q = len(fidx)
+    others = [c for c in range(C) if c != reference]
+    L = np.zeros((N_CAMERA_PARAMS * C, cov_cams.shape[0]))
+    for c in range(C):
+        b = N_CAMERA_PARAMS * c
+        for j, k in enumerate(fidx):
+            L[b + k, q * c + j] = 1.0
+    for i, c in enumerate(others):
+        b = N_CAMERA_PARAMS * c
+        o = q * C + 6 * i
+        R, t = rig[c].T_cam_rig[:3, :3], rig[c].T_cam_rig[:3, 3]
+        L[b + 17 : b + 20, o : o + 3] = np.eye(3)
+        L[b + 20 : b + 23, o : o + 3] = -R.T @ skew(t)
+        L[b + 20 : b + 23, o + 3 : o + 6] = -R.T
+    return L @ cov_cams @ L.T

@@ -55,7 +55,8 @@ _DEFAULTS = {
     "tracker": {"tolerance_um": 60.0, "frames": 1},
     "laser_tracker": {"model": "laser-tracker", "distance_m": 2.0},
     "calibration": {"poses": 20, "rotation_deg": 30.0, "translation_mm": 50.0, "frames": 4,
-                    "cad_error_mm": 3.0, "cad_error_deg": 1.0},
+                    "cad_error_mm": 3.0, "cad_error_deg": 1.0, "rig_refinement": "markers",
+                    "refinement_poses": 16, "refinement_tilt_deg": [45.0, 90.0]},
 }
 
 
@@ -92,12 +93,15 @@ _RANGES = {
     "calibration.frames": (1, 100),
     "calibration.cad_error_mm": (0.0, 100.0),
     "calibration.cad_error_deg": (0.0, 45.0),
+    "calibration.refinement_poses": (0, 1000),
+    "calibration.refinement_tilt_deg": (0.0, 90.0),
 }
 _CHOICES = {
     "rig.preset": tuple(RIGS),
     "rig.calibration_error": ("default", "none"),
     "robot.errors": ("default", "ideal"),
     "sample.holder": ("ring", "none"),
+    "calibration.rig_refinement": ("markers", "none"),
 }
 
 
@@ -191,6 +195,33 @@ def _check_ranges(d: dict, where: str) -> None:
          f"must be one of 'ideal', 'laser-tracker', 'motion-capture', got {d['laser_tracker']['model']!r}")
 
 
+def _marker_view(T_rig_sample, frames):
+    """One :class:`~finepose.camera.calibrate.MarkerView` from the recorded frames of one pose:
+    ``frames`` is a list of (Detections, marker_ids (k,), tracks (k, C)) as the tracker labelled them;
+    each marker's centres are averaged over the frames (weighted by 1/σ²)."""
+    from ..camera.calibrate import MarkerView
+
+    C = frames[0][0].n_cameras if frames else 0
+    cams = []
+    for c in range(C):
+        ids, uv, sig = [], [], []
+        for det, mid, tracks in frames:
+            sel = tracks[:, c] >= 0
+            j = tracks[sel, c]
+            ids.append(mid[sel])
+            uv.append(det.uv[c][j])
+            cov = det.cov[c][j]
+            sig.append(np.sqrt(0.5 * (cov[:, 0, 0] + cov[:, 1, 1])))
+        ids, uv, sig = np.concatenate(ids).astype(int), np.concatenate(uv).reshape(-1, 2), np.concatenate(sig)
+        # the frames of one pose see the same marker images: their weighted mean is the same datum
+        u, inv = np.unique(ids, return_inverse=True)
+        w = 1.0 / sig**2
+        W = np.bincount(inv, weights=w, minlength=u.size)
+        uvm = np.column_stack([np.bincount(inv, weights=w * uv[:, a], minlength=u.size) for a in (0, 1)]) / W[:, None]
+        cams.append((u, uvm, 1.0 / np.sqrt(W)))
+    return MarkerView(np.asarray(T_rig_sample, float), tuple(cams))
+
+
 def facing_rotation(rig) -> np.ndarray:
     """Rotation ``R_rig_sample`` that turns the sample's +z (marker side) towards the cameras.
 
@@ -260,6 +291,7 @@ class Scene:
         scan = float(s["scan_error_um"]) * 1e-6
         self.scan_error_m = scan
         self.P_sample_ref = P + world.normal(scale=scan / np.sqrt(3.0), size=P.shape)
+        self.reference_sigma_m = scan / np.sqrt(3.0)  # σ per axis of the servo side's marker positions
         self.n_sample_markers = P.shape[0]
         self.holder = s["holder"] if not images else "none"
         if self.holder == "ring":
@@ -319,14 +351,11 @@ class Scene:
         t = cfg["tracker"]
         self.tolerance = float(t["tolerance_um"]) * 1e-6
         self.frames = int(t["frames"])
-        from ..camera.uncertainty import RigCovariance
-
         # The servo side knows the calibration's uncertainty (the error model's covariance,
         # linearised about its estimated rig); it adds the systematic part of each pose.
-        self.rig_covariance = RigCovariance.from_calibration_error(self.rig_est, self.calibration_error)
-        self.tracker = Tracker(self.rig_est, self.P_sample_ref, normals=self.normals_sample,
-                               tolerance=self.tolerance, reference_sigma_m=scan / np.sqrt(3.0),
-                               calibration_covariance=self.rig_covariance)
+        self._set_rig_est(self.rig_est)
+        self.rig_refinement = None  # camera.calibrate.MarkerRigRefinement, from calibrate()
+        self._recording: list | None = None  # labelled detections of every frame measured, while calibrating
         self.occluders = ()
         self.faults = None  # finepose.sim.faults.Faults, switched on by inject_fault()
         self.frame_count = 0  # triggers so far: every camera's frame of one trigger has this id
@@ -356,6 +385,21 @@ class Scene:
         self.calibration_info = None
         self.gauge_measurement = None  # the tracker's PoseMeasurement at the gauge-volume calibration
         self.gauge_alignment_sigma_m = 0.0
+
+    def _set_rig_est(self, rig) -> None:
+        """Use ``rig`` as the servo side's calibrated rig: the tracker and its calibration covariance.
+
+        The covariance stays the a-priori calibration error's (docs/tracking.md), linearised about
+        ``rig``: after the refinement with the sample's markers it overstates the rig's uncertainty
+        (conservative)."""
+        from ..camera.uncertainty import RigCovariance
+        from ..tracking import Tracker
+
+        self.rig_est = rig
+        self.rig_covariance = RigCovariance.from_calibration_error(rig, self.calibration_error)
+        self.tracker = Tracker(rig, self.P_sample_ref, normals=self.normals_sample,
+                               tolerance=self.tolerance, reference_sigma_m=self.reference_sigma_m,
+                               calibration_covariance=self.rig_covariance)
 
     # ------------------------------------------------------------------ poses
     def desired_pose(self, target_rig) -> np.ndarray:
@@ -497,6 +541,8 @@ class Scene:
                         done += 1
                     continue
                 done += 1
+                if self._recording is not None:
+                    self._recording.append((cap.detections.for_rig(self.rig_est), m.marker_ids, m.tracks))
                 poses.append(m.T_rig_sample)
                 covs.append(m.covariance)
                 counts.append(m.n_markers)
@@ -576,7 +622,7 @@ class Scene:
         T_flange_sample_cad = self.T_flange_sample_true @ transform_from_rotvec(
             g.normal(scale=cad_ang / np.sqrt(3), size=3), g.normal(scale=cad_pos / np.sqrt(3), size=3))
         n = int(c["poses"])
-        A, B = [], []
+        A, B, views = [], [], []
         ang, tr = np.radians(float(c["rotation_deg"])), float(c["translation_mm"]) * 1e-3
         for j in range(n):
             axis = g.normal(size=3)
@@ -586,18 +632,87 @@ class Scene:
             Tj = transform_from(Rj @ Tj[:3, :3], Tj[:3, 3])
             self.robot.move_pose(T_base_rig_cad @ Tj @ invert(T_flange_sample_cad))
             self._T_rig_sample_plan = Tj  # what the planner expects to see (tracking-mode prediction)
+            self._recording = []
             try:
                 m = self.measure(int(c["frames"]))
             except TrackingError:
                 continue
+            finally:
+                frames, self._recording = self._recording, None
             self._plan_error = m.T_rig_sample @ invert(Tj)
             A.append(self.robot.pose())
             B.append(m.T_rig_sample)
+            views.append(_marker_view(m.T_rig_sample, frames))
         if len(A) < 3:
             raise TrackingError(f"calibration: only {len(A)} of {n} poses could be measured")
+        self.rig_refinement = None
+        if c["rig_refinement"] == "markers":
+            extra = self._refinement_views(g, T_base_rig_cad, T_flange_sample_cad)
+            B = self.refine_rig(views + extra)[: len(views)]
         X, Y, info = solve_axyb(np.stack(A), np.stack(B), method=method)
         self.T_flange_sample_est, self.T_base_rig_est, self.calibration_info = X, Y, info
         return X, Y, info
+
+    def _refinement_views(self, g, T_base_rig_cad, T_flange_sample_cad) -> list:
+        """Extra calibration poses for the rig refinement: the sample turned as a measurement turns it.
+
+        ``calibration.refinement_poses`` poses, tilted between the two ``refinement_tilt_deg`` angles
+        (evenly) about axes evenly spread around the facing direction and twisted about the sample
+        normal by a random angle, the target point within ±10 mm of the gauge volume; planned with
+        the CAD-nominal transforms like the hand-eye poses. Poses the arm cannot reach or the tracker
+        cannot measure are left out. Only the bundle adjustment uses them (the hand-eye data stay the
+        ±``rotation_deg`` poses)."""
+        from ..errors import FineposeError
+
+        c = self.config["calibration"]
+        k = int(c["refinement_poses"])
+        lo, hi = np.radians(c["refinement_tilt_deg"])
+        f = self.R_rig_sample_facing
+        out = []
+        for j in range(k):
+            az = 2.0 * np.pi * j / max(k, 1) + g.uniform(0.0, 2.0 * np.pi / max(k, 1))
+            axis = np.cos(az) * f[:, 0] + np.sin(az) * f[:, 1]
+            psi = lo + (hi - lo) * ((j * 0.618034) % 1.0)
+            R = matrix_from_rotvec(axis * psi) @ matrix_from_rotvec(f[:, 2] * g.uniform(0.0, 2.0 * np.pi)) @ f
+            Tj = transform_from(R, g.uniform(-0.01, 0.01, 3) - R @ self.p_target_sample)
+            try:
+                self.robot.move_pose(T_base_rig_cad @ Tj @ invert(T_flange_sample_cad))
+            except FineposeError:
+                continue
+            self._T_rig_sample_plan = Tj
+            self._recording = []
+            try:
+                m = self.measure(int(c["frames"]))
+            except TrackingError:
+                continue
+            finally:
+                frames, self._recording = self._recording, None
+            out.append(_marker_view(m.T_rig_sample, frames))
+        return out
+
+    def refine_rig(self, views) -> np.ndarray:
+        """Refine the rig calibration with the sample's own markers (:func:`~finepose.camera.calibrate.refine_rig_with_markers`).
+
+        ``views`` are the labelled detections of the calibration poses (one
+        :class:`~finepose.camera.calibrate.MarkerView` per pose). The reference scan is the
+        calibration object; intrinsics of every camera, the extrinsics and the poses are adjusted
+        together, and the tracker then works on the refined rig. Returns the views' poses (V, 4, 4)
+        in the refined rig frame (the calibration's ``B_j``). A refinement that fails (too few
+        views, no convergence) leaves the rig as it was and returns the tracker's poses.
+        """
+        from ..camera.calibrate import refine_rig_with_markers
+        from ..errors import CalibrationError as CalibrationFailed
+
+        try:
+            ref = refine_rig_with_markers(self.rig_est, views, self.P_sample_ref, normals=self.normals_sample,
+                                          diameters=self.diameters, points_sigma_m=self.reference_sigma_m)
+        except CalibrationFailed:
+            return np.stack([v.T_rig_sample for v in views])
+        self.rig_refinement = ref
+        self.P_sample_ref = ref.P_sample
+        self.reference_sigma_m = float(np.sqrt(np.mean(np.diag(ref.points_covariance))))
+        self._set_rig_est(ref.rig)
+        return ref.T_rig_sample
 
     def calibrate_gauge_volume(self, *, uncertainty_m: float = 0.0, frames: int = 8, rng=None) -> np.ndarray:
         """Find the gauge volume in the tracker's (estimated) rig frame: ``T_rig_sample`` at the target.
