@@ -623,6 +623,7 @@ class Scene:
             g.normal(scale=cad_ang / np.sqrt(3), size=3), g.normal(scale=cad_pos / np.sqrt(3), size=3))
         n = int(c["poses"])
         A, B, views = [], [], []
+        q_centre = self.robot.joints()
         ang, tr = np.radians(float(c["rotation_deg"])), float(c["translation_mm"]) * 1e-3
         for j in range(n):
             axis = g.normal(size=3)
@@ -630,7 +631,9 @@ class Scene:
             Rj = matrix_from_rotvec(axis * ang * g.uniform(0.5, 1.0))
             Tj = self.desired_pose(g.uniform(-tr, tr, 3))
             Tj = transform_from(Rj @ Tj[:3, :3], Tj[:3, 3])
-            self.robot.move_pose(T_base_rig_cad @ Tj @ invert(T_flange_sample_cad))
+            # every pose on the arm's configuration at the workspace centre (the branch the measurements
+            # use): a wrist that flips on the way has other joint errors and pulls the hand-eye solution
+            self.robot.move_pose(T_base_rig_cad @ Tj @ invert(T_flange_sample_cad), near=q_centre)
             self._T_rig_sample_plan = Tj  # what the planner expects to see (tracking-mode prediction)
             self._recording = []
             try:
@@ -647,13 +650,13 @@ class Scene:
             raise TrackingError(f"calibration: only {len(A)} of {n} poses could be measured")
         self.rig_refinement = None
         if c["rig_refinement"] == "markers":
-            extra = self._refinement_views(g, T_base_rig_cad, T_flange_sample_cad)
+            extra = self._refinement_views(g, T_base_rig_cad, T_flange_sample_cad, q_centre)
             B = self.refine_rig(views + extra)[: len(views)]
         X, Y, info = solve_axyb(np.stack(A), np.stack(B), method=method)
         self.T_flange_sample_est, self.T_base_rig_est, self.calibration_info = X, Y, info
         return X, Y, info
 
-    def _refinement_views(self, g, T_base_rig_cad, T_flange_sample_cad) -> list:
+    def _refinement_views(self, g, T_base_rig_cad, T_flange_sample_cad, q_centre) -> list:
         """Extra calibration poses for the rig refinement: the sample turned as a measurement turns it.
 
         ``calibration.refinement_poses`` poses, tilted between the two ``refinement_tilt_deg`` angles
@@ -676,7 +679,7 @@ class Scene:
             R = matrix_from_rotvec(axis * psi) @ matrix_from_rotvec(f[:, 2] * g.uniform(0.0, 2.0 * np.pi)) @ f
             Tj = transform_from(R, g.uniform(-0.01, 0.01, 3) - R @ self.p_target_sample)
             try:
-                self.robot.move_pose(T_base_rig_cad @ Tj @ invert(T_flange_sample_cad))
+                self.robot.move_pose(T_base_rig_cad @ Tj @ invert(T_flange_sample_cad), near=q_centre)
             except FineposeError:
                 continue
             self._T_rig_sample_plan = Tj
