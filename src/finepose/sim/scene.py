@@ -37,7 +37,7 @@ from ..geometry import (
 from ..utils import as_rng
 from ..validate import bounded_int, check_keys, number, numbers, parse_toml, read_text, suggest
 
-__all__ = ["Scene", "SceneConfig", "load_scene_config", "default_scene_path", "facing_rotation"]
+__all__ = ["Scene", "SceneConfig", "load_scene_config", "default_scene_path", "facing_rotation", "usable_detections"]
 
 RIGS = {"two-camera": "seed000-pair", "six-camera": "six-camera"}
 
@@ -195,6 +195,49 @@ def _check_ranges(d: dict, where: str) -> None:
          f"must be one of 'ideal', 'laser-tracker', 'motion-capture', got {d['laser_tracker']['model']!r}")
 
 
+def usable_detections(res, *, max_sigma_ratio: float = 100.0, min_axis_ratio: float = 0.25,
+                      sigma_range_px=(1e-5, 2.0)):
+    """``res`` (:class:`~finepose.markers.MarkerDetections`) without the detections a triangulation
+    cannot use: a centre covariance that is not finite and positive definite, with a σ outside
+    ``sigma_range_px``, or whose σ along its two axes differ by more than ``max_sigma_ratio``, or an
+    inner ellipse flatter than
+    ``min_axis_ratio`` (a grazing view). They move to ``rejected`` with the reason."""
+    from dataclasses import replace
+
+    n = len(res)
+    if not n:
+        return res
+    cov = np.asarray(res.cov, float)
+    ok = np.all(np.isfinite(cov.reshape(n, -1)), axis=1)
+    ev = np.full((n, 2), np.nan)
+    if ok.any():
+        ev[ok] = np.linalg.eigvalsh(0.5 * (cov[ok] + np.swapaxes(cov[ok], 1, 2)))
+    reasons = []
+    keep = np.ones(n, dtype=bool)
+    ax = np.asarray(res.axes_px, float)
+    for i in range(n):
+        if not ok[i] or not ev[i, 0] > 0:
+            reasons.append("centre covariance not positive definite")
+        elif not sigma_range_px[0] ** 2 <= ev[i, 0] <= ev[i, 1] <= sigma_range_px[1] ** 2:
+            reasons.append(f"centre sigma {np.sqrt(ev[i, 0]):.2g}-{np.sqrt(ev[i, 1]):.2g} px outside "
+                           f"{sigma_range_px[0]:g}-{sigma_range_px[1]:g} px")
+        elif ev[i, 1] > max_sigma_ratio**2 * ev[i, 0]:
+            reasons.append(f"centre covariance degenerate (sigma ratio {np.sqrt(ev[i, 1] / ev[i, 0]):.0f})")
+        elif ax[i, 0] > 0 and ax[i, 1] / ax[i, 0] < min_axis_ratio:
+            reasons.append(f"grazing view (ellipse axis ratio {ax[i, 1] / ax[i, 0]:.2f})")
+        else:
+            continue
+        keep[i] = False
+    if keep.all():
+        return res
+    bad = ~keep
+    return replace(res, uv=res.uv[keep], cov=res.cov[keep], radius_px=res.radius_px[keep],
+                   inner_uv=res.inner_uv[keep], outer_uv=res.outer_uv[keep], axes_px=res.axes_px[keep],
+                   edge_spread_px=res.edge_spread_px[keep],
+                   rejected_uv=np.vstack([np.asarray(res.rejected_uv, float).reshape(-1, 2), res.uv[bad]]),
+                   rejected_reason=tuple(res.rejected_reason) + tuple(reasons))
+
+
 def _marker_view(T_rig_sample, frames):
     """One :class:`~finepose.camera.calibrate.MarkerView` from the recorded frames of one pose:
     ``frames`` is a list of (Detections, marker_ids (k,), tracks (k, C)) as the tracker labelled them;
@@ -293,12 +336,10 @@ class Scene:
         self.P_sample_ref = P + world.normal(scale=scan / np.sqrt(3.0), size=P.shape)
         self.reference_sigma_m = scan / np.sqrt(3.0)  # σ per axis of the servo side's marker positions
         self.n_sample_markers = P.shape[0]
-        self.holder = s["holder"] if not images else "none"
+        self.holder = s["holder"]
         if self.holder == "ring":
             # the holder's fixed markers (seed 000 §2.1), registered with the sample's own: one
             # rigid body; scanned with the sample (their own draw, so the world stays the same).
-            # Not with rendered images yet: the detector's grazing views of the collar's band give
-            # degenerate centre covariances and tracking mode locks on wrong blobs (docs/servo.md).
             from ..sim.layouts import holder_ring_layout
 
             Ph, Nh, Dh = holder_ring_layout()
@@ -363,6 +404,7 @@ class Scene:
         self._last_capture = None  # what the cameras' buffers hold (for the stale-frame fault)
         self.images = bool(images)
         self.search_px = 80.0  # tracking-mode search radius around a predicted marker, px
+        self.max_track_view_deg = 75.0  # tracking mode looks only for markers seen less obliquely
         self._T_rig_sample_plan: np.ndarray | None = None  # servo-side prediction before calibration
         self._plan_error: np.ndarray | None = None
 
@@ -486,7 +528,10 @@ class Scene:
             # prediction (servo side): markers facing the camera and in front of it
             Pc = apply(cam_est.T_cam_rig, P_pred)
             Nc = N_pred @ cam_est.T_cam_rig[:3, :3].T
-            facing = (np.sum(Nc * Pc, axis=1) < 0) & (Pc[:, 2] > 0)
+            # facing the camera, in front of it and not grazing (beyond max_track_view_deg a marker's
+            # image is a thin ellipse: the detector's centre and its covariance are not usable)
+            cosv = -np.sum(Nc * Pc, axis=1) / np.linalg.norm(Pc, axis=1)
+            facing = (cosv > np.cos(np.radians(self.max_track_view_deg))) & (Pc[:, 2] > 0)
             uv = project(cam_est.intrinsics, Pc[facing]) if facing.any() else np.zeros((0, 2))
             d_px = self.diameters[facing] * cam_est.intrinsics.fx / np.maximum(Pc[facing, 2], 1e-3)
             half = np.ceil(0.5 * d_px * 2.0 * 1.3 + self.search_px + 3).astype(int)
@@ -501,7 +546,7 @@ class Scene:
                 # lost in tracking mode: search the whole frame, as a real system would
                 full = render_frame(cam_true, Pt, Nt, self.diameters, rng=self._rng)
                 res = detect_markers(full.image, intrinsics=cam_est.intrinsics)
-            results.append(res)
+            results.append(usable_detections(res))
         return detections_from_results(self.rig_est.names, results)
 
     def measure(self, frames: int = 1):
