@@ -14,7 +14,11 @@ corresponding angle, for
 * a better rig calibration (every calibration σ halved), and none at all;
 * the gauge volume calibrated at several orientations (ψ ∈ {0, 45, 90}° × φ ∈ {0, 90, 180,
   270}°) and the bias interpolated between them (Gaussian weights, 20° scale);
-* the six-camera rig with the default calibration error.
+* the six-camera rig with the default calibration error;
+* the servo side's own markers (the reference scan, 8 µm RMS) instead of the true ones, with the
+  scene's calibrated rig as calibrated before and after the calibration's bundle adjustment
+  (``Scene.calibrate``: rig and marker set refined over the hand-eye poses and 16 turned poses,
+  docs/servo.md).
 
 Prints, per configuration, the mean / 95th percentile / max over targets and seeds.
 """
@@ -52,10 +56,19 @@ def _bias(scene, tracker, R_true):
     return b, dR
 
 
-def budget(seed: int, rig: str, error: CalibrationError, *, multi: bool = False, quick: bool = False):
+def budget(seed: int, rig: str, error: CalibrationError, *, multi: bool = False, quick: bool = False,
+           servo_side: str | None = None):
+    """``servo_side``: None (a rig perturbed by ``error``, the true markers), ``"scan"`` (the scene's
+    calibrated rig and scanned markers before the bundle adjustment) or ``"refined"`` (after it)."""
     scene = Scene(seed=seed, rig=rig)
-    rig_est = perturb_rig(scene.rig_true, error, rng=np.random.default_rng([seed, 41]))
-    tracker = Tracker(rig_est, scene.P_sample_true, normals=scene.normals_sample, tolerance=scene.tolerance)
+    if servo_side is None:
+        rig_est, P = perturb_rig(scene.rig_true, error, rng=np.random.default_rng([seed, 41])), scene.P_sample_true
+    elif servo_side == "scan":
+        rig_est, P = scene.rig_est, scene.P_sample_ref
+    else:
+        scene.calibrate()
+        rig_est, P = scene.rig_est, scene.P_sample_ref
+    tracker = Tracker(rig_est, P, normals=scene.normals_sample, tolerance=scene.tolerance)
     # the gauge pose and the experiment's turns, defined on the true facing pose
     scene.T_rig_sample_gauge = scene.desired_pose(np.zeros(3))
     tilts = (0, 30, 60, 90) if quick else (0, 15, 30, 45, 60, 75, 90)
@@ -110,26 +123,30 @@ def main() -> None:
         ("two-camera, gauge volume at 12 orientations", "two-camera", e, True),
         ("six-camera, default calibration error", "six-camera", e, False),
         ("six-camera, gauge volume at 12 orientations", "six-camera", e, True),
+        ("two-camera, scanned markers, calibrated rig", "two-camera", e, False, "scan"),
+        ("  after the calibration's bundle adjustment", "two-camera", e, False, "refined"),
+        ("six-camera, scanned markers, calibrated rig", "six-camera", e, False, "scan"),
+        ("  after the calibration's bundle adjustment", "six-camera", e, False, "refined"),
     ]
     print(f"converged true error from the tracker's bias alone, seeds 0-{args.seeds - 1}"
           f"{' (quick targets)' if args.quick else ''}")
     print(f"{'configuration':<46} {'mean um':>8} {'p95 um':>7} {'max um':>7} {'mean deg':>9} {'max deg':>8}")
     by_tilt = {}
-    for name, rig, err, multi in configs:
+    for name, rig, err, multi, *side in configs:
         P, A, T = [], [], []
         for seed in range(args.seeds):
-            p, a, t = budget(seed, rig, err, multi=multi, quick=args.quick)
+            p, a, t = budget(seed, rig, err, multi=multi, quick=args.quick, servo_side=side[0] if side else None)
             P.append(p)
             A.append(a)
             T.append(t)
         P, A, T = np.concatenate(P) * 1e6, np.concatenate(A), np.concatenate(T)
-        by_tilt[name] = (P, T)
+        by_tilt[(name, rig)] = (P, T)
         print(f"{name:<46} {P.mean():>8.1f} {np.percentile(P, 95):>7.1f} {P.max():>7.1f} {A.mean():>9.4f} {A.max():>8.4f}")
     print()
     print("position part by tilt of the sample normal (mean / max um):")
     bins = ((0, 35), (35, 65), (65, 91))
     print(f"{'configuration':<46} " + " ".join(f"{f'psi {a}-{min(b, 90)}':>14}" for a, b in bins))
-    for name, (P, T) in by_tilt.items():
+    for (name, _), (P, T) in by_tilt.items():
         cells = []
         for a, b in bins:
             sel = (T >= a) & (T < b)

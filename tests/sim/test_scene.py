@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from finepose.errors import FileFormatError, InputError
-from finepose.geometry import apply, rotation_angle_between
+from finepose.geometry import apply, invert, rotation_angle_between
 from finepose.sim.scene import Scene, default_scene_path, load_scene_config
 
 
@@ -68,3 +68,54 @@ def test_measurement_matches_truth_within_the_tracker_budget():
     e = np.linalg.norm(apply(m.T_rig_sample, s.p_target_sample[None]) - apply(T, s.p_target_sample[None]))
     assert e < 100e-6  # calibration error dominates (docs/tracking.md: ~20-30 um RMS)
     assert m.n_markers >= 10 and m.frames == 2
+
+
+def test_calibration_keeps_one_arm_configuration_and_refines_rig_and_markers():
+    """seed 0 flipped the wrist on 3 of the 20 hand-eye poses (open loop 220 um off at the gauge volume)."""
+    s = Scene(seed=0)
+    joints = []
+    move = s.robot.move_pose
+
+    def record(T, **kw):
+        q = move(T, **kw)
+        joints.append(np.degrees(s.robot.joints()))
+        return q
+
+    s.robot.move_pose = record
+    scan_rms = np.sqrt(np.mean((s.P_sample_ref - s.P_sample_true) ** 2))
+    s.calibrate()
+    j5 = np.array(joints)[:20, 4]  # the 20 hand-eye poses (then the refinement's turned poses)
+    assert np.all(j5 < 0) or np.all(j5 > 0)  # one wrist configuration for every hand-eye pose
+    ref = s.rig_refinement
+    assert ref is not None and ref.n_views >= 30 and 0.8 < ref.sigma0 < 1.2
+    # the servo side's markers are now the bundle's: closer to the truth than the scan, as it says
+    rms = np.sqrt(np.mean((s.P_sample_ref - s.P_sample_true) ** 2))
+    assert rms < 0.6 * scan_rms
+    assert 0.6 < rms / s.reference_sigma_m < 1.6
+    assert s.tracker.rig is s.rig_est and s.tracker.P_sample is not None
+    # the open loop at the gauge volume: the chain's error, relative to the gauge calibration
+    s.calibrate_gauge_volume()
+    s.robot.move_pose(s.T_base_rig_est @ s.desired_from_gauge(np.zeros(3)) @ invert(s.T_flange_sample_est))
+    assert np.linalg.norm(s.true_target_rig() - s.gauge_volume_rig) < 100e-6
+
+
+def test_usable_detections_drops_what_a_triangulation_cannot_use_with_a_reason():
+    from finepose.markers.detect import MarkerDetections
+    from finepose.sim.scene import usable_detections
+
+    n = 5
+    cov = np.stack([np.eye(2) * 1e-4] * n)
+    cov[1] = [[1e-4, 2e-4], [2e-4, 1e-4]]  # not positive definite
+    cov[2] = np.diag([1e-6, 1.0])  # sigma 0.001 and 1 px: ratio 1000
+    cov[3] = np.eye(2) * 25.0  # sigma 5 px
+    axes = np.array([[10.0, 9.0]] * n)
+    axes[4] = [10.0, 1.5]  # grazing: axis ratio 0.15
+    res = MarkerDetections(uv=np.arange(2 * n, dtype=float).reshape(n, 2), cov=cov, radius_px=np.full(n, 9.5),
+                           inner_uv=np.zeros((n, 2)), outer_uv=np.zeros((n, 2)), axes_px=axes,
+                           edge_spread_px=np.ones(n), rejected_uv=np.zeros((0, 2)))
+    out = usable_detections(res)
+    assert len(out) == 1 and np.allclose(out.uv, [[0.0, 1.0]])
+    assert len(out.rejected_reason) == 4 and out.rejected_uv.shape == (4, 2)
+    text = " | ".join(out.rejected_reason)
+    for word in ("not positive definite", "sigma ratio", "outside", "grazing"):
+        assert word in text

@@ -877,7 +877,7 @@ def refine_rig_with_markers(rig: CameraRig, views, P_sample, *, normals=None, di
             c1 = float(r1 @ r1)
             if c1 < cost:
                 state, lam, improved = cand, max(lam / 10.0, 1e-9), True
-                done = cost - c1 < 1e-7 * cost
+                done = cost - c1 < 1e-7 * cost or c1 < 1e-12 * m
                 cost = c1
                 break
             lam *= 10.0
