@@ -119,3 +119,19 @@ def test_usable_detections_drops_what_a_triangulation_cannot_use_with_a_reason()
     text = " | ".join(out.rejected_reason)
     for word in ("not positive definite", "sigma ratio", "outside", "grazing"):
         assert word in text
+
+
+def test_tracker_state_round_trips_the_refined_rig_and_markers():
+    import json
+
+    s = Scene(seed=1)
+    assert s.tracker_state() == {}
+    s.calibrate()
+    state = json.loads(json.dumps(s.tracker_state()))
+    fresh = Scene(seed=1)
+    fresh.restore_tracker_state(state)
+    np.testing.assert_allclose(fresh.P_sample_ref, s.P_sample_ref, atol=1e-12)
+    for a, b in zip(fresh.tracker.rig, s.tracker.rig):
+        np.testing.assert_allclose(a.intrinsics.params(), b.intrinsics.params(), rtol=1e-12)
+        np.testing.assert_allclose(a.T_cam_rig, b.T_cam_rig, atol=1e-12)
+    assert fresh.tracker.reference_sigma_m == pytest.approx(s.tracker.reference_sigma_m)

@@ -166,7 +166,8 @@ class TwinWorld:
         return {"T_base_rig_mm": _mm(s.T_base_rig_est), "T_flange_sample_mm": _mm(s.T_flange_sample_est),
                 "T_rig_sample_gauge_mm": _mm(s.T_rig_sample_gauge), "T_trk_inst_mm": _mm(self.T_trk_inst),
                 "home_joints_deg": np.degrees(s.robot.joints()).tolist(),
-                "R_inst_sample_reference": np.asarray(s.R_rig_sample_des_true).tolist()}
+                "R_inst_sample_reference": np.asarray(s.R_rig_sample_des_true).tolist(),
+                "tracker": s.tracker_state()}  # the rig and markers refined by the calibration (sim.scene)
 
     def restore_calibration(self, d: dict) -> None:
         s = self.scene
@@ -174,6 +175,7 @@ class TwinWorld:
         s.T_flange_sample_est = _from_mm(d["T_flange_sample_mm"])
         s.T_rig_sample_gauge = _from_mm(d["T_rig_sample_gauge_mm"])
         self.T_trk_inst = _from_mm(d["T_trk_inst_mm"])
+        s.restore_tracker_state(d.get("tracker", {}))
 
     def reference(self, T_inst_sample_des, p_target_sample, *, frames: int = 8) -> dict:
         """A reference measurement of the tracker against the gauge volume with the sample at a

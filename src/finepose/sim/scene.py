@@ -762,6 +762,28 @@ class Scene:
         self._set_rig_est(ref.rig)
         return ref.T_rig_sample
 
+    def tracker_state(self) -> dict:
+        """What the calibration taught the servo side's tracker (JSON-ready, mm): the rig and the
+        marker positions after :meth:`refine_rig`, or an empty dict when it did not run; with
+        :meth:`restore_tracker_state` a resumed run measures with the same tracker."""
+        if self.rig_refinement is None:
+            return {}
+        return {"rig": self.rig_est.to_dict(), "P_sample_ref_mm": (self.P_sample_ref * 1e3).tolist(),
+                "reference_sigma_um": self.reference_sigma_m * 1e6}
+
+    def restore_tracker_state(self, d: dict) -> None:
+        """Use the tracker of :meth:`tracker_state` (``{}``: keep the scan and the rig as built)."""
+        if not d:
+            return
+        from ..camera.rig import CameraRig
+
+        P = np.asarray(d["P_sample_ref_mm"], dtype=float) * 1e-3
+        if P.shape != self.P_sample_ref.shape:
+            raise InputError(f"tracker state: {P.shape[0]} markers, the scene has {self.P_sample_ref.shape[0]}")
+        self.P_sample_ref = P
+        self.reference_sigma_m = float(d["reference_sigma_um"]) * 1e-6
+        self._set_rig_est(CameraRig.from_dict(d["rig"], source="tracker state"))
+
     def calibrate_gauge_volume(self, *, uncertainty_m: float = 0.0, frames: int = 8, rng=None) -> np.ndarray:
         """Find the gauge volume in the tracker's (estimated) rig frame: ``T_rig_sample`` at the target.
 
