@@ -206,7 +206,7 @@ def demo_plan(quick: bool, images: bool) -> dict:
     """
     if images:
         return {"edges": (10.0,) if quick else CUBE_EDGES_MM, "cycles": 2 if quick else 10,
-                "calibration": {"poses": 8 if quick else 15, "frames": 1}}
+                "calibration": {"poses": 8 if quick else 15, "frames": 1, "refinement_poses": 0 if quick else 8}}
     return {"edges": (10.0, 40.0) if quick else CUBE_EDGES_MM, "cycles": 3 if quick else 30, "calibration": {}}
 
 

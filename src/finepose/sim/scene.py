@@ -752,8 +752,13 @@ class Scene:
         from ..errors import CalibrationError as CalibrationFailed
 
         try:
-            ref = refine_rig_with_markers(self.rig_est, views, self.P_sample_ref, normals=self.normals_sample,
-                                          diameters=self.diameters, points_sigma_m=self.reference_sigma_m)
+            # simulated detections are raw ellipse centres (the bundle models their perspective bias);
+            # the image detector has corrected it already
+            raw = not self.images
+            ref = refine_rig_with_markers(self.rig_est, views, self.P_sample_ref,
+                                          normals=self.normals_sample if raw else None,
+                                          diameters=self.diameters if raw else None,
+                                          points_sigma_m=self.reference_sigma_m)
         except CalibrationFailed:
             return np.stack([v.T_rig_sample for v in views])
         self.rig_refinement = ref
