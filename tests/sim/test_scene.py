@@ -24,6 +24,9 @@ def test_default_scene_ships_and_loads():
         ("[sample]\nsize_mm = [1, 2]\n", "sample.size_mm must be a list of 3 numbers"),
         ("[rig]\npreset = \"four-camera\"\n", "rig.preset must be one of"),
         ("[robot\n", "not valid TOML"),
+        ("[calibration]\nrig_refinement = \"bundle\"\n", "calibration.rig_refinement must be one of"),
+        ("[calibration]\nrefinement_tilt_deg = [80, 40]\n", "calibration.refinement_tilt_deg must be"),
+        ("[calibration]\nrefinement_poses = -1\n", "calibration.refinement_poses"),
     ],
 )
 def test_bad_scene_files_name_the_key(tmp_path, text, message):

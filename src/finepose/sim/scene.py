@@ -185,6 +185,8 @@ def _check_ranges(d: dict, where: str) -> None:
 
     lo, hi = d["sample"]["diameter_range_mm"]
     need(0 < lo <= hi, "sample.diameter_range_mm", "must be 0 < min <= max")
+    lo, hi = d["calibration"]["refinement_tilt_deg"]
+    need(lo <= hi, "calibration.refinement_tilt_deg", "must be [min, max] with min <= max")
     from ..robot.presets import _ALIASES
 
     name = d["robot"]["preset"]
