@@ -426,7 +426,19 @@ def run_directions_demo(*, rig: str = "two-camera", seed: int = 0, quick: bool =
             "T_base_rig_error_deg": float(np.degrees(rotation_angle_between(Y, scene.T_base_rig_true))),
             "T_flange_sample_error_um": float(np.linalg.norm(X[:3, 3] - scene.T_flange_sample_true[:3, 3]) * 1e6),
             "T_flange_sample_error_deg": float(np.degrees(rotation_angle_between(X, scene.T_flange_sample_true))),
+            "rig_refinement": _refinement_summary(scene),
         },
         "directions": directions,
         "elapsed_s": time.perf_counter() - t0,
     }
+
+
+def _refinement_summary(scene) -> dict | None:
+    """The calibration's bundle adjustment in numbers (None when it did not run): views, marker images,
+    weighted RMS before and after (units of the detections' σ), σ₀, the markers' RMS σ (µm)."""
+    r = scene.rig_refinement
+    if r is None:
+        return None
+    return {"views": int(r.n_views), "observations": int(r.n_observations), "rms_before": float(r.rms_before),
+            "rms_after": float(r.rms_after), "sigma0": float(r.sigma0),
+            "marker_sigma_um": float(scene.reference_sigma_m * 1e6)}
