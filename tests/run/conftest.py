@@ -14,6 +14,7 @@ drift_deg_per_h = [0.0, 0.0, 0.002]
 [calibration]
 poses = 8
 frames = 1
+rig_refinement = "none"   # fast: no turned poses (their journal traffic moves where the disk-full test's limit bites)
 """
 
 

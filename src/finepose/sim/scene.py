@@ -508,7 +508,7 @@ class Scene:
             return E @ self._T_rig_sample_plan
         return invert(self.T_base_rig_true) @ self.robot.pose() @ self.T_flange_sample_true
 
-    def detect_images(self):
+    def detect_images(self, *, full: bool = False):
         """Render the cameras' views of the sample (windows around the predicted markers) and detect.
 
         Returns the tracker's :class:`~finepose.camera.Detections`. The prediction uses only the
@@ -541,10 +541,10 @@ class Scene:
             # rendering (truth)
             Pt = apply(cam_true.T_cam_rig, P_rig)
             Nt = N_rig @ cam_true.T_cam_rig[:3, :3].T
-            frame = render_windows(cam_true, Pt, Nt, self.diameters, windows.astype(int), rng=self._rng)
-            res = track_markers(frame.image, uv, search_px=self.search_px, diameter_px=d_px,
-                                intrinsics=cam_est.intrinsics, normals=Nc[facing])
-            if len(res) < self.tracker.min_markers:
+            frame = None if full else render_windows(cam_true, Pt, Nt, self.diameters, windows.astype(int), rng=self._rng)
+            res = None if full else track_markers(frame.image, uv, search_px=self.search_px, diameter_px=d_px,
+                                                  intrinsics=cam_est.intrinsics, normals=Nc[facing])
+            if res is None or len(res) < self.tracker.min_markers:
                 # lost in tracking mode: search the whole frame, as a real system would
                 full = render_frame(cam_true, Pt, Nt, self.diameters, rng=self._rng)
                 res = detect_markers(full.image, intrinsics=cam_est.intrinsics)
@@ -579,7 +579,14 @@ class Scene:
                     last_error = TrackingError("every camera dropped its frame")
                     continue
                 try:
-                    m = self.tracker.measure(cap.detections)
+                    try:
+                        m = self.tracker.measure(cap.detections)
+                    except TrackingError:
+                        if not self.images:
+                            raise
+                        # tracking mode may have locked on wrong blobs (a prediction a few mm off
+                        # among the holder's dense markers): search the whole frame, as a real system would
+                        m = self.tracker.measure(self.detect_images(full=True))
                 except TrackingError as exc:
                     last_error = exc
                     if len(cap.stamps) < len(self.rig_est):  # a camera dropped its frame: trigger again
