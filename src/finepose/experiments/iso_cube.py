@@ -205,8 +205,11 @@ def demo_plan(quick: bool, images: bool) -> dict:
     cycles; ``quick`` keeps it to the 10 mm cube.
     """
     if images:
+        # the cube test only translates: the image demo renders the bare plate (the holder's 56 markers
+        # would cost 4x the rendering and detection; the image path does track them, docs/servo.md)
         return {"edges": (10.0,) if quick else CUBE_EDGES_MM, "cycles": 2 if quick else 10,
-                "calibration": {"poses": 8 if quick else 15, "frames": 1, "refinement_poses": 0 if quick else 8}}
+                "calibration": {"poses": 8 if quick else 15, "frames": 1, "refinement_poses": 0 if quick else 8},
+                "sample": {"holder": "none"}}
     return {"edges": (10.0, 40.0) if quick else CUBE_EDGES_MM, "cycles": 3 if quick else 30, "calibration": {}}
 
 
@@ -229,6 +232,8 @@ def run_demo(*, rig: str | None = None, seed: int | None = None, quick: bool = F
     ov: dict = {}
     if plan["calibration"]:
         ov["calibration"] = dict(plan["calibration"])
+    if plan.get("sample"):
+        ov["sample"] = dict(plan["sample"])
     for section, keys in (overrides or {}).items():
         ov.setdefault(section, {}).update(keys)
     if rig is not None:

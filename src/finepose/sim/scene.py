@@ -578,15 +578,17 @@ class Scene:
                     dropped += 1
                     last_error = TrackingError("every camera dropped its frame")
                     continue
+                used = cap.detections
                 try:
                     try:
-                        m = self.tracker.measure(cap.detections)
+                        m = self.tracker.measure(used)
                     except TrackingError:
                         if not self.images:
                             raise
                         # tracking mode may have locked on wrong blobs (a prediction a few mm off
                         # among the holder's dense markers): search the whole frame, as a real system would
-                        m = self.tracker.measure(self.detect_images(full=True))
+                        used = self.detect_images(full=True)
+                        m = self.tracker.measure(used)
                 except TrackingError as exc:
                     last_error = exc
                     if len(cap.stamps) < len(self.rig_est):  # a camera dropped its frame: trigger again
@@ -596,7 +598,7 @@ class Scene:
                     continue
                 done += 1
                 if self._recording is not None:
-                    self._recording.append((cap.detections.for_rig(self.rig_est), m.marker_ids, m.tracks))
+                    self._recording.append((used.for_rig(self.rig_est), m.marker_ids, m.tracks))
                 poses.append(m.T_rig_sample)
                 covs.append(m.covariance)
                 counts.append(m.n_markers)
@@ -733,7 +735,7 @@ class Scene:
             R = matrix_from_rotvec(axis * psi) @ matrix_from_rotvec(f[:, 2] * g.uniform(0.0, 2.0 * np.pi)) @ f
             Tj = transform_from(R, g.uniform(-0.01, 0.01, 3) - R @ self.p_target_sample)
             try:
-                self.robot.move_pose(T_base_rig_cad @ Tj @ invert(T_flange_sample_cad), near=q_centre)
+                self._move_in_steps(T_base_rig_cad @ Tj @ invert(T_flange_sample_cad), q_centre)
             except FineposeError:
                 continue
             self._T_rig_sample_plan = Tj
@@ -746,6 +748,22 @@ class Scene:
                 frames, self._recording = self._recording, None
             out.append(_marker_view(m.T_rig_sample, frames))
         return out
+
+    def _move_in_steps(self, T_base_flange, near, max_step_deg: float = 45.0) -> None:
+        """Move to ``T_base_flange`` on the IK branch nearest ``near``, in joint-space steps of at most
+        ``max_step_deg`` per joint (a real controller bounds one motion's joint step; the turned
+        calibration poses differ by up to ~180° of wrist)."""
+        from ..robot.kinematics import inverse_nearest
+
+        q = inverse_nearest(self.robot.arm, T_base_flange, near)
+        if not np.all(np.isfinite(q)):
+            self.robot.move_pose(T_base_flange, near=near)  # raises the robot's own refusal
+            return
+        q0 = self.robot.joints()
+        n = int(np.ceil(np.max(np.abs(q - q0)) / np.radians(max_step_deg)))
+        for k in range(1, n):
+            self.robot.move_joints(q0 + (q - q0) * (k / n))
+        self.robot.move_pose(T_base_flange, near=q)
 
     def refine_rig(self, views) -> np.ndarray:
         """Refine the rig calibration with the sample's own markers (:func:`~finepose.camera.calibrate.refine_rig_with_markers`).
