@@ -747,6 +747,7 @@ class Scene:
             finally:
                 frames, self._recording = self._recording, None
             out.append(_marker_view(m.T_rig_sample, frames))
+        self._step_joints(q_centre)  # back to the centre's configuration within the joint-step bound
         return out
 
     def _move_in_steps(self, T_base_flange, near, max_step_deg: float = 45.0) -> None:
@@ -759,11 +760,15 @@ class Scene:
         if not np.all(np.isfinite(q)):
             self.robot.move_pose(T_base_flange, near=near)  # raises the robot's own refusal
             return
-        q0 = self.robot.joints()
-        n = int(np.ceil(np.max(np.abs(q - q0)) / np.radians(max_step_deg)))
-        for k in range(1, n):
-            self.robot.move_joints(q0 + (q - q0) * (k / n))
+        self._step_joints(q, max_step_deg, last=False)
         self.robot.move_pose(T_base_flange, near=q)
+
+    def _step_joints(self, q, max_step_deg: float = 45.0, *, last: bool = True) -> None:
+        """Joint-space moves towards ``q`` of at most ``max_step_deg`` per joint (``last``: to ``q`` itself)."""
+        q0 = self.robot.joints()
+        n = max(1, int(np.ceil(np.max(np.abs(q - q0)) / np.radians(max_step_deg))))
+        for k in range(1, n + (1 if last else 0)):
+            self.robot.move_joints(q0 + (q - q0) * (k / n))
 
     def refine_rig(self, views) -> np.ndarray:
         """Refine the rig calibration with the sample's own markers (:func:`~finepose.camera.calibrate.refine_rig_with_markers`).
