@@ -306,7 +306,6 @@ class Scene:
         from ..robot import ErrorModel, SimulatedRobot, preset
         from ..sim.layouts import plate_layout
         from ..sim.sensors import sensor_model
-        from ..tracking import Tracker
 
         cfg = config if isinstance(config, SceneConfig) else load_scene_config(config)
         if rig is not None:
