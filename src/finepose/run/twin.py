@@ -185,7 +185,8 @@ class TwinWorld:
                 "R_inst_sample_reference": np.asarray(s.R_rig_sample_des_true).tolist(),
                 # the gauge-volume calibration's measurement, for the per-point uncertainty budget
                 # (SI: m, rad; Jacobians as the tracker returns them)
-                "gauge_measurement": {k: (None if v is None else np.asarray(v, float).tolist()) for k, v in g.items()}}
+                "gauge_measurement": {k: (None if v is None else np.asarray(v, float).tolist()) for k, v in g.items()},
+                "tracker": s.tracker_state()}  # the rig and markers refined by the calibration (sim.scene)
 
     def restore_calibration(self, d: dict) -> None:
         s = self.scene
@@ -193,6 +194,7 @@ class TwinWorld:
         s.T_flange_sample_est = _from_mm(d["T_flange_sample_mm"])
         s.T_rig_sample_gauge = _from_mm(d["T_rig_sample_gauge_mm"])
         self.T_trk_inst = _from_mm(d["T_trk_inst_mm"])
+        s.restore_tracker_state(d.get("tracker", {}))
         g = d.get("gauge_measurement")
         self.gauge_measurement = None if not g else {k: (None if v is None else np.asarray(v, float))
                                                      for k, v in g.items()}

@@ -37,7 +37,7 @@ from ..geometry import (
 from ..utils import as_rng
 from ..validate import bounded_int, check_keys, number, numbers, parse_toml, read_text, suggest
 
-__all__ = ["Scene", "SceneConfig", "load_scene_config", "default_scene_path", "facing_rotation"]
+__all__ = ["Scene", "SceneConfig", "load_scene_config", "default_scene_path", "facing_rotation", "usable_detections"]
 
 RIGS = {"two-camera": "seed000-pair", "six-camera": "six-camera"}
 
@@ -55,7 +55,8 @@ _DEFAULTS = {
     "tracker": {"tolerance_um": 60.0, "frames": 1},
     "laser_tracker": {"model": "laser-tracker", "distance_m": 2.0},
     "calibration": {"poses": 20, "rotation_deg": 30.0, "translation_mm": 50.0, "frames": 4,
-                    "cad_error_mm": 3.0, "cad_error_deg": 1.0},
+                    "cad_error_mm": 3.0, "cad_error_deg": 1.0, "rig_refinement": "markers",
+                    "refinement_poses": 16, "refinement_tilt_deg": [45.0, 90.0]},
 }
 
 
@@ -92,12 +93,15 @@ _RANGES = {
     "calibration.frames": (1, 100),
     "calibration.cad_error_mm": (0.0, 100.0),
     "calibration.cad_error_deg": (0.0, 45.0),
+    "calibration.refinement_poses": (0, 1000),
+    "calibration.refinement_tilt_deg": (0.0, 90.0),
 }
 _CHOICES = {
     "rig.preset": tuple(RIGS),
     "rig.calibration_error": ("default", "none"),
     "robot.errors": ("default", "ideal"),
     "sample.holder": ("ring", "none"),
+    "calibration.rig_refinement": ("markers", "none"),
 }
 
 
@@ -181,6 +185,8 @@ def _check_ranges(d: dict, where: str) -> None:
 
     lo, hi = d["sample"]["diameter_range_mm"]
     need(0 < lo <= hi, "sample.diameter_range_mm", "must be 0 < min <= max")
+    lo, hi = d["calibration"]["refinement_tilt_deg"]
+    need(lo <= hi, "calibration.refinement_tilt_deg", "must be [min, max] with min <= max")
     from ..robot.presets import _ALIASES
 
     name = d["robot"]["preset"]
@@ -189,6 +195,76 @@ def _check_ranges(d: dict, where: str) -> None:
          + suggest(name, sorted(set(_ALIASES.values()))))
     need(d["laser_tracker"]["model"] in ("ideal", "laser-tracker", "motion-capture"), "laser_tracker.model",
          f"must be one of 'ideal', 'laser-tracker', 'motion-capture', got {d['laser_tracker']['model']!r}")
+
+
+def usable_detections(res, *, max_sigma_ratio: float = 100.0, min_axis_ratio: float = 0.25,
+                      sigma_range_px=(1e-5, 2.0)):
+    """``res`` (:class:`~finepose.markers.MarkerDetections`) without the detections a triangulation
+    cannot use: a centre covariance that is not finite and positive definite, with a σ outside
+    ``sigma_range_px``, or whose σ along its two axes differ by more than ``max_sigma_ratio``, or an
+    inner ellipse flatter than
+    ``min_axis_ratio`` (a grazing view). They move to ``rejected`` with the reason."""
+    from dataclasses import replace
+
+    n = len(res)
+    if not n:
+        return res
+    cov = np.asarray(res.cov, float)
+    ok = np.all(np.isfinite(cov.reshape(n, -1)), axis=1)
+    ev = np.full((n, 2), np.nan)
+    if ok.any():
+        ev[ok] = np.linalg.eigvalsh(0.5 * (cov[ok] + np.swapaxes(cov[ok], 1, 2)))
+    reasons = []
+    keep = np.ones(n, dtype=bool)
+    ax = np.asarray(res.axes_px, float)
+    for i in range(n):
+        if not ok[i] or not ev[i, 0] > 0:
+            reasons.append("centre covariance not positive definite")
+        elif not sigma_range_px[0] ** 2 <= ev[i, 0] <= ev[i, 1] <= sigma_range_px[1] ** 2:
+            reasons.append(f"centre sigma {np.sqrt(ev[i, 0]):.2g}-{np.sqrt(ev[i, 1]):.2g} px outside "
+                           f"{sigma_range_px[0]:g}-{sigma_range_px[1]:g} px")
+        elif ev[i, 1] > max_sigma_ratio**2 * ev[i, 0]:
+            reasons.append(f"centre covariance degenerate (sigma ratio {np.sqrt(ev[i, 1] / ev[i, 0]):.0f})")
+        elif ax[i, 0] > 0 and ax[i, 1] / ax[i, 0] < min_axis_ratio:
+            reasons.append(f"grazing view (ellipse axis ratio {ax[i, 1] / ax[i, 0]:.2f})")
+        else:
+            continue
+        keep[i] = False
+    if keep.all():
+        return res
+    bad = ~keep
+    return replace(res, uv=res.uv[keep], cov=res.cov[keep], radius_px=res.radius_px[keep],
+                   inner_uv=res.inner_uv[keep], outer_uv=res.outer_uv[keep], axes_px=res.axes_px[keep],
+                   edge_spread_px=res.edge_spread_px[keep],
+                   rejected_uv=np.vstack([np.asarray(res.rejected_uv, float).reshape(-1, 2), res.uv[bad]]),
+                   rejected_reason=tuple(res.rejected_reason) + tuple(reasons))
+
+
+def _marker_view(T_rig_sample, frames):
+    """One :class:`~finepose.camera.calibrate.MarkerView` from the recorded frames of one pose:
+    ``frames`` is a list of (Detections, marker_ids (k,), tracks (k, C)) as the tracker labelled them;
+    each marker's centres are averaged over the frames (weighted by 1/σ²)."""
+    from ..camera.calibrate import MarkerView
+
+    C = frames[0][0].n_cameras if frames else 0
+    cams = []
+    for c in range(C):
+        ids, uv, sig = [], [], []
+        for det, mid, tracks in frames:
+            sel = tracks[:, c] >= 0
+            j = tracks[sel, c]
+            ids.append(mid[sel])
+            uv.append(det.uv[c][j])
+            cov = det.cov[c][j]
+            sig.append(np.sqrt(0.5 * (cov[:, 0, 0] + cov[:, 1, 1])))
+        ids, uv, sig = np.concatenate(ids).astype(int), np.concatenate(uv).reshape(-1, 2), np.concatenate(sig)
+        # the frames of one pose see the same marker images: their weighted mean is the same datum
+        u, inv = np.unique(ids, return_inverse=True)
+        w = 1.0 / sig**2
+        W = np.bincount(inv, weights=w, minlength=u.size)
+        uvm = np.column_stack([np.bincount(inv, weights=w * uv[:, a], minlength=u.size) for a in (0, 1)]) / W[:, None]
+        cams.append((u, uvm, 1.0 / np.sqrt(W)))
+    return MarkerView(np.asarray(T_rig_sample, float), tuple(cams))
 
 
 def facing_rotation(rig) -> np.ndarray:
@@ -230,7 +306,6 @@ class Scene:
         from ..robot import ErrorModel, SimulatedRobot, preset
         from ..sim.layouts import plate_layout
         from ..sim.sensors import sensor_model
-        from ..tracking import Tracker
 
         cfg = config if isinstance(config, SceneConfig) else load_scene_config(config)
         if rig is not None:
@@ -260,13 +335,12 @@ class Scene:
         scan = float(s["scan_error_um"]) * 1e-6
         self.scan_error_m = scan
         self.P_sample_ref = P + world.normal(scale=scan / np.sqrt(3.0), size=P.shape)
+        self.reference_sigma_m = scan / np.sqrt(3.0)  # σ per axis of the servo side's marker positions
         self.n_sample_markers = P.shape[0]
-        self.holder = s["holder"] if not images else "none"
+        self.holder = s["holder"]
         if self.holder == "ring":
             # the holder's fixed markers (seed 000 §2.1), registered with the sample's own: one
             # rigid body; scanned with the sample (their own draw, so the world stays the same).
-            # Not with rendered images yet: the detector's grazing views of the collar's band give
-            # degenerate centre covariances and tracking mode locks on wrong blobs (docs/servo.md).
             from ..sim.layouts import holder_ring_layout
 
             Ph, Nh, Dh = holder_ring_layout()
@@ -319,14 +393,11 @@ class Scene:
         t = cfg["tracker"]
         self.tolerance = float(t["tolerance_um"]) * 1e-6
         self.frames = int(t["frames"])
-        from ..camera.uncertainty import RigCovariance
-
         # The servo side knows the calibration's uncertainty (the error model's covariance,
         # linearised about its estimated rig); it adds the systematic part of each pose.
-        self.rig_covariance = RigCovariance.from_calibration_error(self.rig_est, self.calibration_error)
-        self.tracker = Tracker(self.rig_est, self.P_sample_ref, normals=self.normals_sample,
-                               tolerance=self.tolerance, reference_sigma_m=scan / np.sqrt(3.0),
-                               calibration_covariance=self.rig_covariance)
+        self._set_rig_est(self.rig_est)
+        self.rig_refinement = None  # camera.calibrate.MarkerRigRefinement, from calibrate()
+        self._recording: list | None = None  # labelled detections of every frame measured, while calibrating
         self.occluders = ()
         self.faults = None  # finepose.sim.faults.Faults, switched on by inject_fault()
         self.frame_count = 0  # triggers so far: every camera's frame of one trigger has this id
@@ -334,6 +405,7 @@ class Scene:
         self._last_capture = None  # what the cameras' buffers hold (for the stale-frame fault)
         self.images = bool(images)
         self.search_px = 80.0  # tracking-mode search radius around a predicted marker, px
+        self.max_track_view_deg = 75.0  # tracking mode looks only for markers seen less obliquely
         self._T_rig_sample_plan: np.ndarray | None = None  # servo-side prediction before calibration
         self._plan_error: np.ndarray | None = None
 
@@ -356,6 +428,21 @@ class Scene:
         self.calibration_info = None
         self.gauge_measurement = None  # the tracker's PoseMeasurement at the gauge-volume calibration
         self.gauge_alignment_sigma_m = 0.0
+
+    def _set_rig_est(self, rig) -> None:
+        """Use ``rig`` as the servo side's calibrated rig: the tracker and its calibration covariance.
+
+        The covariance stays the a-priori calibration error's (docs/tracking.md), linearised about
+        ``rig``: after the refinement with the sample's markers it overstates the rig's uncertainty
+        (conservative)."""
+        from ..camera.uncertainty import RigCovariance
+        from ..tracking import Tracker
+
+        self.rig_est = rig
+        self.rig_covariance = RigCovariance.from_calibration_error(rig, self.calibration_error)
+        self.tracker = Tracker(rig, self.P_sample_ref, normals=self.normals_sample,
+                               tolerance=self.tolerance, reference_sigma_m=self.reference_sigma_m,
+                               calibration_covariance=self.rig_covariance)
 
     # ------------------------------------------------------------------ poses
     def desired_pose(self, target_rig) -> np.ndarray:
@@ -420,7 +507,7 @@ class Scene:
             return E @ self._T_rig_sample_plan
         return invert(self.T_base_rig_true) @ self.robot.pose() @ self.T_flange_sample_true
 
-    def detect_images(self):
+    def detect_images(self, *, full: bool = False):
         """Render the cameras' views of the sample (windows around the predicted markers) and detect.
 
         Returns the tracker's :class:`~finepose.camera.Detections`. The prediction uses only the
@@ -442,7 +529,10 @@ class Scene:
             # prediction (servo side): markers facing the camera and in front of it
             Pc = apply(cam_est.T_cam_rig, P_pred)
             Nc = N_pred @ cam_est.T_cam_rig[:3, :3].T
-            facing = (np.sum(Nc * Pc, axis=1) < 0) & (Pc[:, 2] > 0)
+            # facing the camera, in front of it and not grazing (beyond max_track_view_deg a marker's
+            # image is a thin ellipse: the detector's centre and its covariance are not usable)
+            cosv = -np.sum(Nc * Pc, axis=1) / np.linalg.norm(Pc, axis=1)
+            facing = (cosv > np.cos(np.radians(self.max_track_view_deg))) & (Pc[:, 2] > 0)
             uv = project(cam_est.intrinsics, Pc[facing]) if facing.any() else np.zeros((0, 2))
             d_px = self.diameters[facing] * cam_est.intrinsics.fx / np.maximum(Pc[facing, 2], 1e-3)
             half = np.ceil(0.5 * d_px * 2.0 * 1.3 + self.search_px + 3).astype(int)
@@ -450,14 +540,14 @@ class Scene:
             # rendering (truth)
             Pt = apply(cam_true.T_cam_rig, P_rig)
             Nt = N_rig @ cam_true.T_cam_rig[:3, :3].T
-            frame = render_windows(cam_true, Pt, Nt, self.diameters, windows.astype(int), rng=self._rng)
-            res = track_markers(frame.image, uv, search_px=self.search_px, diameter_px=d_px,
-                                intrinsics=cam_est.intrinsics, normals=Nc[facing])
-            if len(res) < self.tracker.min_markers:
+            frame = None if full else render_windows(cam_true, Pt, Nt, self.diameters, windows.astype(int), rng=self._rng)
+            res = None if full else track_markers(frame.image, uv, search_px=self.search_px, diameter_px=d_px,
+                                                  intrinsics=cam_est.intrinsics, normals=Nc[facing])
+            if res is None or len(res) < self.tracker.min_markers:
                 # lost in tracking mode: search the whole frame, as a real system would
                 full = render_frame(cam_true, Pt, Nt, self.diameters, rng=self._rng)
                 res = detect_markers(full.image, intrinsics=cam_est.intrinsics)
-            results.append(res)
+            results.append(usable_detections(res))
         return detections_from_results(self.rig_est.names, results)
 
     def measure(self, frames: int = 1):
@@ -487,8 +577,17 @@ class Scene:
                     dropped += 1
                     last_error = TrackingError("every camera dropped its frame")
                     continue
+                used = cap.detections
                 try:
-                    m = self.tracker.measure(cap.detections)
+                    try:
+                        m = self.tracker.measure(used)
+                    except TrackingError:
+                        if not self.images:
+                            raise
+                        # tracking mode may have locked on wrong blobs (a prediction a few mm off
+                        # among the holder's dense markers): search the whole frame, as a real system would
+                        used = self.detect_images(full=True)
+                        m = self.tracker.measure(used)
                 except TrackingError as exc:
                     last_error = exc
                     if len(cap.stamps) < len(self.rig_est):  # a camera dropped its frame: trigger again
@@ -497,6 +596,8 @@ class Scene:
                         done += 1
                     continue
                 done += 1
+                if self._recording is not None:
+                    self._recording.append((used.for_rig(self.rig_est), m.marker_ids, m.tracks))
                 poses.append(m.T_rig_sample)
                 covs.append(m.covariance)
                 counts.append(m.n_markers)
@@ -576,7 +677,8 @@ class Scene:
         T_flange_sample_cad = self.T_flange_sample_true @ transform_from_rotvec(
             g.normal(scale=cad_ang / np.sqrt(3), size=3), g.normal(scale=cad_pos / np.sqrt(3), size=3))
         n = int(c["poses"])
-        A, B = [], []
+        A, B, views = [], [], []
+        q_centre = self.robot.joints()
         ang, tr = np.radians(float(c["rotation_deg"])), float(c["translation_mm"]) * 1e-3
         for j in range(n):
             axis = g.normal(size=3)
@@ -584,20 +686,139 @@ class Scene:
             Rj = matrix_from_rotvec(axis * ang * g.uniform(0.5, 1.0))
             Tj = self.desired_pose(g.uniform(-tr, tr, 3))
             Tj = transform_from(Rj @ Tj[:3, :3], Tj[:3, 3])
-            self.robot.move_pose(T_base_rig_cad @ Tj @ invert(T_flange_sample_cad))
+            # every pose on the arm's configuration at the workspace centre (the branch the measurements
+            # use): a wrist that flips on the way has other joint errors and pulls the hand-eye solution
+            self.robot.move_pose(T_base_rig_cad @ Tj @ invert(T_flange_sample_cad), near=q_centre)
             self._T_rig_sample_plan = Tj  # what the planner expects to see (tracking-mode prediction)
+            self._recording = []
             try:
                 m = self.measure(int(c["frames"]))
             except TrackingError:
                 continue
+            finally:
+                frames, self._recording = self._recording, None
             self._plan_error = m.T_rig_sample @ invert(Tj)
             A.append(self.robot.pose())
             B.append(m.T_rig_sample)
+            views.append(_marker_view(m.T_rig_sample, frames))
         if len(A) < 3:
             raise TrackingError(f"calibration: only {len(A)} of {n} poses could be measured")
+        self.rig_refinement = None
+        if c["rig_refinement"] == "markers":
+            extra = self._refinement_views(g, T_base_rig_cad, T_flange_sample_cad, q_centre)
+            B = self.refine_rig(views + extra)[: len(views)]
         X, Y, info = solve_axyb(np.stack(A), np.stack(B), method=method)
         self.T_flange_sample_est, self.T_base_rig_est, self.calibration_info = X, Y, info
         return X, Y, info
+
+    def _refinement_views(self, g, T_base_rig_cad, T_flange_sample_cad, q_centre) -> list:
+        """Extra calibration poses for the rig refinement: the sample turned as a measurement turns it.
+
+        ``calibration.refinement_poses`` poses, tilted between the two ``refinement_tilt_deg`` angles
+        (evenly) about axes evenly spread around the facing direction and twisted about the sample
+        normal by a random angle, the target point within ±10 mm of the gauge volume; planned with
+        the CAD-nominal transforms like the hand-eye poses. Poses the arm cannot reach or the tracker
+        cannot measure are left out. Only the bundle adjustment uses them (the hand-eye data stay the
+        ±``rotation_deg`` poses)."""
+        from ..errors import FineposeError
+
+        c = self.config["calibration"]
+        k = int(c["refinement_poses"])
+        lo, hi = np.radians(c["refinement_tilt_deg"])
+        f = self.R_rig_sample_facing
+        out = []
+        for j in range(k):
+            az = 2.0 * np.pi * j / max(k, 1) + g.uniform(0.0, 2.0 * np.pi / max(k, 1))
+            axis = np.cos(az) * f[:, 0] + np.sin(az) * f[:, 1]
+            psi = lo + (hi - lo) * ((j * 0.618034) % 1.0)
+            R = matrix_from_rotvec(axis * psi) @ matrix_from_rotvec(f[:, 2] * g.uniform(0.0, 2.0 * np.pi)) @ f
+            Tj = transform_from(R, g.uniform(-0.01, 0.01, 3) - R @ self.p_target_sample)
+            try:
+                self._move_in_steps(T_base_rig_cad @ Tj @ invert(T_flange_sample_cad), q_centre)
+            except FineposeError:
+                continue
+            self._T_rig_sample_plan = Tj
+            self._recording = []
+            try:
+                m = self.measure(int(c["frames"]))
+            except TrackingError:
+                continue
+            finally:
+                frames, self._recording = self._recording, None
+            out.append(_marker_view(m.T_rig_sample, frames))
+        self._step_joints(q_centre)  # back to the centre's configuration within the joint-step bound
+        return out
+
+    def _move_in_steps(self, T_base_flange, near, max_step_deg: float = 45.0) -> None:
+        """Move to ``T_base_flange`` on the IK branch nearest ``near``, in joint-space steps of at most
+        ``max_step_deg`` per joint (a real controller bounds one motion's joint step; the turned
+        calibration poses differ by up to ~180° of wrist)."""
+        from ..robot.kinematics import inverse_nearest
+
+        q = inverse_nearest(self.robot.arm, T_base_flange, near)
+        if not np.all(np.isfinite(q)):
+            self.robot.move_pose(T_base_flange, near=near)  # raises the robot's own refusal
+            return
+        self._step_joints(q, max_step_deg, last=False)
+        self.robot.move_pose(T_base_flange, near=q)
+
+    def _step_joints(self, q, max_step_deg: float = 45.0, *, last: bool = True) -> None:
+        """Joint-space moves towards ``q`` of at most ``max_step_deg`` per joint (``last``: to ``q`` itself)."""
+        q0 = self.robot.joints()
+        n = max(1, int(np.ceil(np.max(np.abs(q - q0)) / np.radians(max_step_deg))))
+        for k in range(1, n + (1 if last else 0)):
+            self.robot.move_joints(q0 + (q - q0) * (k / n))
+
+    def refine_rig(self, views) -> np.ndarray:
+        """Refine the rig calibration with the sample's own markers (:func:`~finepose.camera.calibrate.refine_rig_with_markers`).
+
+        ``views`` are the labelled detections of the calibration poses (one
+        :class:`~finepose.camera.calibrate.MarkerView` per pose). The reference scan is the
+        calibration object; intrinsics of every camera, the extrinsics and the poses are adjusted
+        together, and the tracker then works on the refined rig. Returns the views' poses (V, 4, 4)
+        in the refined rig frame (the calibration's ``B_j``). A refinement that fails (too few
+        views, no convergence) leaves the rig as it was and returns the tracker's poses.
+        """
+        from ..camera.calibrate import refine_rig_with_markers
+        from ..errors import CalibrationError as CalibrationFailed
+
+        try:
+            # simulated detections are raw ellipse centres (the bundle models their perspective bias);
+            # the image detector has corrected it already
+            raw = not self.images
+            ref = refine_rig_with_markers(self.rig_est, views, self.P_sample_ref,
+                                          normals=self.normals_sample if raw else None,
+                                          diameters=self.diameters if raw else None,
+                                          points_sigma_m=self.reference_sigma_m)
+        except CalibrationFailed:
+            return np.stack([v.T_rig_sample for v in views])
+        self.rig_refinement = ref
+        self.P_sample_ref = ref.P_sample
+        self.reference_sigma_m = float(np.sqrt(np.mean(np.diag(ref.points_covariance))))
+        self._set_rig_est(ref.rig)
+        return ref.T_rig_sample
+
+    def tracker_state(self) -> dict:
+        """What the calibration taught the servo side's tracker (JSON-ready, mm): the rig and the
+        marker positions after :meth:`refine_rig`, or an empty dict when it did not run; with
+        :meth:`restore_tracker_state` a resumed run measures with the same tracker."""
+        if self.rig_refinement is None:
+            return {}
+        return {"rig": self.rig_est.to_dict(), "P_sample_ref_mm": (self.P_sample_ref * 1e3).tolist(),
+                "reference_sigma_um": self.reference_sigma_m * 1e6}
+
+    def restore_tracker_state(self, d: dict) -> None:
+        """Use the tracker of :meth:`tracker_state` (``{}``: keep the scan and the rig as built)."""
+        if not d:
+            return
+        from ..camera.rig import CameraRig
+
+        P = np.asarray(d["P_sample_ref_mm"], dtype=float) * 1e-3
+        if P.shape != self.P_sample_ref.shape:
+            raise InputError(f"tracker state: {P.shape[0]} markers, the scene has {self.P_sample_ref.shape[0]}")
+        self.P_sample_ref = P
+        self.reference_sigma_m = float(d["reference_sigma_um"]) * 1e-6
+        self._set_rig_est(CameraRig.from_dict(d["rig"], source="tracker state"))
 
     def calibrate_gauge_volume(self, *, uncertainty_m: float = 0.0, frames: int = 8, rng=None) -> np.ndarray:
         """Find the gauge volume in the tracker's (estimated) rig frame: ``T_rig_sample`` at the target.
