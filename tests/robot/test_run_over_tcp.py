@@ -123,9 +123,15 @@ def test_run_over_tcp_matches_in_process(setup, tmp_path, capsys, monkeypatch):
     assert _run(base + ["--journal", str(tmp_path / "plain.db")], capsys)[0] == 0
 
     tcp, f32, plain = (_commands(tmp_path / f"{n}.db") for n in ("tcp", "f32", "plain"))
-    assert len(tcp) == n_wire > 20  # every journaled command went over the wire, once
-    assert all(c[5] == "done" for c in tcp)
-    assert tcp == f32  # bit-identical: targets and results are the journal's JSON of the float64 values
+    # every journaled command that was not refused went over the wire, once; a calibration pose out of
+    # reach (the rig refinement's turned poses reach for the limits) is refused before anything is sent,
+    # in-process and over TCP alike, each robot with its own words for it
+    sent = [c for c in tcp if c[5] == "done"]
+    refused = [c for c in tcp if c[5] != "done"]
+    assert len(sent) == n_wire > 20
+    assert all(c[2] == "calibration" and c[5] == "failed" and "inverse-kinematics" in c[6] for c in refused)
+    assert [c[:6] for c in tcp] == [c[:6] for c in f32]  # bit-identical targets and states
+    assert [c for c in tcp if c[5] == "done"] == [c for c in f32 if c[5] == "done"]  # and results
     assert _events(tmp_path / "tcp.db", "pose") == _events(tmp_path / "f32.db", "pose")
     r_tcp, r_f32, r_plain = (_results(tmp_path / f"{n}.db") for n in ("tcp", "f32", "plain"))
     assert r_tcp == r_f32
@@ -154,9 +160,13 @@ RUN_FAULTS = [
 
 
 def test_each_fault_halts_the_run_and_resume_continues(setup, tmp_path, capsys):
-    scene, plan = setup
+    _, plan = setup
     from finepose.sim.scene import Scene
 
+    # the faults are placed by command count: a calibration without the rig refinement's turned poses
+    # (16 moves: 8 poses + gauge volume) puts the first one on a transition of point 0
+    scene = tmp_path / "fast-no-refinement.toml"
+    scene.write_text(SCENE_TOML + 'rig_refinement = "none"\n', encoding="utf-8")
     arm = Scene(scene, seed=0).robot  # the controller's arm (the run's twin follows it)
     sim = ControllerSimulator(arm, time_scale=0.05, state_period_s=0.005).start()
     ports = (sim.motion_port, sim.state_port)
