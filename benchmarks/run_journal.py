@@ -64,10 +64,13 @@ def main() -> None:
                       "seconds": {m: [round(x, 3) for x in v] for m, v in times.items()},
                       "fastest_s": {m: round(v, 3) for m, v in med.items()},
                       "commit_seconds_median": {m: round(v, 3) for m, v in c.items()}}, indent=1))
+    spread = max(times["memory"]) / min(times["memory"]) - 1.0
     print(f"time inside journal commits: disk {c['disk']:.3f} s vs memory {c['memory']:.3f} s -> "
-          f"{100 * direct:.1f} % of the run (direct measure, insensitive to the machine's other load)")
+          f"{100 * direct:.1f} % of the run (direct measure, insensitive to the machine's other load; "
+          f"goal <= 5 %): {'met' if direct <= 0.05 else 'NOT met'}")
     print(f"journal on disk vs in memory (fastest of {args.repeats}): {med['disk']:.2f} s vs {med['memory']:.2f} s "
-          f"-> overhead {100 * over:+.1f} % (goal <= 5 %): {'met' if over <= 0.05 else 'NOT met'}")
+          f"-> {100 * over:+.1f} % end to end, {'within' if over <= 0.05 else 'beyond'} 5 %; the in-memory runs "
+          f"alone spread by {100 * spread:.0f} % here, so this line resolves the overhead only on a quiet machine")
 
 
 if __name__ == "__main__":
