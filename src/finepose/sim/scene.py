@@ -689,14 +689,10 @@ class Scene:
             # every pose on the arm's configuration at the workspace centre (the branch the measurements
             # use): a wrist that flips on the way has other joint errors and pulls the hand-eye solution
             self.robot.move_pose(T_base_rig_cad @ Tj @ invert(T_flange_sample_cad), near=q_centre)
-            self._T_rig_sample_plan = Tj  # what the planner expects to see (tracking-mode prediction)
-            self._recording = []
-            try:
-                m = self.measure(int(c["frames"]))
-            except TrackingError:
+            got = self._measure_recording(Tj, int(c["frames"]))
+            if got is None:
                 continue
-            finally:
-                frames, self._recording = self._recording, None
+            m, frames = got
             self._plan_error = m.T_rig_sample @ invert(Tj)
             A.append(self.robot.pose())
             B.append(m.T_rig_sample)
@@ -710,6 +706,20 @@ class Scene:
         X, Y, info = solve_axyb(np.stack(A), np.stack(B), method=method)
         self.T_flange_sample_est, self.T_base_rig_est, self.calibration_info = X, Y, info
         return X, Y, info
+
+    def _measure_recording(self, T_rig_sample_plan, frames: int):
+        """A calibration measurement at the planned pose ``T_rig_sample_plan`` (the tracking-mode prediction)
+        with every frame's labelled detections recorded: ``(measurement, recorded frames)``, or None
+        where the sample could not be tracked."""
+        self._T_rig_sample_plan = T_rig_sample_plan
+        self._recording = []
+        try:
+            m = self.measure(frames)
+        except TrackingError:
+            return None
+        finally:
+            recorded, self._recording = self._recording, None
+        return m, recorded
 
     def _refinement_views(self, g, T_base_rig_cad, T_flange_sample_cad, q_centre) -> list:
         """Extra calibration poses for the rig refinement: the sample turned as a measurement turns it.
@@ -737,15 +747,10 @@ class Scene:
                 self._move_in_steps(T_base_rig_cad @ Tj @ invert(T_flange_sample_cad), q_centre)
             except FineposeError:
                 continue
-            self._T_rig_sample_plan = Tj
-            self._recording = []
-            try:
-                m = self.measure(int(c["frames"]))
-            except TrackingError:
+            got = self._measure_recording(Tj, int(c["frames"]))
+            if got is None:
                 continue
-            finally:
-                frames, self._recording = self._recording, None
-            out.append(_marker_view(m.T_rig_sample, frames))
+            out.append(_marker_view(got[0].T_rig_sample, got[1]))
         self._step_joints(q_centre)  # back to the centre's configuration within the joint-step bound
         return out
 
