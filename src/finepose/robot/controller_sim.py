@@ -482,7 +482,10 @@ class ControllerSimulator:
             self._log(channel="state", event="connect")
 
     def _serve_motion(self, conn: socket.socket) -> None:
-        conn.settimeout(0.2)
+        try:
+            conn.settimeout(0.2)
+        except OSError:  # closed before this thread ran (a newer client, or stop())
+            return
         while self._running:
             try:
                 msg = read_message(conn)
