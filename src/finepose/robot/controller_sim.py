@@ -448,14 +448,18 @@ class ControllerSimulator:
                     self._state_client = None
                     self._halt(now, "state link closed")
 
-    def _accept_motion(self) -> None:
-        srv = self._servers[0]
+    def _connections(self, srv: socket.socket):
+        """Each client connecting to ``srv`` while the simulator runs (Nagle off), one at a time."""
         while self._running:
             try:
                 conn, _ = srv.accept()
             except (socket.timeout, OSError):
                 continue
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            yield conn
+
+    def _accept_motion(self) -> None:
+        for conn in self._connections(self._servers[0]):
             with self._cv:
                 old, self._motion_client = self._motion_client, conn
             if old is not None:
@@ -465,13 +469,7 @@ class ControllerSimulator:
             t.start()
 
     def _accept_state(self) -> None:
-        srv = self._servers[1]
-        while self._running:
-            try:
-                conn, _ = srv.accept()
-            except (socket.timeout, OSError):
-                continue
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        for conn in self._connections(self._servers[1]):
             with self._cv:
                 old, self._state_client = self._state_client, conn
                 self._state_ready_at = time.monotonic() + self.stream_delay_s
