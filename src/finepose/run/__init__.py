@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import platform
 import sys
+from contextlib import contextmanager
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -110,6 +112,29 @@ def _release(world) -> None:
         hw.close()
 
 
+@contextmanager
+def _devices_of(journal: Journal):
+    """The block that opens a run's world and executes it (start and resume alike): on any error
+    the journal is closed before the error propagates (it stays consistent on disk), and the
+    world's devices are released in every case. Set ``.world`` on the yielded holder once opened."""
+    held = SimpleNamespace(world=None)
+    try:
+        yield held
+    except BaseException:
+        journal.close()
+        raise
+    finally:
+        _release(held.world)
+
+
+def _execute(journal, plan, world, instrument, config, **kw) -> RunOutcome:
+    """:func:`execute`, then drop the twin's saved state once the run has completed (nothing left to resume)."""
+    out = execute(journal, plan, world, instrument, config, **kw)
+    if out.state == "completed":
+        world.discard_state()
+    return out
+
+
 def start_run(plan, journal_path, *, scene_path=None, seed: int = 0, hook: str | None = None,
               config: RunConfig | None = None, twin_instrument: dict | None = None, calibration_overrides=None,
               stop=None, progress=None, argv=None, twin_state_path=None, hardware=None) -> tuple[RunOutcome, Journal]:
@@ -140,20 +165,12 @@ def start_run(plan, journal_path, *, scene_path=None, seed: int = 0, hook: str |
     inputs = {"plan": plan.raw, "world": world_desc, "instrument": instr_desc, "run_config": config.to_dict(),
               "software": _software()}
     journal = Journal.create(journal_path, inputs)
-    world = None
-    try:
-        world = _world(world_desc, journal_path, load_state=False, state_path=twin_state_path)
+    with _devices_of(journal) as held:
+        world = held.world = _world(world_desc, journal_path, load_state=False, state_path=twin_state_path)
         instrument = _instrument(instr_desc, world, journal_path)
         journal.world_time = world.now
         journal.init_points([(p.index, k, "pending", None) for k, p in enumerate(plan.points)])
-        out = execute(journal, plan, world, instrument, config, stop=stop, progress=progress, argv=argv)
-        if out.state == "completed":
-            world.discard_state()
-    except BaseException:
-        journal.close()
-        raise
-    finally:
-        _release(world)
+        out = _execute(journal, plan, world, instrument, config, stop=stop, progress=progress, argv=argv)
     return out, journal
 
 
@@ -175,26 +192,19 @@ def resume_run(journal_path, *, stop=None, progress=None, argv=None,
     if not Path(str(journal_path)).is_file():
         raise JournalError(f"journal {journal_path}: no such file")
     journal = Journal.open(journal_path)
-    world = None
-    try:
+    with _devices_of(journal) as held:
         if not journal.points():
             # killed before the points were recorded: nothing happened yet but the inputs
             plan = plan_from_dict(journal.input("plan"), where=f"journal {journal.path}: plan")
             journal.init_points([(p.index, k, "pending", None) for k, p in enumerate(plan.points)])
         plan, world, instrument, config = open_run(journal)
+        held.world = world
         if changes:
             old_cfg = config.to_dict()
             config = RunConfig.from_dict({**old_cfg, **changes})
             journal.set_input("run_config", config.to_dict())
             journal.event("settings_changed", commit=True,
                           changes={k: [old_cfg[k], v] for k, v in changes.items() if old_cfg[k] != v})
-        out = execute(journal, plan, world, instrument, config, resumed=True, stop=stop, progress=progress,
-                      argv=argv)
-        if out.state == "completed":
-            world.discard_state()
-    except BaseException:
-        journal.close()
-        raise
-    finally:
-        _release(world)
+        out = _execute(journal, plan, world, instrument, config, resumed=True, stop=stop, progress=progress,
+                       argv=argv)
     return out, journal
