@@ -108,6 +108,7 @@ __all__ = [
     "ServoConfig",
     "ServoResult",
     "StepRecord",
+    "approach_joints",
     "initial_command",
     "servo_to",
 ]
@@ -198,6 +199,7 @@ _SERVO_RANGES = (
     ("max_correction_pos", 0.0, 50e-3, True),
     ("max_correction_ang", 0.0, float(np.radians(20.0)), True),
     ("approach_joint", 0.0, float(np.radians(5.0)), False),
+    ("correction_approach_joint", 0.0, float(np.radians(5.0)), False),
     ("gain", 0.0, 1.0, True),
     ("goal_fraction", 0.0, 1.0, True),
     ("motion_sigma_pos", 0.0, 10e-3, False),
@@ -210,7 +212,7 @@ _SERVO_RANGES = (
     ("fit_ratio_limit", 1.0, 1e6, False),
     ("suspect_k", 0.0, 10.0, False),
 )
-_SERVO_OPTIONAL = ("approach_joint", "motion_slack_pos", "motion_slack_ang")
+_SERVO_OPTIONAL = ("approach_joint", "correction_approach_joint", "motion_slack_pos", "motion_slack_ang")
 #: ``(key, lo, hi)`` of every count.
 _SERVO_COUNTS = (
     ("restart_after", 1, 1000),
@@ -254,6 +256,15 @@ class ServoConfig:
         finepose: every move first goes to the target joints minus this angle on every joint
         (rad), then to the target, so each joint takes up its backlash from the same side at every
         step; ``None`` moves straight to the target (the paper).
+    correction_approach_joint : float or None
+        finepose, corrections only: the arm stands where this loop's previous move put it, every
+        joint approached from below, so a joint that moves further up keeps its backlash taken up
+        and goes straight; only a joint that must reverse first goes this angle (rad) below its
+        target. The approach is also what an arm that falls short of its commands (covers a
+        fraction λ of each move) leaves undone: λ(1 − λ) ≤ 1/4 of it, so a small one keeps a
+        lagging arm near the tolerance after a small correction. The default 0.01° is twice the
+        TX2-60L's backlash dead band (0.005°, docs/robot.md). ``None``: every joint goes
+        ``approach_joint`` below its target on corrections too.
     gain : float
         Fraction of the measured error corrected per step (1 = dead-beat).
     goal_fraction : float
@@ -312,6 +323,7 @@ class ServoConfig:
     frames: int = 1
     max_frames: int = 8
     approach_joint: float | None = float(np.radians(0.05))
+    correction_approach_joint: float | None = float(np.radians(0.01))
     gain: float = 1.0
     goal_fraction: float = 0.45
     settle_steps: int = 1
@@ -466,14 +478,32 @@ def _check_command(T_cmd, T_init, p_flange_target, cfg: ServoConfig) -> None:
         )
 
 
-def _move(robot, T_cmd, cfg: ServoConfig):
+def _move(robot, T_cmd, cfg: ServoConfig, *, correction: bool = False):
+    """Send ``T_cmd``: straight (``approach_joint`` None) or as the one-sided approach, two joint
+    moves. ``correction``: the arm stands where the previous one-sided move of this loop put it,
+    so only the joints that reverse approach from below, by ``correction_approach_joint``."""
     if cfg.approach_joint is None:
         return robot.move_pose(T_cmd)
-    q = np.asarray(robot.arm.inverse_nearest(T_cmd, robot.joints()), dtype=float)
+    q_now = np.asarray(robot.joints(), dtype=float)
+    q = np.asarray(robot.arm.inverse_nearest(T_cmd, q_now), dtype=float)
     if not np.all(np.isfinite(q)):
         raise UnreachableError("no inverse-kinematics branch reaches the corrected command within the joint limits")
-    robot.move_joints(q - cfg.approach_joint)
+    robot.move_joints(approach_joints(q_now, q, cfg, correction=correction))
     return robot.move_joints(q)
+
+
+def approach_joints(q_now, q, cfg: ServoConfig, *, correction: bool = False) -> np.ndarray:
+    """The one-sided approach's first sub-move ``(6,)`` rad towards the joints ``q`` from ``q_now``.
+
+    Every joint ``approach_joint`` below its target; on a correction (``correction``, the arm
+    approached ``q_now`` from below on every joint) a joint that moves up stays where it is and a
+    joint that must reverse goes ``correction_approach_joint`` below its target.
+    """
+    q = np.asarray(q, dtype=float)
+    if not correction or cfg.correction_approach_joint is None:
+        return q - cfg.approach_joint
+    q_now = np.asarray(q_now, dtype=float)
+    return np.where(q >= q_now, q_now, q - cfg.correction_approach_joint)
 
 
 def _observed_error(m: PoseMeasurement, T_cmd, T_base_rig, T_flange_sample, p_target):
@@ -647,8 +677,9 @@ def servo_to(
     history: list[_Obs] = []  # accepted measurements since the last re-anchoring
     reanchored = 0  # confirmed motion inconsistencies the loop re-anchored on
 
-    def send(T_new):
-        """Check and send a command; returns a ServoResult when the target must end, else None."""
+    def send(T_new, correction=False):
+        """Check and send a command (``correction``: from the pose of the previous move of this
+        target, see :func:`approach_joints`); returns a ServoResult when the target must end, else None."""
         nonlocal T_cmd, q, moves, t_still
         try:
             _check_command(T_new, T_init, p_flange_target, cfg)
@@ -656,7 +687,7 @@ def servo_to(
             return finish("unsafe_correction", str(exc))
         T_cmd = T_new
         try:
-            q = _move(robot, T_cmd, move_cfg())
+            q = _move(robot, T_cmd, move_cfg(), correction=correction)
         except KinematicsError as exc:
             stop_record(f"stop: unreachable: {exc}")
             return finish("unreachable", str(exc), device="robot", error=_describe(exc))
@@ -867,7 +898,7 @@ def servo_to(
             since_restart += 1
         record(decision + note)
         kind = next_kind
-        out = send(T_new)
+        out = send(T_new, correction=next_kind == "correction")
         if out is not None:
             return out
         steps += 1
