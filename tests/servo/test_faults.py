@@ -318,8 +318,8 @@ def test_every_injected_fault_in_the_twin_no_false_success(fault_run):
     assert learned["stale_frame"]["finepose"]["remeasurements"] >= 2
     assert all(v["statuses"] == {"robot_error": 2} for v in learned["robot_RuntimeError"].values())
     assert s["fresh_model"]["frozen_camera"]["finepose"]["statuses"] == {"stale_measurement": 2}
-    # a lagging arm spoils finepose's one-sided approach: the inconsistency is confirmed, the loop falls
-    # back to the paper's direct Eq. (3) correction and converges instead of giving up
+    # a lagging arm: finepose converges (its corrections approach only the joints that reverse, by
+    # 0.01 deg; a flagged and confirmed lag falls back to the paper's direct Eq. (3) correction)
     for sc in ("learned", "fresh_model"):
         assert s[sc]["robot_lag_50%"]["finepose"]["statuses"] == {"converged": 2}
     for fault in ("bump_0.3mm", "bump_1.5mm_0.5deg"):
@@ -475,3 +475,111 @@ def test_acceptance_keeps_the_measurements_own_margin(controller):
     res0 = servo_to(printed, printed.measure, desired(), T_base_rig=T_BASE_RIG, T_flange_sample=T_FLANGE_SAMPLE,
                     p_target_sample=P_T, config=ServoConfig.paper(confidence_k=0.0))
     assert res0.converged and res0.steps == 0
+
+
+# ---------------------------------------------------------------------------------------------- lag and the approach
+class JointArm:
+    """Joint space only: every move covers ``lag`` of the commanded change from where the arm really
+    is (1: a healthy arm) while the controller reports the commanded joints; remembers each joint's
+    last direction of motion (the side its backlash is taken up on)."""
+
+    def __init__(self, q, lag=1.0):
+        self.arm = preset("tx2-60l")
+        self._q = np.array(q, dtype=float)
+        self.actual = self._q.copy()
+        self.lag = lag
+        self.side = np.ones(6)  # the previous one-sided move came up on every joint
+        self.sent = []
+
+    def joints(self):
+        return self._q.copy()
+
+    def move_joints(self, q):
+        q = np.asarray(q, dtype=float)
+        self.sent.append(q.copy())
+        d = self.lag * (q - self.actual)
+        self.side = np.where(d != 0, np.sign(d), self.side)
+        self.actual = self.actual + d
+        self._q = q.copy()
+        return q.copy()
+
+
+Q0 = np.radians([10.0, 20.0, 95.0, 5.0, 40.0, -15.0])
+DQ = np.radians([0.002, -0.003, 0.001, -0.0015, 0.0, 0.004])  # a small correction, mixed signs
+
+
+def _correct(arm_robot, cfg):
+    from finepose.servo.loop import _move
+
+    T1 = arm_robot.arm.forward(Q0 + DQ)
+    return _move(arm_robot, T1, cfg, correction=True)
+
+
+def test_a_correction_approaches_only_the_joints_that_reverse():
+    cfg = ServoConfig()
+    robot = JointArm(Q0)
+    q = _correct(robot, cfg)
+    assert np.allclose(q, Q0 + DQ, atol=1e-10)  # the IK branch nearest the arm
+    up = DQ >= 0
+    first = robot.sent[0]
+    assert np.allclose(first[up], Q0[up], atol=1e-10)  # joints moving up go straight
+    assert np.allclose(first[~up], (Q0 + DQ - cfg.correction_approach_joint)[~up], atol=1e-10)
+    # a healthy arm ends where it was sent with every joint's backlash taken up from below
+    assert np.allclose(robot.actual, Q0 + DQ, atol=1e-10) and np.all(robot.side == 1)
+    # the initial move (no correction) and the previous behaviour: every joint approach_joint below
+    from finepose.servo.loop import approach_joints
+
+    assert np.allclose(approach_joints(Q0, Q0 + DQ, cfg), Q0 + DQ - cfg.approach_joint)
+    old = replace(cfg, correction_approach_joint=None)
+    assert np.allclose(approach_joints(Q0, Q0 + DQ, old, correction=True), Q0 + DQ - cfg.approach_joint)
+
+
+@pytest.mark.parametrize("lag", [0.5, 0.3, 0.8])
+def test_what_a_lagging_arm_leaves_undone_after_a_correction_closed_form(lag):
+    """Two sub-moves from q0 via p to q1 with a covered fraction λ leave q1 − x = (1−λ)(dq − λ(p − q0)):
+    (1−λ) dq on a joint that goes straight, (1−λ)((1−λ) dq + λ b) on one that reverses (approach b),
+    so never more than (1−λ)|dq| + b/4 — against (1−λ)((1−λ) dq + λ a) on every joint with the
+    previous approach a = 0.05°, 5 times larger."""
+    cfg = ServoConfig()
+    a, b = cfg.approach_joint, cfg.correction_approach_joint
+    robot = JointArm(Q0, lag)
+    _correct(robot, cfg)
+    left = Q0 + DQ - robot.actual
+    up = DQ >= 0
+    expected = np.where(up, (1 - lag) * DQ, (1 - lag) * ((1 - lag) * DQ + lag * b))
+    assert np.allclose(left, expected, atol=1e-12)
+    assert np.all(np.abs(left) <= (1 - lag) * np.abs(DQ) + b / 4 + 1e-12)
+    old = JointArm(Q0, lag)
+    _correct(old, replace(cfg, correction_approach_joint=None))
+    assert np.allclose(Q0 + DQ - old.actual, (1 - lag) * ((1 - lag) * DQ + lag * a), atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def lag_snapshot():
+    from finepose.experiments.faults import fault_snapshot
+
+    return fault_snapshot(0)
+
+
+def test_under_lag_an_optional_correction_costs_one_move_as_without_a_fault(lag_snapshot):
+    """Seed 0, two-camera, targets 2 and 3 of the fault experiment: the learned model's initial move
+    lands inside the tolerance but outside finepose's 45 % goal, so finepose makes an optional
+    correction, and the arm lags 50 % on it. With the full 0.05° approach on every joint the lag
+    left a quarter of it undone (≈ 130 µm), which cost a second correction; approaching only the
+    joints that reverse, by 0.01°, the correction lands inside the tolerance."""
+    from finepose.experiments.faults import fault_targets, fault_trial
+
+    scene, model = lag_snapshot
+    for ti in (2, 3):
+        off = fault_targets(5)[ti]
+        kw = dict(fault_seed=[0, 0, 8, ti])
+        paper = fault_trial(scene, model, "paper", "robot_lag_50%", off, **kw)
+        fine = fault_trial(scene, model, "finepose", "robot_lag_50%", off, **kw)
+        before = fault_trial(scene, model, "finepose", "robot_lag_50%", off,
+                             config=ServoConfig(correction_approach_joint=None), **kw)
+        none = fault_trial(scene, model, "finepose", "none", off, **kw)
+        assert none["steps"] == 1  # the optional correction, made without a fault too
+        assert before["steps"] == 2 and before["remeasurements"] >= 1  # spoiled, flagged, fallen back
+        assert fine["status"] == "converged" and fine["steps"] == 1 and not fine["false_converged"]
+        assert fine["steps"] == none["steps"] and fine["error_um"] <= 50.0
+        assert paper["status"] == "converged" and paper["steps"] <= 1

@@ -28,7 +28,7 @@ from ..metrics.iso9283 import seed000_cube_points
 from ..servo import ServoConfig, initial_command, servo_to
 from ..servo.error_model import LocalErrorModel
 
-__all__ = ["FAULT_CLASSES", "run_fault_experiment", "summarize"]
+__all__ = ["FAULT_CLASSES", "fault_snapshot", "fault_targets", "fault_trial", "run_fault_experiment", "summarize"]
 
 #: Fault classes of the experiment: name -> options of :meth:`Scene.inject_fault` (None: no fault).
 #: ``after_measurements`` 0: the fault acts from the target's initial move on (the bump happens
@@ -116,12 +116,31 @@ def _config(controller: str) -> ServoConfig:
     return ServoConfig.paper() if controller == "paper" else ServoConfig()
 
 
-def _trial(base_scene, base_model, controller: str, fault: str, offset, *, scenario: str, fault_seed,
-           checks: bool = True) -> dict:
+def fault_snapshot(seed: int, rig: str = "two-camera"):
+    """The world every trial of ``seed`` starts from: ``(scene, model)``, the twin calibrated (arm and
+    gauge volume) and the finepose model after learning the arm over the 10 mm cube (no faults)."""
+    from ..sim.scene import Scene
+
+    scene = Scene(rig=rig, seed=seed)
+    scene.calibrate()
+    scene.calibrate_gauge_volume()
+    model = LocalErrorModel()
+    for off in seed000_cube_points(np.zeros(3), 10e-3):  # warm-up: the model learns the arm
+        servo_to(scene.robot, scene.measure, scene.desired_from_gauge(off), T_base_rig=scene.T_base_rig_est,
+                 T_flange_sample=scene.T_flange_sample_est, p_target_sample=scene.p_target_sample,
+                 config=ServoConfig(), error_model=model)
+    return scene, model
+
+
+def fault_trial(base_scene, base_model, controller: str, fault: str, offset, *, scenario: str = "learned",
+                fault_seed=0, checks: bool = True, config: ServoConfig | None = None) -> dict:
+    """One trial: a copy of the snapshot ``(base_scene, base_model)``, ``fault`` switched on, ``controller``
+    servoing to ``offset`` (m, from the gauge volume); ``config`` replaces the controller's default
+    :class:`ServoConfig`. Returns the trial's record (see :func:`run_fault_experiment`)."""
     scene = copy.deepcopy(base_scene)
     learned = scenario == "learned"
     model = None if controller != "finepose" else (copy.deepcopy(base_model) if learned else LocalErrorModel())
-    cfg = _config(controller)
+    cfg = _config(controller) if config is None else config
     measure = scene.measure
     if not checks:  # the loop as it was before issue 18: no stamps, no motion test, no change detection
         cfg = replace(cfg, motion_check=False, fit_check=False)
@@ -186,30 +205,21 @@ def run_fault_experiment(*, seeds=(0, 1), rig: str = "two-camera", targets: int 
 
     Returns ``{"trials": [...], "summary": {fault: {controller: {...}}}, ...}`` (see :func:`summarize`).
     """
-    from ..sim.scene import Scene
-
     names = list(FAULT_CLASSES) if faults is None else list(faults)
     for n in names:
         if n not in FAULT_CLASSES:
             from ..errors import InputError
 
             raise InputError(f"Unknown fault class {n!r}. Choose from: " + ", ".join(repr(k) for k in FAULT_CLASSES))
-    offsets = seed000_cube_points(np.zeros(3), 20e-3)[:targets]
+    offsets = fault_targets(targets)
     trials = []
     for seed in seeds:
-        scene = Scene(rig=rig, seed=seed)
-        scene.calibrate()
-        scene.calibrate_gauge_volume()
-        model = LocalErrorModel()
-        for off in seed000_cube_points(np.zeros(3), 10e-3):  # warm-up: the model learns the arm
-            servo_to(scene.robot, scene.measure, scene.desired_from_gauge(off), T_base_rig=scene.T_base_rig_est,
-                     T_flange_sample=scene.T_flange_sample_est, p_target_sample=scene.p_target_sample,
-                     config=ServoConfig(), error_model=model)
+        scene, model = fault_snapshot(seed, rig)
         for si, scenario in enumerate(scenarios):
             for fi, fault in enumerate(names):
                 for ti, off in enumerate(offsets):
                     for c in _CONTROLLERS:
-                        r = _trial(scene, model, c, fault, off, scenario=scenario,
+                        r = fault_trial(scene, model, c, fault, off, scenario=scenario,
                                    fault_seed=[seed, si, fi, ti], checks=checks)
                         r["seed"], r["target"] = int(seed), int(ti)
                         trials.append(r)
@@ -218,6 +228,12 @@ def run_fault_experiment(*, seeds=(0, 1), rig: str = "two-camera", targets: int 
     return {"rig": rig, "seeds": [int(s) for s in seeds], "targets": int(targets), "scenarios": list(scenarios),
             "checks": bool(checks),
             "trials": trials, "summary": summarize(trials)}
+
+
+def fault_targets(targets: int = 5) -> np.ndarray:
+    """The experiment's targets ``(targets, 3)`` m: the first points of the 20 mm cube (seed 000 Fig. 7
+    order) around the gauge volume."""
+    return seed000_cube_points(np.zeros(3), 20e-3)[:targets]
 
 
 def summarize(trials) -> dict:
