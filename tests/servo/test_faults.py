@@ -522,7 +522,7 @@ def test_a_correction_approaches_only_the_joints_that_reverse():
     assert np.allclose(q, Q0 + DQ, atol=1e-10)  # the IK branch nearest the arm
     up = DQ >= 0
     first = robot.sent[0]
-    assert np.allclose(first[up], Q0[up], atol=1e-10)  # joints moving up go straight
+    assert np.allclose(first[up], (Q0 + DQ)[up], atol=1e-10)  # joints moving up go straight to their target
     assert np.allclose(first[~up], (Q0 + DQ - cfg.correction_approach_joint)[~up], atol=1e-10)
     # a healthy arm ends where it was sent with every joint's backlash taken up from below
     assert np.allclose(robot.actual, Q0 + DQ, atol=1e-10) and np.all(robot.side == 1)
@@ -537,18 +537,20 @@ def test_a_correction_approaches_only_the_joints_that_reverse():
 @pytest.mark.parametrize("lag", [0.5, 0.3, 0.8])
 def test_what_a_lagging_arm_leaves_undone_after_a_correction_closed_form(lag):
     """Two sub-moves from q0 via p to q1 with a covered fraction λ leave q1 − x = (1−λ)(dq − λ(p − q0)):
-    (1−λ) dq on a joint that goes straight, (1−λ)((1−λ) dq + λ b) on one that reverses (approach b),
-    so never more than (1−λ)|dq| + b/4 — against (1−λ)((1−λ) dq + λ a) on every joint with the
-    previous approach a = 0.05°, 5 times larger."""
+    (1−λ)² dq on a joint that goes straight (p = q1), (1−λ)((1−λ) dq + λ b) on one that reverses
+    (p = q1 − b), so never more than (1−λ)²|dq| + b/4 — against (1−λ)((1−λ) dq + λ a) on every joint
+    with the previous approach a = 0.05°, 5 times larger."""
     cfg = ServoConfig()
     a, b = cfg.approach_joint, cfg.correction_approach_joint
     robot = JointArm(Q0, lag)
     _correct(robot, cfg)
     left = Q0 + DQ - robot.actual
     up = DQ >= 0
-    expected = np.where(up, (1 - lag) * DQ, (1 - lag) * ((1 - lag) * DQ + lag * b))
+    expected = np.where(up, (1 - lag) ** 2 * DQ, (1 - lag) * ((1 - lag) * DQ + lag * b))
     assert np.allclose(left, expected, atol=1e-12)
-    assert np.all(np.abs(left) <= (1 - lag) * np.abs(DQ) + b / 4 + 1e-12)
+    assert np.all(np.abs(left) <= (1 - lag) ** 2 * np.abs(DQ) + b / 4 + 1e-12)
+    # every joint of the sub-move within the approach angle of the target (never further than before)
+    assert np.all(np.abs(robot.sent[0] - (Q0 + DQ)) <= b + 1e-12)
     old = JointArm(Q0, lag)
     _correct(old, replace(cfg, correction_approach_joint=None))
     assert np.allclose(Q0 + DQ - old.actual, (1 - lag) * ((1 - lag) * DQ + lag * a), atol=1e-12)

@@ -259,10 +259,10 @@ class ServoConfig:
     correction_approach_joint : float or None
         finepose, corrections only: the arm stands where this loop's previous move put it, every
         joint approached from below, so a joint that moves further up keeps its backlash taken up
-        and goes straight; only a joint that must reverse first goes this angle (rad) below its
-        target. The approach is also what an arm that falls short of its commands (covers a
-        fraction λ of each move) leaves undone: λ(1 − λ) ≤ 1/4 of it, so a small one keeps a
-        lagging arm near the tolerance after a small correction. The default 0.01° is twice the
+        and goes straight to its target; only a joint that must reverse first goes this angle (rad)
+        below its target. The approach is also what an arm that falls short of its commands (covers
+        a fraction λ of each move) leaves undone: λ(1 − λ) ≤ 1/4 of it, so a small one keeps a
+        lagging arm near the tolerance after a small correction (:func:`approach_joints`). The default 0.01° is twice the
         TX2-60L's backlash dead band (0.005°, docs/robot.md). ``None``: every joint goes
         ``approach_joint`` below its target on corrections too.
     gain : float
@@ -495,15 +495,18 @@ def _move(robot, T_cmd, cfg: ServoConfig, *, correction: bool = False):
 def approach_joints(q_now, q, cfg: ServoConfig, *, correction: bool = False) -> np.ndarray:
     """The one-sided approach's first sub-move ``(6,)`` rad towards the joints ``q`` from ``q_now``.
 
-    Every joint ``approach_joint`` below its target; on a correction (``correction``, the arm
-    approached ``q_now`` from below on every joint) a joint that moves up stays where it is and a
-    joint that must reverse goes ``correction_approach_joint`` below its target.
+    Every joint ``approach_joint`` below its target; on a correction (``correction``: the arm
+    approached ``q_now`` from below on every joint) a joint that moves up goes to its target at once
+    (its backlash stays taken up, and the second sub-move does not move it) and a joint that must
+    reverse goes ``correction_approach_joint`` below its target. Every joint of the sub-move stays
+    within the approach angle of the target, so the sub-move is never further from the target
+    than the full approach.
     """
     q = np.asarray(q, dtype=float)
     if not correction or cfg.correction_approach_joint is None:
         return q - cfg.approach_joint
     q_now = np.asarray(q_now, dtype=float)
-    return np.where(q >= q_now, q_now, q - cfg.correction_approach_joint)
+    return np.where(q >= q_now, q, q - cfg.correction_approach_joint)
 
 
 def _observed_error(m: PoseMeasurement, T_cmd, T_base_rig, T_flange_sample, p_target):
