@@ -23,7 +23,8 @@ def _numeric_fields(cls):
             if isinstance(getattr(inst, f.name), (int, float)) and not isinstance(getattr(inst, f.name), bool)]
 
 
-SERVO_KEYS = _numeric_fields(ServoConfig) + ["approach_joint", "motion_slack_pos", "motion_slack_ang"]
+SERVO_OPTIONAL = ("approach_joint", "correction_approach_joint", "motion_slack_pos", "motion_slack_ang")
+SERVO_KEYS = _numeric_fields(ServoConfig) + list(SERVO_OPTIONAL)
 DETECTOR_KEYS = _numeric_fields(DetectorConfig) + ["max_refine_diameter_px"]
 
 
@@ -34,7 +35,7 @@ def test_field_lists_complete():
 
 @pytest.mark.parametrize("key", sorted(set(SERVO_KEYS)))
 def test_servo_config_numbers(key):
-    optional = key in ("approach_joint", "motion_slack_pos", "motion_slack_ang")
+    optional = key in SERVO_OPTIONAL
     for bad in BAD:
         if bad is None and optional:
             continue
