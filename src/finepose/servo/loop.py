@@ -28,7 +28,10 @@ Two controllers share this loop:
       depends on ``T_base_rig`` only through its rotation;
     * every move ends with the same short approach (all joints from slightly below their
       target angles), so each joint's backlash is taken up from the same side at every step
-      and the correction does not change it;
+      and the correction does not change it; a correction moves the joints that go up straight
+      to their targets and only those that reverse from slightly below (:func:`approach_joints`),
+      so an arm that falls short of its commands is left short by little more than the
+      correction itself;
     * a target is accepted only when the error *plus k standard deviations* of the
       measurement is inside the tolerance (position and angle) — for the first
       ``settle_steps`` corrections inside ``goal_fraction`` of it, aiming at the middle of
