@@ -532,6 +532,15 @@ def test_a_correction_approaches_only_the_joints_that_reverse():
     assert np.allclose(approach_joints(Q0, Q0 + DQ, cfg), Q0 + DQ - cfg.approach_joint)
     old = replace(cfg, correction_approach_joint=None)
     assert np.allclose(approach_joints(Q0, Q0 + DQ, old, correction=True), Q0 + DQ - cfg.approach_joint)
+    # approach_target inverts it (what finepose run journals as the move after the approach)
+    from finepose.servo.loop import approach_target
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        q1 = Q0 + rng.normal(0, 1e-3, 6)
+        for c, correction in ((cfg, True), (cfg, False), (old, True)):
+            p = approach_joints(Q0, q1, c, correction=correction)
+            assert np.allclose(approach_target(Q0, p, c, correction=correction), q1, atol=1e-12, rtol=0)
 
 
 @pytest.mark.parametrize("lag", [0.5, 0.3, 0.8])

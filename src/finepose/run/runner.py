@@ -36,6 +36,7 @@ import numpy as np
 from ..errors import FineposeError, InputError, JournalError, SafetyError, TrackingError
 from ..geometry import apply, chordal_mean, invert, rotation_angle_between, skew, transform_from
 from ..servo import ServoConfig, initial_command, servo_to
+from ..servo.loop import approach_target
 from ..servo.error_model import LocalErrorModel
 from ..utils import choose
 from .journal import Journal
@@ -169,9 +170,11 @@ class JournaledRobot:
     def __init__(self, robot, journal: Journal, *, stop: threading.Event | None = None, on_moved=None):
         self._robot, self._journal, self._stop, self._on_moved = robot, journal, stop, on_moved
         self.context = {"point": None, "attempt": None, "phase": "setup"}
-        # If set (rad): a joint move to q is expected to be followed by one to q + approach (the
-        # servo's backlash approach), and both are journaled in one commit before the first.
-        self.approach: float | None = None
+        # If set (the servo's ServoConfig): a joint move to q is expected to be followed by one to
+        # the target of the servo's backlash approach (finepose.servo.loop.approach_target; a
+        # correction's when ``correcting``), and both are journaled in one commit before the first.
+        self.approach: ServoConfig | None = None
+        self.correcting = False
         self._queued: list = []  # (command id, joints) journaled as a sequence, not yet sent
         # A journal failure or a stop request raised inside a move: the servo loop turns any
         # exception of a move into a status, so the run re-raises it from here (see fatal()).
@@ -245,7 +248,7 @@ class JournaledRobot:
             self._cancel_queued()
             seq = [q]
             if self.approach is not None and q.shape == (6,) and np.all(np.isfinite(q)):
-                seq.append(q + self.approach)
+                seq.append(approach_target(self._robot.joints(), q, self.approach, correction=self.correcting))
             ids = self._journal.commands_sent("move_joints", [{"joints_deg": np.degrees(x)} for x in seq],
                                               **self.context)
             cid = ids[0]
@@ -658,10 +661,12 @@ class _Run:
             t_split["motion"] += t1 - t0
             # servo into the gauge volume
             self.phase("servo", idx, attempt)
-            self.robot.approach = scfg.approach_joint
+            self.robot.approach = scfg if scfg.approach_joint is not None else None
+            self.robot.correcting = False
             self.robot.fatal = None
 
             def on_step(rec):
+                self.robot.correcting = rec.decision.startswith("correct")  # the next move is a correction
                 # every step and its decision, queued for the commit of the move it decides (or of
                 # the next physical action): on disk before anything acts on it
                 d = _record(rec)

@@ -112,6 +112,7 @@ __all__ = [
     "ServoResult",
     "StepRecord",
     "approach_joints",
+    "approach_target",
     "initial_command",
     "servo_to",
 ]
@@ -510,6 +511,18 @@ def approach_joints(q_now, q, cfg: ServoConfig, *, correction: bool = False) -> 
         return q - cfg.approach_joint
     q_now = np.asarray(q_now, dtype=float)
     return np.where(q >= q_now, q, q - cfg.correction_approach_joint)
+
+
+def approach_target(q_now, q_approach, cfg: ServoConfig, *, correction: bool = False) -> np.ndarray:
+    """The inverse of :func:`approach_joints`: the target joints ``(6,)`` rad of the move whose
+    approach sub-move from ``q_now`` is ``q_approach`` (a joint at or above ``q_now`` went straight
+    to its target; one below it is ``correction_approach_joint`` short of it). What a caller that
+    journals moves before they are sent (``finepose run``) expects the next command to be."""
+    q_approach = np.asarray(q_approach, dtype=float)
+    if not correction or cfg.correction_approach_joint is None:
+        return q_approach + cfg.approach_joint
+    q_now = np.asarray(q_now, dtype=float)
+    return np.where(q_approach >= q_now, q_approach, q_approach + cfg.correction_approach_joint)
 
 
 def _observed_error(m: PoseMeasurement, T_cmd, T_base_rig, T_flange_sample, p_target):
