@@ -7,9 +7,11 @@ acceptance checks.
 
     python benchmarks/servo_faults.py [--seeds 3] [--first-seed 0] [--targets 5] [--rig two-camera|six-camera] [--json FILE]
                                       [--scenarios learned fresh_model] [--faults ...] [--unchecked]
-                                      [--markdown]
+                                      [--markdown] [--lag-fractions 0.3 0.8 ...]
 
-``--markdown`` also prints the per-scenario tables of docs/servo.md ("The fault experiment").
+``--markdown`` also prints the per-scenario tables of docs/servo.md ("The fault experiment");
+``--lag-fractions`` adds a ``robot_lag_N%`` class per covered fraction (from the first correction
+on, like ``robot_lag_50%``) to the classes run.
 """
 
 from __future__ import annotations
@@ -55,10 +57,20 @@ def main() -> None:
                     help="run the loop without the issue-18 checks (stamps, motion test, change detection)")
     ap.add_argument("--json", default=None, help="write every trial to this file")
     ap.add_argument("--markdown", action="store_true", help="also print the tables of docs/servo.md")
+    ap.add_argument("--lag-fractions", nargs="*", type=float, default=(),
+                    help="also run a robot_lag class per covered fraction (0 < f < 1)")
     args = ap.parse_args()
+    faults = list(FAULT_CLASSES) if args.faults is None else list(args.faults)
+    for f in args.lag_fractions:
+        if not 0.0 < f < 1.0:
+            ap.error(f"--lag-fractions: {f} is not a fraction between 0 and 1")
+        name = f"robot_lag_{f * 100:g}%"
+        FAULT_CLASSES.setdefault(name, {"kind": "robot_lag", "lag_fraction": f, "after_measurements": 1})
+        if name not in faults:
+            faults.append(name)
     t0 = time.perf_counter()
     seeds = range(args.first_seed, args.first_seed + args.seeds)
-    out = run_fault_experiment(seeds=seeds, rig=args.rig, targets=args.targets, faults=args.faults,
+    out = run_fault_experiment(seeds=seeds, rig=args.rig, targets=args.targets, faults=faults,
                                scenarios=tuple(args.scenarios or SCENARIOS), checks=not args.unchecked)
     print(("UNCHECKED loop (no stamps, no motion test, no change detection); " if args.unchecked else "")
           + f"{args.rig}: seeds {seeds[0]}-{seeds[-1]}, {args.targets} targets of the 20 mm cube, "
