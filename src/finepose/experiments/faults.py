@@ -220,7 +220,7 @@ def run_fault_experiment(*, seeds=(0, 1), rig: str = "two-camera", targets: int 
                 for ti, off in enumerate(offsets):
                     for c in _CONTROLLERS:
                         r = fault_trial(scene, model, c, fault, off, scenario=scenario,
-                                   fault_seed=[seed, si, fi, ti], checks=checks)
+                                        fault_seed=[seed, si, fi, ti], checks=checks)
                         r["seed"], r["target"] = int(seed), int(ti)
                         trials.append(r)
                         if progress:

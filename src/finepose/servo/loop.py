@@ -266,9 +266,9 @@ class ServoConfig:
         and goes straight to its target; only a joint that must reverse first goes this angle (rad)
         below its target. The approach is also what an arm that falls short of its commands (covers
         a fraction λ of each move) leaves undone: λ(1 − λ) ≤ 1/4 of it, so a small one keeps a
-        lagging arm near the tolerance after a small correction (:func:`approach_joints`). The default 0.01° is twice the
-        TX2-60L's backlash dead band (0.005°, docs/robot.md). ``None``: every joint goes
-        ``approach_joint`` below its target on corrections too.
+        lagging arm near the tolerance after a small correction (:func:`approach_joints`). The
+        default 0.01° is twice the TX2-60L's backlash dead band (0.005°, docs/robot.md). ``None``:
+        every joint goes ``approach_joint`` below its target on corrections too.
     gain : float
         Fraction of the measured error corrected per step (1 = dead-beat).
     goal_fraction : float
@@ -503,8 +503,8 @@ def approach_joints(q_now, q, cfg: ServoConfig, *, correction: bool = False) -> 
     approached ``q_now`` from below on every joint) a joint that moves up goes to its target at once
     (its backlash stays taken up, and the second sub-move does not move it) and a joint that must
     reverse goes ``correction_approach_joint`` below its target. Every joint of the sub-move stays
-    within the approach angle of the target, so the sub-move is never further from the target
-    than the full approach.
+    within ``correction_approach_joint`` of the target (not at a corner of the joint box between
+    ``q_now`` and ``q``, which a large correction can put far from both).
     """
     q = np.asarray(q, dtype=float)
     if not correction or cfg.correction_approach_joint is None:
