@@ -124,15 +124,28 @@ class _Decomposition:
     """Wraps one scene's tracker and measurement to split each target's true error by source."""
 
     def __init__(self, scene):
+        self.scene, self.records, self._frames, self._by_id = scene, [], [], {}
+        self._measure, self._target_uncertainty, self._set_rig_est = (
+            scene.measure, scene.target_uncertainty, scene._set_rig_est)
+        self._wrap()
+        scene.measure, scene.target_uncertainty, scene._set_rig_est = self.measure, self.budget, self.set_rig_est
+
+    def set_rig_est(self, rig, covariance=None):
+        """The scene's tracker is replaced by the rig refinement (new rig, refined markers): wrap the new one."""
+        self._set_rig_est(rig, covariance)
+        self._wrap()
+
+    def _wrap(self):
+        """Second trackers on the true rig, with the same weights as the servo's tracker: with the true
+        markers ("exact") and with the servo's markers (the scan, or the refinement's markers after it)."""
         from finepose.tracking import Tracker
 
-        self.scene, self.records, self._frames, self._by_id = scene, [], [], {}
-        kw = dict(normals=scene.normals_sample, tolerance=scene.tolerance, reference_sigma_m=scene.tracker.reference_sigma_m)
-        self._exact = Tracker(scene.rig_true, scene.P_sample_true, **kw)  # true rig, true markers
-        self._scanned = Tracker(scene.rig_true, scene.P_sample_ref, **kw)  # true rig, scanned markers
-        self._tracker_measure, self._measure, self._target_uncertainty = (
-            scene.tracker.measure, scene.measure, scene.target_uncertainty)
-        scene.tracker.measure, scene.measure, scene.target_uncertainty = self.tracker_measure, self.measure, self.budget
+        s = self.scene
+        kw = dict(normals=s.normals_sample, tolerance=s.tolerance, reference_sigma_m=s.tracker.reference_sigma_m)
+        self._exact = Tracker(s.rig_true, s.P_sample_true, **kw)  # true rig, true markers
+        self._scanned = Tracker(s.rig_true, s.P_sample_ref, **kw)  # true rig, the servo's markers
+        self._tracker_measure = s.tracker.measure
+        s.tracker.measure = self.tracker_measure
 
     def tracker_measure(self, det):
         m = self._tracker_measure(det)
@@ -178,25 +191,47 @@ class _Decomposition:
                  "reference_scan_ang": (t["scanned_ang"] - t["exact_ang"]) - Rt @ (g["scanned_ang"] - g["exact_ang"]),
                  "calibration_ang": (t["measured_ang"] - t["scanned_ang"]) - Rt @ (g["measured_ang"] - g["scanned_ang"]),
                  "arm_ang": rotvec_from_matrix(s.true_T_rig_sample()[:3, :3] @ t["R_true"].T)}
+            # the rig and the markers are estimated together by the refinement: their sum against the
+            # joint share (calibration, markers and the cross term)
+            d["systematic"] = d["calibration"] + d["reference_scan"]
+            d["systematic_ang"] = d["calibration_ang"] + d["reference_scan_ang"]
             from finepose.servo.uncertainty import _point_jacobian
 
             # what the budget's systematic share is made of, for the resampling of model_coverage()
             Pd = _point_jacobian(m.T_rig_sample, s.p_target_sample) @ m.calibration_jacobian - \
                 _point_jacobian(s.gauge_measurement.T_rig_sample, s.p_target_sample) @ s.gauge_measurement.calibration_jacobian
             Ad = m.calibration_jacobian[:3] - Rt @ s.gauge_measurement.calibration_jacobian[:3]
+            gm = s.gauge_measurement
+            Pr = _point_jacobian(m.T_rig_sample, s.p_target_sample) @ m.reference_jacobian - \
+                _point_jacobian(gm.T_rig_sample, s.p_target_sample) @ gm.reference_jacobian
+            Ar = m.reference_jacobian[:3] - Rt @ gm.reference_jacobian[:3]
             self.records.append({"errors": d, "parts": U.parts, "seed": s.seed, "Pd": Pd, "Ad": Ad,
+                                 "Pr": Pr, "Ar": Ar, "joint_covariance": _joint_covariance(s),
                                  "calibration_covariance": s.rig_covariance.covariance,
                                  "position_covariance": U.position_covariance,
                                  "angle_covariance": U.angle_covariance})
         return U
 
 
+def _joint_covariance(scene) -> np.ndarray:
+    """Covariance of the stacked (camera parameters, reference markers) errors the budget uses."""
+    S = scene.rig_covariance.covariance
+    n3 = scene.P_sample_ref.size
+    SP = scene.reference_covariance if scene.reference_covariance is not None else \
+        scene.tracker.reference_sigma_m**2 * np.eye(n3)
+    X = scene.calibration_reference_covariance if scene.calibration_reference_covariance is not None else \
+        np.zeros((S.shape[0], n3))
+    return np.block([[S, X], [X.T, SP]])
+
+
 _SOURCES = (  # (split key, budget parts that predict it)
     ("random", ("tracker_random", "gauge_measurement_random")),
     ("calibration", ("tracker_systematic",)),
     ("reference_scan", ("reference_scan",)),
+    ("systematic", ("tracker_systematic", "reference_scan", "calibration_reference")),
     ("arm", ("arm_after_acceptance",)),
 )
+_SYSTEMATIC = ("tracker_systematic", "reference_scan", "calibration_reference")
 
 
 def decomposition_table(records, kind: str = "position") -> list:
@@ -228,21 +263,24 @@ def decomposition_table(records, kind: str = "position") -> list:
 def model_coverage(records, n_seeds: int, *, worlds: int = 2000, rng=0, kind: str = "position") -> np.ndarray:
     """Coverage of U95 that a budget which is *exactly right* would show on these targets.
 
-    Resamples the twin's worlds: per seed one calibration error ``δθ ~ N(0, Σ_θ)`` shared by all
-    its targets (``(J_t D_t - J_g D_g) δθ`` at each), plus each target's other sources drawn
-    independently from their shares of the budget; a target is inside if that error is within
-    its U95. Returns the coverage over ``n_seeds`` randomly chosen seeds, one per world (worlds,).
+    Resamples the twin's worlds: per seed one error of the rig calibration and the reference
+    markers ``(δθ, δP) ~ N(0, Σ)`` (their joint covariance, with the refinement's cross term) shared
+    by all its targets (``(J_t D_t - J_g D_g) δθ + (J_t G_t - J_g G_g) δP`` at each), plus each
+    target's random sources drawn independently from their shares of the budget; a target is
+    inside if that error is within its U95. Returns the coverage over ``n_seeds`` randomly chosen
+    seeds, one per world (worlds,).
     """
     g = np.random.default_rng(rng)
     seeds = sorted({r["seed"] for r in records})
     by_seed = {s: [r for r in records if r["seed"] == s] for s in seeds}
     prep = {}
     for s, rs in by_seed.items():
-        S = rs[0]["calibration_covariance"]
+        S = rs[0]["joint_covariance"]
         w, V = np.linalg.eigh(S)
         L = V * np.sqrt(np.clip(w, 0.0, None))
-        Pd = np.array([r["Pd" if kind == "position" else "Ad"] for r in rs])  # (k, 3, n)
-        sysC = np.array([r["parts"][f"{kind}/tracker_systematic"] for r in rs])
+        pos = kind == "position"
+        Pd = np.array([np.hstack([r["Pd" if pos else "Ad"], r["Pr" if pos else "Ar"]]) for r in rs])  # (k, 3, n)
+        sysC = np.array([sum(r["parts"].get(f"{kind}/{k}", np.zeros((3, 3))) for k in _SYSTEMATIC) for r in rs])
         rest = np.array([r[f"{kind}_covariance"] for r in rs]) - sysC
         Lr = np.linalg.cholesky(rest + 1e-30 * np.eye(3))
         U = np.array([u95_radius(r[f"{kind}_covariance"]) for r in rs])

@@ -687,7 +687,11 @@ class MarkerRigRefinement:
     cameras' covariance in the :mod:`finepose.camera.uncertainty` layout (23 per camera),
     ``(JᵀJ)⁻¹`` scaled by the a-posteriori variance factor ``sigma0²`` (at least 1); ``P_sample``
     the adjusted marker positions (sample frame; the scan when they were held) and
-    ``points_covariance`` (3N, 3N) theirs (None when held).
+    ``points_covariance`` (3N, 3N) theirs (None when held); ``camera_points_covariance``
+    (23 C, 3N) the cross-covariance of the cameras and the markers, estimated jointly (None when
+    held). The camera blocks are in the bundle's datum (the ``reference`` camera's extrinsics held):
+    :meth:`finepose.camera.uncertainty.RigCovariance.from_marker_refinement` moves them to the
+    refined rig's frame.
     """
 
     rig: CameraRig
@@ -701,6 +705,8 @@ class MarkerRigRefinement:
     free: tuple
     P_sample: np.ndarray | None = None
     points_covariance: np.ndarray | None = None
+    camera_points_covariance: np.ndarray | None = None
+    reference: int = 0
 
 
 def _align_datum(rig_from: CameraRig, rig_to: CameraRig) -> np.ndarray:
@@ -903,9 +909,12 @@ def refine_rig_with_markers(rig: CameraRig, views, P_sample, *, normals=None, di
     out_rig = CameraRig([Camera(cam.name, cam.intrinsics, cam.T_cam_rig @ Di, cam.optics) for cam in refined],
                         name=rig.name)
     T_views = np.stack([D @ transform_from(Rv[k], tv[k]) for k in range(V)])
-    cam_cov = _marker_bundle_camera_cov(out_rig, fidx, reference, cov[: ni + no, : ni + no])
+    L = _marker_bundle_camera_map(out_rig, fidx, reference)
+    cam_cov = L @ cov[: ni + no, : ni + no] @ L.T
+    cross = L @ cov[: ni + no, ni + no + nv:] if npnt else None
     return MarkerRigRefinement(out_rig, T_views, float(np.sqrt(cost0 / (m + npnt))), float(np.sqrt(cost / (m + npnt))),
-                               m // 2, V, sigma0, cam_cov, tuple(free), Pm, cov[ni + no + nv:, ni + no + nv:] if npnt else None)
+                               m // 2, V, sigma0, cam_cov, tuple(free), Pm, cov[ni + no + nv:, ni + no + nv:] if npnt else None,
+                               cross, int(reference))
 
 
 def skew_batch(v) -> np.ndarray:
@@ -924,16 +933,17 @@ def _intr_plus(intr: Intrinsics, fidx, d) -> Intrinsics:
     return intr.with_params(p)
 
 
-def _marker_bundle_camera_cov(rig: CameraRig, fidx, reference: int, cov_cams: np.ndarray) -> np.ndarray:
-    """The camera block of :func:`refine_rig_with_markers` in the 23-parameter layout of
-    :mod:`finepose.camera.uncertainty` (intrinsics at their ``INTRINSIC_NAMES`` index, then the
-    camera-side orientation and the centre), correlations kept."""
+def _marker_bundle_camera_map(rig: CameraRig, fidx, reference: int) -> np.ndarray:
+    """``L`` (23 C, q C + 6 (C - 1)): the camera parameters of :func:`refine_rig_with_markers` to the
+    23-parameter layout of :mod:`finepose.camera.uncertainty` (intrinsics at their
+    ``INTRINSIC_NAMES`` index, then the camera-side orientation and the centre); a covariance maps
+    as ``L Σ Lᵀ``, a cross-covariance with other parameters as ``L Σ_x``."""
     from .uncertainty import N_CAMERA_PARAMS
 
     C = len(rig)
     q = len(fidx)
     others = [c for c in range(C) if c != reference]
-    L = np.zeros((N_CAMERA_PARAMS * C, cov_cams.shape[0]))
+    L = np.zeros((N_CAMERA_PARAMS * C, q * C + 6 * len(others)))
     for c in range(C):
         b = N_CAMERA_PARAMS * c
         for j, k in enumerate(fidx):
@@ -945,4 +955,4 @@ def _marker_bundle_camera_cov(rig: CameraRig, fidx, reference: int, cov_cams: np
         L[b + 17 : b + 20, o : o + 3] = np.eye(3)
         L[b + 20 : b + 23, o : o + 3] = -R.T @ skew(t)
         L[b + 20 : b + 23, o + 3 : o + 6] = -R.T
-    return L @ cov_cams @ L.T
+    return L

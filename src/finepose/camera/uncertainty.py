@@ -18,7 +18,12 @@ The covariance comes from
   draws, boresight compensation included, so the correlations between principal point and
   orientation that a bundle adjustment leaves are kept;
 * :meth:`RigCovariance.from_rig_calibration`: the bundle adjustment's covariance
-  (:func:`finepose.camera.calibrate_rig`, ``σ̂² (JᵀJ)⁻¹``, its camera block with every correlation).
+  (:func:`finepose.camera.calibrate_rig`, ``σ̂² (JᵀJ)⁻¹``, its camera block with every correlation);
+* :meth:`RigCovariance.from_marker_refinement`: the posterior of the refinement with the sample's
+  own markers (:func:`finepose.camera.calibrate.refine_rig_with_markers`), moved from the bundle's
+  datum (one camera held) to the refined rig's frame (:func:`datum_projection`), plus the frame's
+  own uncertainty, which the bundle cannot see; :func:`marker_cross_covariance` is its
+  cross-covariance with the refined marker positions (estimated jointly with the cameras).
 """
 
 from __future__ import annotations
@@ -32,7 +37,8 @@ from ..geometry import matrix_from_rotvec, rotvec_from_matrix, skew, transform_f
 from ..utils import as_rng
 from .rig import Camera, CameraRig
 
-__all__ = ["N_CAMERA_PARAMS", "PARAM_NAMES", "RigCovariance", "apply_camera_deltas", "camera_deltas"]
+__all__ = ["N_CAMERA_PARAMS", "PARAM_NAMES", "RigCovariance", "apply_camera_deltas", "camera_deltas",
+           "datum_projection", "marker_cross_covariance"]
 
 N_CAMERA_PARAMS = 23
 _INTR = ("fx", "fy", "cx", "cy", "skew", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4")
@@ -169,6 +175,74 @@ class RigCovariance:
         if S is None:
             raise InputError("from_rig_calibration: the calibration carries no camera_covariance (rerun calibrate_rig)")
         return cls(tuple(calibration.rig.names), S, "bundle adjustment")
+
+    @classmethod
+    def from_marker_refinement(cls, refinement, *, prior: "RigCovariance | None" = None) -> "RigCovariance":
+        """The posterior of the rig refinement with the sample's markers, in the refined rig's frame.
+
+        ``refinement`` is a :class:`finepose.camera.calibrate.MarkerRigRefinement`. Its camera
+        covariance is the bundle's ``σ̂² (JᵀJ)⁻¹`` with the ``reference`` camera's extrinsics held (the
+        bundle's datum); the refined rig's frame is instead put where the cameras fit the starting
+        rig best (the refinement's datum alignment). To first order the refined cameras' error in
+        the true frame is ``M δ_b + (I − M) ε₀`` (:func:`datum_projection` ``M``): the bundle's error
+        with its rigid part removed, plus the rigid part of the starting calibration's error ``ε₀``,
+        which no view constrains (every view's pose is free). ``prior`` is the starting rig's
+        covariance (``ε₀``, e.g. :meth:`from_calibration_error`); without it the frame is taken as
+        exact (the rig frame's rotation then is missing from the budget).
+        """
+        S_b = getattr(refinement, "camera_covariance", None)
+        if S_b is None:
+            raise InputError("from_marker_refinement: the refinement carries no camera_covariance")
+        rig = refinement.rig
+        M = datum_projection(rig)
+        S = M @ np.asarray(S_b, dtype=np.float64) @ M.T
+        if prior is not None:
+            if not isinstance(prior, RigCovariance):
+                raise InputError(f"prior: expected a RigCovariance, got {type(prior).__name__}")
+            K = np.eye(M.shape[0]) - M
+            S = S + K @ prior.for_rig(rig).covariance @ K.T
+        return cls(tuple(rig.names), S, "marker refinement (bundle posterior)")
+
+
+def datum_projection(rig: CameraRig, *, step: float = 1e-6) -> np.ndarray:
+    """``M`` (23 C, 23 C): a change of the camera parameters with its rigid part removed.
+
+    The rigid part is what the marker refinement's datum alignment takes out
+    (:func:`finepose.camera.calibrate._align_datum`: Kabsch on the cameras' centres and points 1 m
+    along their axes): ``M δ`` is the change ``δ`` followed by the rigid motion of the rig frame
+    that moves the changed cameras back onto ``rig`` best. ``M`` is idempotent, ``I − M`` the
+    projection onto rigid motions of the whole rig. Taken by central differences of ``step``
+    (rad, m) in the extrinsics; intrinsics do not move the datum (their columns are the identity).
+    """
+    from .calibrate import _align_datum
+
+    if not isinstance(rig, CameraRig):
+        raise InputError(f"rig: expected a CameraRig, got {type(rig).__name__}")
+    n, C = N_CAMERA_PARAMS, len(rig)
+    M = np.eye(n * C)
+
+    def realigned(delta):
+        moved = apply_camera_deltas(rig, delta)
+        Di = np.linalg.inv(_align_datum(moved, rig))
+        back = CameraRig([Camera(c.name, c.intrinsics, c.T_cam_rig @ Di, c.optics) for c in moved], name=rig.name)
+        return camera_deltas(rig, back).reshape(-1)
+
+    for c in range(C):
+        for k in range(17, n):
+            d = np.zeros((C, n))
+            d[c, k] = step
+            M[:, n * c + k] = (realigned(d) - realigned(-d)) / (2.0 * step)
+    return M
+
+
+def marker_cross_covariance(refinement) -> np.ndarray | None:
+    """``Cov(θ, P)`` (23 C, 3 N) of the refined cameras (in the refined rig's frame, as
+    :meth:`RigCovariance.from_marker_refinement`) and the refined marker positions (sample frame);
+    None when the refinement held the markers at their scan."""
+    X = getattr(refinement, "camera_points_covariance", None)
+    if X is None:
+        return None
+    return datum_projection(refinement.rig) @ np.asarray(X, dtype=np.float64)
 
 
 def _bundle_to_camera_params(rig: CameraRig, q: int, reference: int, cov_cams: np.ndarray) -> np.ndarray:

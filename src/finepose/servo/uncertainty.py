@@ -158,7 +158,9 @@ class TargetUncertainty:
         }
         for k, S in self.parts.items():
             kind, src = k.split("/", 1)
-            s = float(np.sqrt(max(np.trace(S), 0.0)))
+            tr = float(np.trace(S))
+            # a cross-covariance share (calibration_reference) may be negative: signed root
+            s = float(np.sign(tr) * np.sqrt(abs(tr))) if src == "calibration_reference" else float(np.sqrt(max(tr, 0.0)))
             if kind == "position":
                 out["budget_sigma_um"][src] = s * 1e6
             else:
@@ -192,6 +194,8 @@ def target_budget(
     reference_sigma_m: float = 0.0,
     gauge_p_target_sample=None,
     gauge_T_des=None,
+    reference_covariance=None,
+    calibration_reference_covariance=None,
 ) -> TargetUncertainty:
     """Covariance of the achieved error at a target defined against the gauge volume.
 
@@ -244,6 +248,14 @@ def target_budget(
         The gauge-volume pose the targets are defined from (``T_rig_sample`` at the gauge volume
         as calibrated); only its rotation is used, for ``R_turn``. Default: ``gauge_T_meas``
         (equal to first order: they differ by the arm's error at the gauge pose).
+    reference_covariance : (3 N, 3 N) float, optional
+        Full covariance of the reference markers' positions (sample frame), e.g. the rig
+        refinement's posterior of the markers it adjusted; replaces ``reference_sigma_m²·I``.
+    calibration_reference_covariance : (n, 3 N) float, optional
+        Cross-covariance of the camera parameters and the reference markers where both were
+        estimated jointly (the rig refinement); its share of the error is in ``parts`` under
+        ``"<kind>/calibration_reference"`` (may have negative eigenvalues: the two errors partly
+        compensate each other in the difference against the gauge volume).
 
     Returns
     -------
@@ -280,14 +292,28 @@ def target_budget(
         Ad = Dt[:3] - Rturn @ Dg[:3]
         parts["position/tracker_systematic"] = Pd @ St @ Pd.T
         parts["angle/tracker_systematic"] = Ad @ St @ Ad.T
-    if reference_jacobian is not None and reference_sigma_m > 0:
+    if reference_jacobian is not None and (reference_sigma_m > 0 or reference_covariance is not None):
         Gt = np.asarray(reference_jacobian, dtype=float)
         Gg = np.zeros_like(Gt) if gauge_reference_jacobian is None else np.asarray(gauge_reference_jacobian, float)
-        Pd = Jt @ Gt - Jg @ Gg
-        Ad = Gt[:3] - Rturn @ Gg[:3]
-        s2 = float(reference_sigma_m) ** 2
-        parts["position/reference_scan"] = s2 * Pd @ Pd.T
-        parts["angle/reference_scan"] = s2 * Ad @ Ad.T
+        Pr = Jt @ Gt - Jg @ Gg
+        Ar = Gt[:3] - Rturn @ Gg[:3]
+        if reference_covariance is None:
+            SP = float(reference_sigma_m) ** 2 * np.eye(Gt.shape[1])
+        else:
+            SP = np.asarray(reference_covariance, dtype=float)
+            if SP.shape != (Gt.shape[1], Gt.shape[1]):
+                raise ShapeError(f"reference_covariance: expected ({Gt.shape[1]}, {Gt.shape[1]}), got {SP.shape}")
+        parts["position/reference_scan"] = Pr @ SP @ Pr.T
+        parts["angle/reference_scan"] = Ar @ SP @ Ar.T
+        if (calibration_reference_covariance is not None and systematic_jacobian is not None
+                and calibration_covariance is not None):
+            X = np.asarray(calibration_reference_covariance, dtype=float)
+            if X.shape != (Dt.shape[1], Gt.shape[1]):
+                raise ShapeError(f"calibration_reference_covariance: expected ({Dt.shape[1]}, {Gt.shape[1]}), "
+                                 f"got {X.shape}")
+            Pc, Ac = (Jt @ Dt - Jg @ Dg) @ X @ Pr.T, (Dt[:3] - Rturn @ Dg[:3]) @ X @ Ar.T
+            parts["position/calibration_reference"] = Pc + Pc.T
+            parts["angle/calibration_reference"] = Ac + Ac.T
     parts["position/gauge_alignment"] = float(gauge_alignment_sigma_m) ** 2 * np.eye(3)
     parts["position/arm_after_acceptance"] = float(arm_sigma_m) ** 2 * np.eye(3)
     parts["angle/arm_after_acceptance"] = float(arm_sigma_rad) ** 2 * np.eye(3)

@@ -429,17 +429,24 @@ class Scene:
         self.gauge_measurement = None  # the tracker's PoseMeasurement at the gauge-volume calibration
         self.gauge_alignment_sigma_m = 0.0
 
-    def _set_rig_est(self, rig) -> None:
+    def _set_rig_est(self, rig, covariance=None) -> None:
         """Use ``rig`` as the servo side's calibrated rig: the tracker and its calibration covariance.
 
-        The covariance stays the a-priori calibration error's (docs/tracking.md), linearised about
-        ``rig``: after the refinement with the sample's markers it overstates the rig's uncertainty
-        (conservative)."""
+        ``covariance`` (a :class:`~finepose.camera.uncertainty.RigCovariance`): the rig's
+        uncertainty; default the a-priori calibration error's (docs/tracking.md), linearised about
+        ``rig``. :meth:`refine_rig` passes the refinement's posterior. The marker positions'
+        covariance and their cross-covariance with the cameras (``reference_covariance``,
+        ``calibration_reference_covariance``) are set by :meth:`refine_rig`, None otherwise (the
+        scan's σ per axis, ``reference_sigma_m``, independent between markers)."""
         from ..camera.uncertainty import RigCovariance
         from ..tracking import Tracker
 
         self.rig_est = rig
-        self.rig_covariance = RigCovariance.from_calibration_error(rig, self.calibration_error)
+        self.rig_covariance = covariance if covariance is not None else \
+            RigCovariance.from_calibration_error(rig, self.calibration_error)
+        if covariance is None:
+            self.reference_covariance = None
+            self.calibration_reference_covariance = None
         self.tracker = Tracker(rig, self.P_sample_ref, normals=self.normals_sample,
                                tolerance=self.tolerance, reference_sigma_m=self.reference_sigma_m,
                                calibration_covariance=self.rig_covariance)
@@ -797,10 +804,19 @@ class Scene:
                                           points_sigma_m=self.reference_sigma_m)
         except CalibrationFailed:
             return np.stack([v.T_rig_sample for v in views])
+        from ..camera.uncertainty import RigCovariance, marker_cross_covariance
+
+        # the rig's uncertainty is now the bundle's posterior (moved to the refined rig's frame, plus
+        # the frame's own rotation from the starting calibration, which no view constrains); the
+        # markers were estimated with the cameras: their covariance and the cross-covariance with the
+        # cameras go into the budget of differences against the gauge volume (target_uncertainty)
+        prior = self.rig_covariance
         self.rig_refinement = ref
         self.P_sample_ref = ref.P_sample
         self.reference_sigma_m = float(np.sqrt(np.mean(np.diag(ref.points_covariance))))
-        self._set_rig_est(ref.rig)
+        self.reference_covariance = ref.points_covariance
+        self.calibration_reference_covariance = marker_cross_covariance(ref)
+        self._set_rig_est(ref.rig, RigCovariance.from_marker_refinement(ref, prior=prior))
         return ref.T_rig_sample
 
     def tracker_state(self) -> dict:
@@ -900,6 +916,8 @@ class Scene:
             reference_jacobian=m.reference_jacobian,
             gauge_reference_jacobian=None if g is None else g.reference_jacobian,
             reference_sigma_m=self.tracker.reference_sigma_m,
+            reference_covariance=self.reference_covariance,
+            calibration_reference_covariance=self.calibration_reference_covariance,
             gauge_T_des=self.T_rig_sample_gauge,
         )
 
