@@ -205,8 +205,13 @@ class _Decomposition:
             Pr = _point_jacobian(m.T_rig_sample, s.p_target_sample) @ m.reference_jacobian - \
                 _point_jacobian(gm.T_rig_sample, s.p_target_sample) @ gm.reference_jacobian
             Ar = m.reference_jacobian[:3] - Rt @ gm.reference_jacobian[:3]
+            # the gauge-volume measurement's image noise is one draw shared by every target of the seed
+            Gp = _point_jacobian(gm.T_rig_sample, s.p_target_sample)
+            Ga = Rt @ np.hstack([np.eye(3), np.zeros((3, 3))])
+            Cg = gm.covariance_image if gm.covariance_image is not None else gm.covariance
             self.records.append({"errors": d, "parts": U.parts, "seed": s.seed, "Pd": Pd, "Ad": Ad,
                                  "Pr": Pr, "Ar": Ar, "joint_covariance": _joint_covariance(s),
+                                 "Gp": Gp, "Ga": Ga, "gauge_covariance": Cg,
                                  "calibration_covariance": s.rig_covariance.covariance,
                                  "position_covariance": U.position_covariance,
                                  "angle_covariance": U.angle_covariance})
@@ -265,8 +270,9 @@ def model_coverage(records, n_seeds: int, *, worlds: int = 2000, rng=0, kind: st
 
     Resamples the twin's worlds: per seed one error of the rig calibration and the reference
     markers ``(δθ, δP) ~ N(0, Σ)`` (their joint covariance, with the refinement's cross term) shared
-    by all its targets (``(J_t D_t - J_g D_g) δθ + (J_t G_t - J_g G_g) δP`` at each), plus each
-    target's random sources drawn independently from their shares of the budget; a target is
+    by all its targets (``(J_t D_t - J_g D_g) δθ + (J_t G_t - J_g G_g) δP`` at each) and one image-noise
+    error of the gauge-volume measurement (``J_g m_g``, ``R_turn m_g`` for the angle), plus each
+    target's own random sources drawn independently from their shares of the budget; a target is
     inside if that error is within its U95. Returns the coverage over ``n_seeds`` randomly chosen
     seeds, one per world (worlds,).
     """
@@ -280,18 +286,24 @@ def model_coverage(records, n_seeds: int, *, worlds: int = 2000, rng=0, kind: st
         L = V * np.sqrt(np.clip(w, 0.0, None))
         pos = kind == "position"
         Pd = np.array([np.hstack([r["Pd" if pos else "Ad"], r["Pr" if pos else "Ar"]]) for r in rs])  # (k, 3, n)
-        sysC = np.array([sum(r["parts"].get(f"{kind}/{k}", np.zeros((3, 3))) for k in _SYSTEMATIC) for r in rs])
+        shared = _SYSTEMATIC + ("gauge_measurement_random",)
+        sysC = np.array([sum(r["parts"].get(f"{kind}/{k}", np.zeros((3, 3))) for k in shared) for r in rs])
         rest = np.array([r[f"{kind}_covariance"] for r in rs]) - sysC
         Lr = np.linalg.cholesky(rest + 1e-30 * np.eye(3))
         U = np.array([u95_radius(r[f"{kind}_covariance"]) for r in rs])
-        prep[s] = (L, Pd, Lr, U)
+        Cg = rs[0]["gauge_covariance"]
+        wg, Vg = np.linalg.eigh(Cg)
+        Lg = Vg * np.sqrt(np.clip(wg, 0.0, None))
+        Gm = np.array([r["Gp" if pos else "Ga"] for r in rs])  # (k, 3, 6)
+        prep[s] = (L, Pd, Lr, U, Lg, Gm)
     out = np.zeros(worlds)
     for i in range(worlds):
         inside = []
         for s in g.choice(seeds, size=n_seeds, replace=len(seeds) < n_seeds):
-            L, Pd, Lr, U = prep[s]
+            L, Pd, Lr, U, Lg, Gm = prep[s]
             dth = L @ g.normal(size=L.shape[1])
-            x = Pd @ dth + np.einsum("kij,kj->ki", Lr, g.normal(size=(len(U), 3)))
+            mg = Lg @ g.normal(size=6)
+            x = Pd @ dth + Gm @ mg + np.einsum("kij,kj->ki", Lr, g.normal(size=(len(U), 3)))
             inside.append(np.linalg.norm(x, axis=1) <= U)
         out[i] = np.mean(np.concatenate(inside))
     return out
@@ -307,6 +319,7 @@ def main(argv=None) -> int:
     ap.add_argument("--full-demo", action="store_true", help="cube: run run_demo itself (with the ISO 9283 cycles)")
     ap.add_argument("--decompose", action="store_true", help="split every true error by source (twin's truth)")
     ap.add_argument("--json", help="also write the per-seed statistics to this file")
+    ap.add_argument("--records", help="with --decompose: also write the per-target split (pickle) to this file")
     args = ap.parse_args(argv)
     by_ctrl: dict = {}
     per_seed, split = [], []
@@ -341,6 +354,12 @@ def main(argv=None) -> int:
               + " ".join(f"{v:5.2f}" for v in s["position_z_rms"]) + "     "
               + " ".join(f"{v:5.2f}" for v in s["angle_z_rms"]))
     print("in U95: true error vector within U95 of the reported estimate (goal 93-97 %); bound: |true error| <= bound95.")
+    if args.records and split:
+        import pickle
+
+        from finepose.utils import atomic_write
+
+        atomic_write(args.records, pickle.dumps(split))
     rows = (decomposition_table(split) + decomposition_table(split, "angle")) if split else []
     if rows:
         for kind, unit in (("position", "um"), ("angle", "urad")):
