@@ -137,3 +137,46 @@ def test_target_budget_of_a_turned_target_against_monte_carlo_of_calibrations():
     assert 1.8 < mean_d2(X, Cp) < 4.2
     assert 1.8 < mean_d2(A, Ca) < 4.2
     assert mean_d2(A, Ca_unturned) > 8.0
+
+
+def test_target_budget_with_jointly_estimated_rig_and_markers_against_monte_carlo():
+    """The refinement's joint posterior of cameras θ and markers P: the budget's shares
+    (rig, markers, cross term) add up to the spread of m_t − m_g drawn from the joint Gaussian
+    through the tracker's Jacobians; a diagonal marker covariance equals ``reference_sigma_m``."""
+    rng = np.random.default_rng(21)
+    T = transform_from_rotvec([0.0, 0.3, 0.0], [0.02, 0.02, 0.3])
+    Tg = transform_from_rotvec([0.1, 0.3, 0.0], [0.0, 0.0, 0.3])
+    p = np.array([0.01, 0.0, 0.005])
+    n, n3 = 10, 9
+    Dt, Dg = rng.normal(size=(6, n)) * 1e-6, rng.normal(size=(6, n)) * 1e-6
+    Gt, Gg = rng.normal(size=(6, n3)) * 0.3, rng.normal(size=(6, n3)) * 0.3
+    A = rng.normal(size=(n + n3, n + n3))
+    S = A @ A.T / (n + n3)
+    sc = np.concatenate([np.ones(n), np.full(n3, 3e-6)])  # cameras in their own units, markers in m
+    S = S * np.outer(sc, sc)  # correlated by construction; both shares of the error of similar size
+    kw = dict(random_cov=np.zeros((6, 6)), systematic_jacobian=Dt, gauge_T_meas=Tg, gauge_systematic_jacobian=Dg,
+              reference_jacobian=Gt, gauge_reference_jacobian=Gg, gauge_T_des=Tg)
+    b = target_budget(T, T, p, calibration_covariance=S[:n, :n], reference_covariance=S[n:, n:],
+                      calibration_reference_covariance=S[:n, n:], **kw)
+    from finepose.servo.uncertainty import _point_jacobian
+
+    Jt, Jg = _point_jacobian(T, p), _point_jacobian(Tg, p)
+    x = rng.multivariate_normal(np.zeros(n + n3), S, 40000)
+    mt = x[:, :n] @ Dt.T + x[:, n:] @ Gt.T
+    mg = x[:, :n] @ Dg.T + x[:, n:] @ Gg.T
+    Rturn = T[:3, :3] @ Tg[:3, :3].T
+    E = mt @ Jt.T - mg @ Jg.T
+    Ea = mt[:, :3] - mg[:, :3] @ Rturn.T
+    for cov_mc, cov in ((np.cov(E.T), b.position_covariance), (np.cov(Ea.T), b.angle_covariance)):
+        np.testing.assert_allclose(cov_mc, cov, rtol=0.05, atol=0.05 * np.abs(cov).max())
+    cross = b.parts["position/calibration_reference"]
+    assert np.abs(cross).max() > 0.05 * np.abs(b.position_covariance).max()  # the cross term matters here
+    d = b.to_dict()
+    assert d["budget_sigma_um"]["calibration_reference"] == pytest.approx(
+        np.sign(np.trace(cross)) * np.sqrt(abs(np.trace(cross))) * 1e6)
+    # a diagonal marker covariance and no cross term: the same as reference_sigma_m
+    b1 = target_budget(T, T, p, calibration_covariance=S[:n, :n], reference_covariance=4e-12 * np.eye(n3), **kw)
+    b2 = target_budget(T, T, p, calibration_covariance=S[:n, :n], reference_sigma_m=2e-6, **kw)
+    np.testing.assert_allclose(b1.position_covariance, b2.position_covariance, rtol=1e-12)
+    with pytest.raises(ShapeError, match="reference_covariance"):
+        target_budget(T, T, p, calibration_covariance=S[:n, :n], reference_covariance=np.eye(3), **kw)
