@@ -8,7 +8,7 @@ import pytest
 from finepose.camera import CameraRig
 from finepose.camera.calibrate import MarkerView, refine_rig_with_markers
 from finepose.camera.simulate import CalibrationError, DetectionNoise, perturb_rig, simulate_detections
-from finepose.camera.uncertainty import RigCovariance, apply_camera_deltas, datum_projection, marker_cross_covariance
+from finepose.camera.uncertainty import RigCovariance, camera_deltas, datum_projection, marker_cross_covariance
 from finepose.geometry import apply, matrix_from_rotvec, rotvec_from_matrix, transform_from
 from finepose.servo.uncertainty import target_budget
 from finepose.sim.layouts import plate_layout
@@ -52,8 +52,6 @@ def test_datum_projection_removes_exactly_the_rigid_motions_of_the_rig():
     w, t = np.array([3e-5, -2e-5, 1e-5]), np.array([2e-5, 1e-5, -3e-5])
     moved = CameraRig([type(c)(c.name, c.intrinsics, c.T_cam_rig @ np.linalg.inv(transform_from(matrix_from_rotvec(w), t)),
                                c.optics) for c in rig], name=rig.name)
-    from finepose.camera.uncertainty import camera_deltas
-
     d = camera_deltas(rig, moved).reshape(-1)
     assert np.abs(M @ d).max() < 1e-3 * np.abs(d).max()
     # intrinsics and a change of one camera against the others are kept
@@ -61,7 +59,9 @@ def test_datum_projection_removes_exactly_the_rigid_motions_of_the_rig():
     d[0, 0], d[2, 17], d[3, 21] = 1.5, 4e-5, 3e-5
     kept = (M @ d.reshape(-1)).reshape(len(rig), 23)
     assert kept[0, 0] == pytest.approx(1.5)
-    assert apply_camera_deltas(rig, kept) is not None
+    # one camera turned against the others: what remains of it is not rigid (M keeps it, up to the
+    # share of the whole rig's rigid motion that Kabsch attributes to it)
+    assert kept[2, 17] == pytest.approx(4e-5 * (1 - 1 / len(rig)), rel=0.35)
 
 
 def _monte_carlo(draws):
