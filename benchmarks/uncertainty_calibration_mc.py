@@ -111,7 +111,6 @@ def _targets(sc):
 
 
 def _refined(args) -> int:
-
     g = np.random.default_rng([args.seed, 78])
     exact = DetectionNoise(noise=False, spurious_per_image=0.0, perspective_bias=False)
     names = None
