@@ -1,6 +1,6 @@
 """CCC marker detection on rendered 20 MP frames: finepose.markers against cv2.SimpleBlobDetector.
 
-Run ``python benchmarks/detection.py [--quick] [--seed N] [--timing]``. Every scene is a rendered
+Run ``python benchmarks/detection.py [--quick] [--seed N] [--timing] [--baseline SRC]``. Every scene is a rendered
 5472×3648 frame (seed-000 camera of ``two_camera_rig``: 50 mm lens, 2.4 µm pixels,
 f/5.6, mild barrel distortion) with 20 markers of one apparent size on a textured
 metal background with ~25 specular highlights, EMVA 1288 sensor noise at the
@@ -9,15 +9,31 @@ nominal IMX183-class parameters. Markers are flat (facing the camera) or tilted
 circle, seed 000's 40 mm cube). Errors are against the exact projected centre.
 
 Both detectors run in this process on one core (``cv2.setNumThreads(1)``).
+
+``--baseline SRC`` (with ``--timing``): also time the detector of another source tree (e.g. a checkout
+of main: ``--baseline /path/to/main/src``), imported in this process under another name, in turns with
+this tree's, and print the ratio; on a loaded machine only a same-process ratio means anything.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import importlib
+import importlib.util
+import os
+import sys
 import time
 
-import cv2
-import numpy as np
+if "--baseline" in sys.argv and "NUMBA_CACHE_DIR" not in os.environ:
+    # numba caches a kernel with the name of the module that compiled it: the baseline, imported under another
+    # name than its own tree's, keeps its compiled kernels apart (set before numba is imported)
+    import tempfile
+
+    os.environ["NUMBA_CACHE_DIR"] = os.path.join(tempfile.gettempdir(), "finepose-baseline-numba")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
 
 from finepose.camera import two_camera_rig, unproject
 from finepose.geometry import matrix_from_rotvec
@@ -92,6 +108,57 @@ def rms(e):
     return float(np.sqrt(np.mean(np.sum(e**2, axis=1)) / 2)) if len(e) else float("nan")
 
 
+def load_baseline(src: str):
+    """``markers.detect`` and ``camera.Intrinsics`` of the finepose package under ``src`` (a ``src`` directory),
+    imported as ``finepose_baseline`` (its relative imports stay inside it)."""
+    pkg = os.path.join(src, "finepose")
+    if not os.path.isfile(os.path.join(pkg, "__init__.py")):
+        raise SystemExit(f"--baseline: no finepose package under {src!r} (give the tree's src directory)")
+    spec = importlib.util.spec_from_file_location("finepose_baseline", os.path.join(pkg, "__init__.py"),
+                                                  submodule_search_locations=[pkg])
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["finepose_baseline"] = mod
+    spec.loader.exec_module(mod)
+    return importlib.import_module("finepose_baseline.markers.detect"), importlib.import_module("finepose_baseline.camera").Intrinsics
+
+
+def timing_vs_baseline(cam, rng, src: str, rounds: int = 15) -> int:
+    """Minimum over ``rounds`` calls of this tree's detector and the baseline's, in turns on the same frame
+    (45°, defocused, predicted normals; full frame: ``rounds // 5`` calls), and their ratio."""
+    base, base_intr = load_baseline(src)
+    intr = cam.intrinsics
+    intr_b = base_intr(**{f.name: getattr(intr, f.name) for f in dataclasses.fields(intr)})
+    warm = render_frame(cam, *scene(cam, 20, 45, 0.0, np.random.default_rng(123), n=2), rng=np.random.default_rng(124))
+    base.detect_markers(warm.image, intrinsics=intr_b)
+    base.track_markers(warm.image, warm.truth.uv, diameter_px=warm.truth.diameter_px, intrinsics=intr_b)
+    print(f"# minimum wall-clock time per call, ms (one core; 20 markers, 45 deg, 40 mm defocus, predicted normals);")
+    print(f"# this tree against the baseline {src}, in turns: tracking {rounds} rounds, full frame {max(1, rounds // 5)}")
+    print(f"{'size':>5} | {'track':>7} {'base':>7} {'ratio':>6} {'med':>6} {'base':>6} | {'full':>7} {'base':>7} {'ratio':>6}")
+    for size in SIZES_PX:
+        P, nrm, D = scene(cam, size, 45, 0.04 if size > 10 else 0.0, rng)
+        fr = render_frame(cam, P, nrm, D, rng=rng)
+        pred = fr.truth.uv + rng.normal(0, 2.0, fr.truth.uv.shape)
+        t = {k: [] for k in ("tn", "tb", "fn", "fb")}
+
+        def once(key, f):
+            t0 = time.perf_counter()
+            f()
+            t[key].append(1e3 * (time.perf_counter() - t0))
+
+        for r in range(rounds):
+            for key, mod, ii in (("tn", None, intr), ("tb", base, intr_b)):
+                m = mod or sys.modules[track_markers.__module__]
+                once(key, lambda: m.track_markers(fr.image, pred, search_px=8.0, diameter_px=fr.truth.diameter_px,
+                                                  intrinsics=ii, normals=nrm))
+            if r < max(1, rounds // 5):
+                once("fn", lambda: detect_markers(fr.image, intrinsics=intr))
+                once("fb", lambda: base.detect_markers(fr.image, intrinsics=intr_b))
+        tn, tb, fn, fb = (min(t[k]) for k in ("tn", "tb", "fn", "fb"))
+        print(f"{size:>5} | {tn:7.1f} {tb:7.1f} {tn / tb:6.2f} {np.median(t['tn']):6.1f} {np.median(t['tb']):6.1f} | "
+              f"{fn:7.1f} {fb:7.1f} {fn / fb:6.2f}")
+    return 0
+
+
 def timing(cam, rng) -> int:
     """Minimum over repeated calls (15 tracking, 3 full-frame) on one frame per size, 45°, defocused: the
     default detector; tracking on every pixel (``track_sampling_px=None``); the pre-intensity-fit default
@@ -148,6 +215,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timing", action="store_true",
                     help="only times: minimum of repeated calls per marker size (steadier on a shared machine)")
+    ap.add_argument("--baseline", metavar="SRC",
+                    help="with --timing: time the finepose under SRC (a src directory, e.g. main's) in turns, print the ratio")
+    ap.add_argument("--rounds", type=int, default=15, help="with --baseline: calls per detector and size (default 15)")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     rng = np.random.default_rng(args.seed)
@@ -157,6 +227,8 @@ def main(argv=None) -> int:
     warm = render_frame(cam, *scene(cam, 20, 45, 0.0, np.random.default_rng(123), n=2), rng=np.random.default_rng(124))
     detect_markers(warm.image, intrinsics=intr)
     track_markers(warm.image, warm.truth.uv, diameter_px=warm.truth.diameter_px, intrinsics=intr)
+    if args.timing and args.baseline:
+        return timing_vs_baseline(cam, rng, args.baseline, args.rounds)
     if args.timing:
         return timing(cam, rng)
     frames = 1 if args.quick else 3

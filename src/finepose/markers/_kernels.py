@@ -107,6 +107,114 @@ def blurred_edge_system(theta, x, y, intensity, na, nb, starts, counts, ok):
     return H, g, cost
 
 
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def blurred_edge_groups(theta, x, y, intensity, na, nb, starts, counts, ok, centre, groups):
+    """:func:`blurred_edge_system` per antipodal sector pair: the sums of every fit split by group, one pass.
+
+    Pixel ``n`` of fit ``s`` belongs to group ``k mod groups``, ``k = ⌊(φ + π) · 2 groups / 2π⌋ mod 2 groups``,
+    ``φ`` its angle about ``centre[s]`` (:func:`.edgefit.sector_groups` with ``2 groups`` sectors). Returns
+    ``JᵀWJ`` ``(S, groups, P, P)``, ``JᵀWr`` ``(S, groups, P)``, ``rᵀWr`` ``(S,)`` (all groups) and the pixel
+    count of every group ``(S, groups)``. Summed over the groups, the first three are
+    :func:`blurred_edge_system`'s.
+    """
+    S, P = theta.shape[0], theta.shape[1]
+    shade = P == 10
+    nsec = 2 * groups
+    H = np.zeros((S, groups, P, P))
+    g = np.zeros((S, groups, P))
+    cost = np.zeros(S)
+    npg = np.zeros((S, groups), dtype=np.int64)
+    cmax = 0
+    for s in range(S):
+        cmax = max(cmax, counts[s])
+    grp = np.empty(cmax, dtype=np.int64)
+    order = np.empty(cmax, dtype=np.int64)
+    pos = np.empty(groups + 1, dtype=np.int64)
+    blk = 128
+    J = np.empty((P + 1, blk))
+    Jw = np.empty((P + 1, blk))
+    scale = nsec / (2.0 * math.pi)
+    for s in range(S):
+        if not ok[s]:
+            continue
+        n0, c = starts[s], counts[s]
+        cx, cy = centre[s, 0], centre[s, 1]
+        for k in range(c):  # the group of every pixel, then a counting sort by group
+            q = int(math.floor((math.atan2(y[n0 + k] - cy, x[n0 + k] - cx) + math.pi) * scale)) % nsec
+            grp[k] = q % groups
+            npg[s, q % groups] += 1
+        pos[0] = 0
+        for q in range(groups):
+            pos[q + 1] = pos[q] + npg[s, q]
+        for k in range(c):
+            order[pos[grp[k]]] = n0 + k
+            pos[grp[k]] += 1
+        A, B, C, D, E = theta[s, 0], theta[s, 1], theta[s, 2], theta[s, 3], theta[s, 4]
+        a, b, sig = theta[s, 5], theta[s, 6], math.exp(theta[s, 7])
+        u_ = theta[s, 8] if shade else 0.0
+        v_ = theta[s, 9] if shade else 0.0
+        first = 0
+        for q in range(groups):
+            h = np.zeros((P + 1, P + 1))
+            last = first + npg[s, q]
+            for k0 in range(first, last, blk):
+                m = min(blk, last - k0)
+                for k in range(m):
+                    _blurred_row(A, B, C, D, E, a, b, sig, u_, v_, shade, order[k0 + k], x, y, intensity, na, nb, J, Jw, k, P)
+                for i in range(P + 1):
+                    for j in range(i + 1):
+                        acc = 0.0
+                        for k in range(m):
+                            acc += Jw[i, k] * J[j, k]
+                        h[i, j] += acc
+            first = last
+            for i in range(P):
+                g[s, q, i] = h[P, i]
+                for j in range(i + 1):
+                    H[s, q, i, j] = h[i, j]
+                    H[s, q, j, i] = h[i, j]
+            cost[s] += h[P, P]
+    return H, g, cost, npg
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _blurred_row(A, B, C, D, E, a, b, sig, u_, v_, shade, n, x, y, intensity, na, nb, J, Jw, k, P):
+    """Column ``k`` of the Jacobian ``J`` (row ``P``: the residual) and of ``w J`` for pixel ``n``
+    (:func:`blurred_edge_system`'s model)."""
+    xn, yn = x[n], y[n]
+    xx, xy2, yy = xn * xn, 2.0 * xn * yn, yn * yn
+    Q = A * xx + B * xy2 + C * yy + 2.0 * D * xn + 2.0 * E * yn - 1.0
+    Qx = 2.0 * (A * xn + B * yn + D)
+    Qy = 2.0 * (B * xn + C * yn + E)
+    g2 = Qx * Qx + Qy * Qy
+    # Q(q + t n) = Q + t |∇Q| + t² κ exactly; s = the root nearest the pixel
+    kap = (A * Qx * Qx + 2.0 * B * Qx * Qy + C * Qy * Qy) / max(g2, 1e-24)
+    rD = math.sqrt(max(g2 - 4.0 * Q * kap, 1e-24))
+    z = -2.0 * Q / ((math.sqrt(g2) + rD) * sig)
+    e = math.exp(-0.5 * z * z)
+    phi = e * _INV_SQRT_2PI
+    Phi = _ndtr_from_exp(z, e)
+    sh = 1.0 + u_ * xn + v_ * yn
+    base = a + b * Phi
+    f = base * sh
+    w = 1.0 / max(na[n] + nb[n] * max(f, 0.0), 1e-12)
+    dq = -b * phi / (rD * sig) * sh
+    J[0, k] = xx * dq
+    J[1, k] = xy2 * dq
+    J[2, k] = yy * dq
+    J[3, k] = 2.0 * xn * dq
+    J[4, k] = 2.0 * yn * dq
+    J[5, k] = sh
+    J[6, k] = Phi * sh
+    J[7, k] = -b * phi * z * sh
+    if shade:
+        J[8, k] = base * xn
+        J[9, k] = base * yn
+    J[P, k] = intensity[n] - f
+    for i in range(P + 1):
+        Jw[i, k] = w * J[i, k]
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _signed_distance(A, B, C, D, E, xn, yn):
     """Signed distance (positive inside) of ``(xn, yn)`` to the ellipse ``A x² + 2B xy + C y² + 2D x + 2E y = 1``
@@ -529,3 +637,184 @@ def fit_points(idx, w, du_cols, dv_rows, poly):
         qx[m] = poly[0, 0] * du + poly[0, 1] * dv + poly[0, 2] * uu + poly[0, 3] * uv + poly[0, 4] * vv
         qy[m] = poly[1, 0] * du + poly[1, 1] * dv + poly[1, 2] * uu + poly[1, 3] * uv + poly[1, 4] * vv
     return rows, cols, qx, qy
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _cholesky_solve(M, rhs, L, n):
+    """Solve ``M[:n, :n] x = rhs[:n]`` (symmetric positive definite) in place in ``rhs`` by Cholesky, with ``L``
+    ``(≥ n, ≥ n)`` as workspace. Returns False (``rhs`` undefined) where ``M`` is not positive definite."""
+    for j in range(n):
+        d = M[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return False
+        L[j, j] = math.sqrt(d)
+        for i in range(j + 1, n):
+            v = M[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            L[i, j] = v / L[j, j]
+    for i in range(n):
+        v = rhs[i]
+        for k in range(i):
+            v -= L[i, k] * rhs[k]
+        rhs[i] = v / L[i, i]
+    for i in range(n - 1, -1, -1):
+        v = rhs[i]
+        for k in range(i + 1, n):
+            v -= L[k, i] * rhs[k]
+        rhs[i] = v / L[i, i]
+    return True
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _conic_centre(t, Jc):
+    """Centre ``(cx, cy)`` of the point conic ``t[:5] = (A, B, C, D, E)`` and its Jacobian ``Jc`` ``(2, 5)``
+    (:func:`.edgefit._centres`); ``ok`` False where ``[[A, B], [B, C]]`` is singular."""
+    A, B, C, D, E = t[0], t[1], t[2], t[3], t[4]
+    det = A * C - B * B
+    if abs(det) <= 1e-300:
+        return 0.0, 0.0, False
+    i00, i01, i11 = C / det, -B / det, A / det
+    cx = -(i00 * D + i01 * E)
+    cy = -(i01 * D + i11 * E)
+    # c = -M⁻¹ d: dc/dθ = -M⁻¹ (∂M/∂θ c + ∂d/∂θ)
+    Jc[0, 0], Jc[1, 0] = -(i00 * cx), -(i01 * cx)
+    Jc[0, 1], Jc[1, 1] = -(i00 * cy + i01 * cx), -(i01 * cy + i11 * cx)
+    Jc[0, 2], Jc[1, 2] = -(i01 * cy), -(i11 * cy)
+    Jc[0, 3], Jc[1, 3] = -i00, -i01
+    Jc[0, 4], Jc[1, 4] = -i01, -i11
+    return cx, cy, True
+
+
+@njit(cache=True, nogil=True)
+def shading_models(Hg, gg, counts, ok_fit, theta):
+    """The flat and the shaded blurred-ellipse model of every fit from the group sums of the shaded model's system
+    at the flat solution (:func:`blurred_edge_groups`, shading zero): the shaded model one Newton step away,
+    both centres, their noise covariances and the sector-pair jackknife of each (:func:`.edgefit.fit_flat_and_shaded`).
+
+    ``Hg`` ``(S, G, 10, 10)``, ``gg`` ``(S, G, 10)``, ``counts`` ``(S, G)`` (pixels per group), ``ok_fit`` ``(S,)``, ``theta`` ``(S, 10)`` (the flat solution,
+    shading zero). Returns ``step`` ``(S, 10)`` (shaded = theta + step), ``centre`` ``(S, 2, 2)`` ([flat, shaded]),
+    ``noise`` and ``jack`` ``(S, 2, 2, 2)`` ([model] covariances), ``gstep`` ``(S,)`` (``gᵀ step``: the χ² the step
+    removes) and ``ok`` ``(S, 2)``. The ridge ``1e-12 diag H`` as in :func:`.edgefit.residual_centre_covariance`.
+    """
+    S, G, P = Hg.shape[0], Hg.shape[1], Hg.shape[2]
+    step = np.zeros((S, P))
+    centre = np.zeros((S, 2, 2))
+    noise = np.full((S, 2, 2, 2), np.inf)
+    jack = np.full((S, 2, 2, 2), np.inf)
+    gstep = np.zeros(S)
+    ok = np.zeros((S, 2), dtype=np.bool_)
+    H = np.empty((P, P))
+    Ho = np.empty((P, P))
+    L = np.empty((P, P))
+    r = np.empty(P)
+    g = np.empty(P)
+    Jc = np.empty((2, 5))
+    th = np.empty(P)
+    dlt = np.empty((G, 2))
+    used = np.empty(G, dtype=np.bool_)
+    for s in range(S):
+        if not ok_fit[s]:
+            continue
+        for i in range(P):
+            g[i] = 0.0
+            for j in range(P):
+                H[i, j] = 0.0
+        for q in range(G):
+            for i in range(P):
+                g[i] += gg[s, q, i]
+                for j in range(P):
+                    H[i, j] += Hg[s, q, i, j]
+        finite = True
+        for i in range(P):
+            if not math.isfinite(g[i]):
+                finite = False
+            for j in range(P):
+                if not math.isfinite(H[i, j]):
+                    finite = False
+        if not finite:
+            continue
+        # the shaded model: one Newton step from the flat solution
+        for i in range(P):
+            r[i] = g[i]
+            for j in range(P):
+                Ho[i, j] = H[i, j]
+            Ho[i, i] += 1e-12 * H[i, i]
+        if not _cholesky_solve(Ho, r, L, P):
+            continue
+        gs = 0.0
+        for i in range(P):
+            step[s, i] = r[i]
+            gs += g[i] * r[i]
+        gstep[s] = gs
+        for m in range(2):  # 0: flat (first 8 parameters, at theta), 1: shaded (all 10, at theta + step)
+            n = 8 if m == 0 else P
+            for i in range(P):
+                th[i] = theta[s, i] + (step[s, i] if m == 1 else 0.0)
+            cx, cy, okc = _conic_centre(th, Jc)
+            if not okc or (m == 1 and not (th[0] > 0.0 and th[0] * th[2] - th[1] * th[1] > 0.0)):
+                continue
+            centre[s, m, 0], centre[s, m, 1] = cx, cy
+            # noise covariance J_c H⁻¹ J_cᵀ: solve H X = J_cᵀ (two right-hand sides)
+            good = True
+            for a in range(2):
+                for i in range(n):
+                    r[i] = Jc[a, i] if i < 5 else 0.0
+                    for j in range(n):
+                        Ho[i, j] = H[i, j]
+                if not _cholesky_solve(Ho, r, L, n):
+                    good = False
+                    break
+                for b in range(2):
+                    v = 0.0
+                    for i in range(5):
+                        v += Jc[b, i] * r[i]
+                    noise[s, m, a, b] = v
+            if not good:
+                noise[s, m, :, :] = np.inf
+                continue
+            # the jackknife: leaving group q out moves the parameters by (H - H_q)⁻¹ s_q
+            cnt = 0
+            for q in range(G):
+                dlt[q, 0] = dlt[q, 1] = 0.0
+                used[q] = counts[s, q] > 0
+                if not used[q]:
+                    continue
+                for i in range(n):
+                    v = gg[s, q, i]
+                    if m == 1:  # the linearised scores of the shaded solution, s_q - H_q step
+                        for j in range(P):
+                            v -= Hg[s, q, i, j] * step[s, j]
+                    r[i] = v
+                    for j in range(n):
+                        Ho[i, j] = H[i, j] - Hg[s, q, i, j]
+                    Ho[i, i] += 1e-12 * H[i, i]
+                if not _cholesky_solve(Ho, r, L, n):
+                    used[q] = False
+                    continue
+                for a in range(2):
+                    v = 0.0
+                    for i in range(5):
+                        v += Jc[a, i] * r[i]
+                    dlt[q, a] = v
+                cnt += 1
+            m0 = m1 = 0.0
+            for q in range(G):
+                if used[q]:
+                    m0 += dlt[q, 0]
+                    m1 += dlt[q, 1]
+            m0 /= max(cnt, 1)
+            m1 /= max(cnt, 1)
+            v00 = v01 = v11 = 0.0
+            for q in range(G):
+                if used[q]:
+                    d0, d1 = dlt[q, 0] - m0, dlt[q, 1] - m1
+                    v00 += d0 * d0
+                    v01 += d0 * d1
+                    v11 += d1 * d1
+            f = (cnt - 1) / max(cnt, 1)
+            jack[s, m, 0, 0], jack[s, m, 0, 1], jack[s, m, 1, 0], jack[s, m, 1, 1] = f * v00, f * v01, f * v01, f * v11
+            ok[s, m] = True
+    return step, centre, noise, jack, gstep, ok

@@ -93,8 +93,8 @@ from ..camera.model import Intrinsics, distort_jacobian, project_normalized, unp
 from ..errors import InputError, ShapeError
 from .conic import cone_centres, ellipses_from_conics, pencil_centres_jacobian, solve_dual_conics
 from ._kernels import annulus_pixels, fit_points, window_stage
-from .edgefit import (SECTORS, EdgeFits, dual_conic_params, fit_blurred_ellipses, fit_textured_edges, grouped_covariance,
-                      point_conic_params, residual_centre_covariance, sector_groups, without_shading)
+from .edgefit import (SECTORS, EdgeFits, dual_conic_params, fit_flat_and_shaded, fit_textured_edges, grouped_covariance,
+                      point_conic_params, residual_centre_covariance, sector_groups)
 
 __all__ = [
     "MAX_MISFIT",
@@ -1131,20 +1131,15 @@ def _intensity_fits(wins, params, reason):
     noise = np.array([wins[i].noise for i in use])
     dot, ring = (np.array([wins[i].levels[j] for i in use]) for j in (0, 1))
     sigma = np.array([wins[i].spread / np.sqrt(2.0 * np.pi) / wins[i].r_in_px for i in use])
-    # Shaded model (a brightness gradient across the marker, e.g. vignetting) and the same held flat: the flat
+    # The flat model and the shaded one (a brightness gradient across the marker, e.g. vignetting): the flat
     # one is kept unless the data show the shading (:func:`_shading_matters`); the shading's two more
-    # parameters cost ~30 % in σ where there is none, and an ignored one moves the centre unseen.
-    ef_s = fit_blurred_ellipses(x, y, val, seg, noise, conic0, ring, dot - ring, sigma, shading=True)
-    ef_f = without_shading(ef_s)
+    # parameters cost ~30 % in σ where there is none, and an ignored one moves the centre unseen. Both, and
+    # the residual covariance of both, from the flat fit and one more pass (:func:`.edgefit.fit_flat_and_shaded`).
+    both = fit_flat_and_shaded(x, y, val, seg, noise, conic0, ring, dot - ring, sigma)
+    ef_s, ef_f = both.shaded, both.flat
     shaded, bias = _shading_matters(ef_f, ef_s, np.maximum(ef_s.chi2, 1.0))
-    # the residual covariance of the model kept, per window (the other one's is not needed)
-    V, cov_noise = np.empty((len(use), 2, 2)), np.empty((len(use), 2, 2))
-    for keep_shaded, ef in ((True, ef_s), (False, ef_f)):
-        which = np.flatnonzero(shaded == keep_shaded)
-        if which.size:
-            ef_w, px = _fits_subset(ef, which, seg)
-            V[which], cov_noise[which] = residual_centre_covariance(ef_w, x[px], y[px], val[px],
-                                                                    np.searchsorted(which, seg[px]), noise[which])
+    V = np.where(shaded[:, None, None], both.shaded_residual_cov, both.flat_residual_cov)
+    cov_noise = np.where(shaded[:, None, None], ef_s.centre_cov, ef_f.centre_cov)
     flat = ~shaded
     V[flat] += bias[flat]
     cov_noise[flat] += bias[flat]
@@ -1163,16 +1158,6 @@ def _intensity_fits(wins, params, reason):
     return p, cov, done
 
 
-def _fits_subset(ef, which, seg):
-    """The fits ``which`` (sorted indices) of ``ef`` and the mask of their pixels (``seg``: each pixel's fit)."""
-    def take(a):
-        return None if a is None else a[which]
-
-    sub = type(ef)(ef.params[which], ef.centre[which], ef.centre_cov[which], ef.chi2[which], ef.ok[which],
-                   take(ef.conic_cov), take(ef.normal_matrix))
-    return sub, np.isin(seg, which)
-
-
 _SHADING_D2 = 13.8  # χ²₂ at 99.9 %: the shading is kept where the two centres differ beyond this
 
 
@@ -1184,7 +1169,7 @@ def _shading_matters(flat, shaded, misfit) -> np.ndarray:
     shading where ``d² = Δᵀ (V_shaded - V_flat)⁻¹ Δ / misfit > 13.8`` (χ²₂, 99.9 %). Returns that ``(S,)`` and
     the covariance ``(S, 2, 2)`` to add to a flat centre for the shading the test may have missed."""
     d = flat.centre - shaded.centre
-    Vd = (_shaded_cov(shaded) - flat.centre_cov) * np.asarray(misfit)[:, None, None] + 1e-30 * np.eye(2)
+    Vd = (shaded.centre_cov - flat.centre_cov) * np.asarray(misfit)[:, None, None] + 1e-30 * np.eye(2)
     good = np.all(np.isfinite(Vd), axis=(1, 2)) & np.all(np.isfinite(d), axis=1) & (np.linalg.det(Vd) > 0)
     d2 = np.full(d.shape[0], np.inf)
     d2[good] = np.einsum("si,sij,sj->s", d[good], np.linalg.inv(Vd[good]), d[good])
@@ -1193,11 +1178,6 @@ def _shading_matters(flat, shaded, misfit) -> np.ndarray:
     keep = np.where(good & (d2 > 2.0), 1.0 - 2.0 / np.where(good & (d2 > 2.0), d2, 1.0), 0.0)
     bias = keep[:, None, None] * np.einsum("si,sj->sij", np.where(good[:, None], d, 0.0), np.where(good[:, None], d, 0.0))
     return (d2 > _SHADING_D2) & shaded.ok, bias
-
-
-def _shaded_cov(fits) -> np.ndarray:
-    """Noise covariance ``(S, 2, 2)`` of the centres of shaded fits (``J_c H⁻¹ J_cᵀ``, not χ²-inflated)."""
-    return fits.centre_cov / np.maximum(fits.chi2, 1.0)[:, None, None]
 
 
 def _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior, harmonics=None):

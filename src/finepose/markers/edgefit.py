@@ -32,11 +32,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ShapeError
-from ._kernels import blurred_edge_system, textured_edge_system
+from ._kernels import blurred_edge_groups, blurred_edge_system, shading_models, textured_edge_system
 from .conic import duals_from_params
 
-__all__ = ["EdgeFits", "dual_conic_params", "fit_blurred_ellipses", "fit_textured_edges", "grouped_covariance",
-           "point_conic_params", "residual_centre_covariance", "sector_groups", "without_shading"]
+__all__ = ["EdgeFits", "ShadingFits", "dual_conic_params", "fit_blurred_ellipses", "fit_flat_and_shaded", "fit_textured_edges",
+           "grouped_covariance", "point_conic_params", "residual_centre_covariance", "sector_groups", "without_shading"]
 
 
 @dataclass(frozen=True)
@@ -371,3 +371,57 @@ def without_shading(fits: EdgeFits) -> EdgeFits:
     cov = np.einsum("sij,sjk,slk->sil", Jc, inv[:, :5, :5], Jc)
     ok &= ok_c & np.all(np.isfinite(cov), axis=(1, 2))
     return EdgeFits(theta, c, cov, fits.chi2, ok, inv[:, :5, :5], H88 if S else H88)
+
+
+@dataclass(frozen=True)
+class ShadingFits:
+    """Results of :func:`fit_flat_and_shaded` for S edges: the flat model and the shaded one, each with the
+    noise covariance of its centre and the covariance from its own residuals.
+
+    Attributes
+    ----------
+    flat : EdgeFits
+        The model without shading (8 parameters); ``centre_cov`` is the noise covariance ``J_c H⁻¹ J_cᵀ``
+        (not χ²-inflated), ``chi2`` its reduced χ².
+    shaded : EdgeFits
+        With the shading (10 parameters); ``centre_cov`` the noise covariance likewise, ``chi2`` its own.
+    flat_residual_cov, shaded_residual_cov : (S, 2, 2) float
+        The sector-pair jackknife of each model's centre (:func:`residual_centre_covariance`), fit units.
+    """
+
+    flat: EdgeFits
+    shaded: EdgeFits
+    flat_residual_cov: np.ndarray
+    shaded_residual_cov: np.ndarray
+
+
+def fit_flat_and_shaded(x, y, intensity, seg, noise, conic0, level0, step0, sigma0, *, iterations: int = 2,
+                        sectors: int = SECTORS) -> ShadingFits:
+    """The blurred-ellipse fits of :func:`fit_blurred_ellipses` without and with the shading, and the
+    residual covariance of both, for the price of the flat fit and one more pass over the pixels.
+
+    The flat model is fitted by Gauss-Newton (``iterations`` steps). One pass of the shaded model's system
+    at the flat solution (shading zero, where its first eight rows are the flat model's) gives, per
+    antipodal sector pair (:func:`._kernels.blurred_edge_groups`), the sums that both need: the shaded fit
+    is one Newton step from there (exact for the linearised fit, which the flat solution is the start of:
+    the shading is a few per cent, its model linear in ``u, v``), and the jackknife of either model
+    (:func:`residual_centre_covariance`) comes from the same sums — the flat one's from their first eight
+    rows, the shaded one's with its scores moved by the step (``s_g - H_g δ``, the linearised residuals of
+    the shaded solution). The shaded fit's χ² is the flat one's less the step's reduction ``gᵀ δ``.
+
+    Parameters and pixel order as :func:`fit_blurred_ellipses`. Returns :class:`ShadingFits`.
+    """
+    flat = fit_blurred_ellipses(x, y, intensity, seg, noise, conic0, level0, step0, sigma0, iterations=iterations)
+    x, y, I, na, nb, starts, npix = _flat_inputs("fit_flat_and_shaded", x, y, intensity, seg, noise, flat.params.shape[0])
+    S, G = flat.params.shape[0], sectors // 2
+    theta = np.concatenate([flat.params, np.zeros((S, 2))], axis=1)
+    Hg, gg, cost, counts = blurred_edge_groups(theta, x, y, I, na, nb, starts, npix, flat.ok, flat.centre, G)
+    good = flat.ok & np.isfinite(cost)
+    step, centre, noise_cov, jack, gstep, ok = shading_models(Hg, gg, counts, good, theta)
+    H = Hg.sum(axis=1)
+    chi2_f = np.where(good, cost / np.maximum(npix - 8, 1), np.inf)
+    chi2_s = np.where(good, (cost - gstep) / np.maximum(npix - 10, 1), np.inf)
+    flat_fits = EdgeFits(flat.params, centre[:, 0], noise_cov[:, 0], chi2_f, ok[:, 0], None, H[:, :8, :8])
+    shaded = EdgeFits(theta + step, centre[:, 1], noise_cov[:, 1], chi2_s, ok[:, 1], None, H)
+    return ShadingFits(flat_fits, shaded, jack[:, 0], jack[:, 1])
+
