@@ -131,31 +131,38 @@ def timing_vs_baseline(cam, rng, src: str, rounds: int = 15) -> int:
     warm = render_frame(cam, *scene(cam, 20, 45, 0.0, np.random.default_rng(123), n=2), rng=np.random.default_rng(124))
     base.detect_markers(warm.image, intrinsics=intr_b)
     base.track_markers(warm.image, warm.truth.uv, diameter_px=warm.truth.diameter_px, intrinsics=intr_b)
-    print(f"# minimum wall-clock time per call, ms (one core; 20 markers, 45 deg, 40 mm defocus, predicted normals);")
-    print(f"# this tree against the baseline {src}, in turns: tracking {rounds} rounds, full frame {max(1, rounds // 5)}")
-    print(f"{'size':>5} | {'track':>7} {'base':>7} {'ratio':>6} {'med':>6} {'base':>6} | {'full':>7} {'base':>7} {'ratio':>6}")
+    print("# minimum time per call, ms (one core; 20 markers, 45 deg, 40 mm defocus, predicted normals): wall clock and")
+    print("# CPU time of this process (steadier when other processes share the cores); ratio = this tree / baseline")
+    print(f"# baseline {src}; in turns: tracking {rounds} rounds, full frame {max(1, rounds // 5)}")
+    print(f"{'size':>5} | {'track':>7} {'base':>7} {'ratio':>6} | {'cpu':>7} {'base':>7} {'ratio':>6} | "
+          f"{'full':>7} {'base':>7} {'ratio':>6} | {'cpu':>7} {'base':>7} {'ratio':>6}")
     for size in SIZES_PX:
         P, nrm, D = scene(cam, size, 45, 0.04 if size > 10 else 0.0, rng)
         fr = render_frame(cam, P, nrm, D, rng=rng)
         pred = fr.truth.uv + rng.normal(0, 2.0, fr.truth.uv.shape)
         t = {k: [] for k in ("tn", "tb", "fn", "fb")}
+        c = {k: [] for k in t}
 
         def once(key, f):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             f()
             t[key].append(1e3 * (time.perf_counter() - t0))
+            c[key].append(1e3 * (time.process_time() - c0))
 
+        ours = sys.modules[track_markers.__module__]
         for r in range(rounds):
-            for key, mod, ii in (("tn", None, intr), ("tb", base, intr_b)):
-                m = mod or sys.modules[track_markers.__module__]
-                once(key, lambda: m.track_markers(fr.image, pred, search_px=8.0, diameter_px=fr.truth.diameter_px,
-                                                  intrinsics=ii, normals=nrm))
+            for key, mod, ii in (("tn", ours, intr), ("tb", base, intr_b)):
+                once(key, lambda: mod.track_markers(fr.image, pred, search_px=8.0, diameter_px=fr.truth.diameter_px,
+                                                    intrinsics=ii, normals=nrm))
             if r < max(1, rounds // 5):
                 once("fn", lambda: detect_markers(fr.image, intrinsics=intr))
                 once("fb", lambda: base.detect_markers(fr.image, intrinsics=intr_b))
-        tn, tb, fn, fb = (min(t[k]) for k in ("tn", "tb", "fn", "fb"))
-        print(f"{size:>5} | {tn:7.1f} {tb:7.1f} {tn / tb:6.2f} {np.median(t['tn']):6.1f} {np.median(t['tb']):6.1f} | "
-              f"{fn:7.1f} {fb:7.1f} {fn / fb:6.2f}")
+        row = []
+        for a, b in (("tn", "tb"), ("fn", "fb")):
+            for d in (t, c):
+                x, y = min(d[a]), min(d[b])
+                row.append(f"{x:7.1f} {y:7.1f} {x / y:6.2f}")
+        print(f"{size:>5} | " + " | ".join(row))
     return 0
 
 

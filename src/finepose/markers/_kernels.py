@@ -112,14 +112,14 @@ def blurred_edge_groups(theta, x, y, intensity, na, nb, starts, counts, ok, cent
     """:func:`blurred_edge_system` per antipodal sector pair: the sums of every fit split by group, one pass.
 
     Pixel ``n`` of fit ``s`` belongs to group ``k mod groups``, ``k = ⌊(φ + π) · 2 groups / 2π⌋ mod 2 groups``,
-    ``φ`` its angle about ``centre[s]`` (:func:`.edgefit.sector_groups` with ``2 groups`` sectors). Returns
+    ``φ`` its angle about ``centre[s]`` (:func:`.edgefit.sector_groups` with ``2 groups`` sectors; the same up
+    to rounding on the sector boundaries). Returns
     ``JᵀWJ`` ``(S, groups, P, P)``, ``JᵀWr`` ``(S, groups, P)``, ``rᵀWr`` ``(S,)`` (all groups) and the pixel
     count of every group ``(S, groups)``. Summed over the groups, the first three are
     :func:`blurred_edge_system`'s.
     """
     S, P = theta.shape[0], theta.shape[1]
     shade = P == 10
-    nsec = 2 * groups
     H = np.zeros((S, groups, P, P))
     g = np.zeros((S, groups, P))
     cost = np.zeros(S)
@@ -133,16 +133,25 @@ def blurred_edge_groups(theta, x, y, intensity, na, nb, starts, counts, ok, cent
     blk = 128
     J = np.empty((P + 1, blk))
     Jw = np.empty((P + 1, blk))
-    scale = nsec / (2.0 * math.pi)
+    # group q holds the directions -(x - c) (and their opposites) at angles [q, q + 1) π / groups: counted by
+    # the boundary directions below them (cross products, no arctangent)
+    bx = np.array([math.cos(j * math.pi / groups) for j in range(1, groups)])
+    by = np.array([math.sin(j * math.pi / groups) for j in range(1, groups)])
     for s in range(S):
         if not ok[s]:
             continue
         n0, c = starts[s], counts[s]
         cx, cy = centre[s, 0], centre[s, 1]
         for k in range(c):  # the group of every pixel, then a counting sort by group
-            q = int(math.floor((math.atan2(y[n0 + k] - cy, x[n0 + k] - cx) + math.pi) * scale)) % nsec
-            grp[k] = q % groups
-            npg[s, q % groups] += 1
+            ux, uy = cx - x[n0 + k], cy - y[n0 + k]
+            if uy < 0.0 or (uy == 0.0 and ux < 0.0):  # the opposite direction: the same group
+                ux, uy = -ux, -uy
+            q = 0
+            for j in range(groups - 1):
+                if bx[j] * uy - by[j] * ux >= 0.0:
+                    q += 1
+            grp[k] = q
+            npg[s, q] += 1
         pos[0] = 0
         for q in range(groups):
             pos[q + 1] = pos[q] + npg[s, q]

@@ -879,12 +879,12 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
     inner_only = prior_all and mode == "cone" and cfg.intensity_fit and cfg.max_refine_diameter_px is None
     lenses = _LensPatch.for_candidates(intr, cands, cfg) if intr is not None else [None] * len(cands)
     wins, rej, kept = [], [], []
-    rings = _outer_rings(cands)
+    rings = None if inner_only else _outer_rings(cands)  # (only the outer edge's band keeps clear of neighbours)
     for j, (cand, lens) in enumerate(zip(cands, lenses)):
         try:
             wins.append(_window_edges(img, cand, cfg, intr, lens, outer=not inner_only,
                                       step=_track_step(cand, cfg) if tracking else 1,
-                                      neighbours=_neighbours_of(cands, j, _window_half(cand, cfg)[1], rings)))
+                                      neighbours=None if inner_only else _neighbours_of(cands, j, _window_half(cand, cfg)[1], rings)))
             kept.append(j)
         except _Reject as r:
             rej.append((cand["centre"], r.reason))

@@ -227,34 +227,8 @@ def _gauss_newton(system, npix, theta, iterations, min_pixels, linear=None) -> E
     Levenberg-Marquardt (``H + λ diag H``, λ ×4 on a rejected step, ÷3 on a kept one) instead of repeating
     a rejected one.
     """
+    theta, H, _, cost, ok = _gauss_newton_steps(system, npix, theta, iterations, min_pixels, linear)
     S, P = theta.shape
-    ok = npix > min_pixels
-    H, g, cost = system(theta, ok)
-    lam = np.zeros(S)
-    if linear is not None:
-        li = np.asarray(linear)
-        Hl = H[:, li[:, None], li]
-        Hl = Hl + 1e-12 * np.eye(li.size) * np.diagonal(Hl, axis1=1, axis2=2)[:, None, :] + 1e-300 * np.eye(li.size)
-        good = ok & np.all(np.isfinite(Hl), axis=(1, 2)) & (np.abs(np.linalg.det(Hl)) > 0)
-        theta[np.ix_(np.flatnonzero(good), li)] += np.linalg.solve(Hl[good], g[good][:, li, None])[..., 0]
-        H, g, cost = system(theta, ok)
-        lam[:] = 1e-3
-    for _ in range(iterations):
-        if linear is None:
-            Hd = H + np.eye(P) * (1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] + 1e-300)
-        else:  # the parameters' scales differ by ~1e9 (conic vs levels): a ridge relative to each diagonal
-            Hd = H + (lam + 1e-12)[:, None, None] * (np.eye(P) * np.diagonal(H, axis1=1, axis2=2)[:, None, :]) + 1e-300 * np.eye(P)
-        good = ok & np.all(np.isfinite(Hd), axis=(1, 2)) & (np.abs(np.linalg.det(Hd)) > 0)
-        step = np.zeros((S, P))
-        step[good] = np.linalg.solve(Hd[good], g[good][..., None])[..., 0]
-        trial = theta + step
-        Ht, gt, ct = system(trial, good)
-        better = good & np.isfinite(ct) & (ct <= cost * 1.01)
-        theta[better] = trial[better]
-        H[better], g[better], cost[better] = Ht[better], gt[better], ct[better]
-        if linear is not None:
-            lam = np.where(better, lam / 3.0, lam * 4.0)
-        ok &= np.isfinite(cost)
     c, Jc, ok_c = _centres(theta[:, :5])
     ok &= ok_c & (theta[:, 0] > 0) & (theta[:, 0] * theta[:, 2] - theta[:, 1] ** 2 > 0)
     dof = np.maximum(npix - P, 1)
@@ -269,6 +243,48 @@ def _gauss_newton(system, npix, theta, iterations, min_pixels, linear=None) -> E
     cov = np.einsum("sij,sjk,slk->sil", Jc, conic_cov, Jc)
     ok &= np.all(np.isfinite(cov), axis=(1, 2)) & np.all(np.isfinite(c), axis=1)
     return EdgeFits(theta, c, cov, chi2, ok, conic_cov, H)
+
+
+def _gauss_newton_steps(system, npix, theta, iterations, min_pixels, linear=None):
+    """The steps of :func:`_gauss_newton`: ``(theta, H, g, cost, ok)`` after ``iterations`` steps (``H``, ``g``
+    and ``cost`` at ``theta``)."""
+    S, P = theta.shape
+    ok = npix > min_pixels
+    H, g, cost = system(theta, ok)
+    lam = np.zeros(S)
+    if linear is not None:
+        li = np.asarray(linear)
+        Hl = H[:, li[:, None], li]
+        Hl = Hl + 1e-12 * np.eye(li.size) * np.diagonal(Hl, axis1=1, axis2=2)[:, None, :] + 1e-300 * np.eye(li.size)
+        good = ok & np.all(np.isfinite(Hl), axis=(1, 2)) & (np.abs(np.linalg.det(Hl)) > 0)
+        theta[np.ix_(np.flatnonzero(good), li)] += np.linalg.solve(Hl[good], g[good][:, li, None])[..., 0]
+        H, g, cost = system(theta, ok)
+        lam[:] = 1e-3
+    for _ in range(iterations):
+        step, good = _gauss_newton_step(H, g, ok, None if linear is None else lam)
+        trial = theta + step
+        Ht, gt, ct = system(trial, good)
+        better = good & np.isfinite(ct) & (ct <= cost * 1.01)
+        theta[better] = trial[better]
+        H[better], g[better], cost[better] = Ht[better], gt[better], ct[better]
+        if linear is not None:
+            lam = np.where(better, lam / 3.0, lam * 4.0)
+        ok &= np.isfinite(cost)
+    return theta, H, g, cost, ok
+
+
+def _gauss_newton_step(H, g, ok, lam=None):
+    """One step ``(S, P)`` of :func:`_gauss_newton_steps` and where it was solvable ``(S,)`` (``lam``: the
+    Levenberg-Marquardt damping, None for plain Gauss-Newton with a tiny ridge)."""
+    S, P = g.shape
+    if lam is None:
+        Hd = H + np.eye(P) * (1e-9 * np.trace(H, axis1=1, axis2=2)[:, None, None] + 1e-300)
+    else:  # the parameters' scales differ by ~1e9 (conic vs levels): a ridge relative to each diagonal
+        Hd = H + (lam + 1e-12)[:, None, None] * (np.eye(P) * np.diagonal(H, axis1=1, axis2=2)[:, None, :]) + 1e-300 * np.eye(P)
+    good = ok & np.all(np.isfinite(Hd), axis=(1, 2)) & (np.abs(np.linalg.det(Hd)) > 0)
+    step = np.zeros((S, P))
+    step[good] = np.linalg.solve(Hd[good], g[good][..., None])[..., 0]
+    return step, good
 
 
 SECTORS = 24  # angular sectors of an edge for the residual covariance (12 antipodal pairs)
@@ -400,8 +416,9 @@ def fit_flat_and_shaded(x, y, intensity, seg, noise, conic0, level0, step0, sigm
     """The blurred-ellipse fits of :func:`fit_blurred_ellipses` without and with the shading, and the
     residual covariance of both, for the price of the flat fit and one more pass over the pixels.
 
-    The flat model is fitted by Gauss-Newton (``iterations`` steps). One pass of the shaded model's system
-    at the flat solution (shading zero, where its first eight rows are the flat model's) gives, per
+    The flat model is fitted by Gauss-Newton (``iterations`` steps, as :func:`fit_blurred_ellipses`). The last
+    step's trial is evaluated by one pass of the shaded model's system at it (shading zero, where its first
+    eight rows are the flat model's system), which gives, per
     antipodal sector pair (:func:`._kernels.blurred_edge_groups`), the sums that both need: the shaded fit
     is one Newton step from there (exact for the linearised fit, which the flat solution is the start of:
     the shading is a few per cent, its model linear in ``u, v``), and the jackknife of either model
@@ -411,17 +428,33 @@ def fit_flat_and_shaded(x, y, intensity, seg, noise, conic0, level0, step0, sigm
 
     Parameters and pixel order as :func:`fit_blurred_ellipses`. Returns :class:`ShadingFits`.
     """
-    flat = fit_blurred_ellipses(x, y, intensity, seg, noise, conic0, level0, step0, sigma0, iterations=iterations)
-    x, y, I, na, nb, starts, npix = _flat_inputs("fit_flat_and_shaded", x, y, intensity, seg, noise, flat.params.shape[0])
-    S, G = flat.params.shape[0], sectors // 2
-    theta = np.concatenate([flat.params, np.zeros((S, 2))], axis=1)
-    Hg, gg, cost, counts = blurred_edge_groups(theta, x, y, I, na, nb, starts, npix, flat.ok, flat.centre, G)
-    good = flat.ok & np.isfinite(cost)
-    step, centre, noise_cov, jack, gstep, ok = shading_models(Hg, gg, counts, good, theta)
+    if iterations < 1:
+        raise ShapeError(f"fit_flat_and_shaded: iterations must be >= 1, got {iterations}")
+    S, G = np.asarray(conic0).shape[0], sectors // 2
+    theta = np.concatenate([np.asarray(conic0, np.float64), np.c_[level0, step0, np.log(np.maximum(sigma0, 1e-6))]], axis=1)
+    x, y, I, na, nb, starts, npix = _flat_inputs("fit_flat_and_shaded", x, y, intensity, seg, noise, S)
+    system = lambda th, ok_: blurred_edge_system(th, x, y, I, na, nb, starts, npix, ok_)  # noqa: E731
+    theta, H, g, cost, ok = _gauss_newton_steps(system, npix, theta, iterations - 1, min_pixels=20)
+    # the last flat step: its trial evaluated by the grouped pass of the shaded system (shading zero), which is
+    # all that the rest needs (as in :func:`_gauss_newton_steps`: kept unless χ² grew by more than 1 %)
+    step, good = _gauss_newton_step(H, g, ok)
+    trial = np.concatenate([theta + step, np.zeros((S, 2))], axis=1)
+    Hg, gg, ct, counts = blurred_edge_groups(trial, x, y, I, na, nb, starts, npix, good, _centres(trial[:, :5])[0], G)
+    better = good & np.isfinite(ct) & (ct <= cost * 1.01)
+    stay = ok & ~better
+    if np.any(stay):  # (rare) the step is refused: the grouped pass at the previous solution
+        here = np.concatenate([theta, np.zeros((S, 2))], axis=1)
+        Hg2, gg2, c2, n2 = blurred_edge_groups(here, x, y, I, na, nb, starts, npix, stay, _centres(here[:, :5])[0], G)
+        Hg, gg, counts = (np.where(stay.reshape((S,) + (1,) * (a.ndim - 1)), b, a) for a, b in ((Hg, Hg2), (gg, gg2), (counts, n2)))
+        trial[stay], ct[stay] = here[stay], c2[stay]
+    ok &= np.isfinite(ct) & (better | stay)
+    theta, cost = trial, ct
+    ok &= (theta[:, 0] > 0) & (theta[:, 0] * theta[:, 2] - theta[:, 1] ** 2 > 0)
+    step, centre, noise_cov, jack, gstep, ok2 = shading_models(Hg, gg, counts, ok, theta)
     H = Hg.sum(axis=1)
-    chi2_f = np.where(good, cost / np.maximum(npix - 8, 1), np.inf)
-    chi2_s = np.where(good, (cost - gstep) / np.maximum(npix - 10, 1), np.inf)
-    flat_fits = EdgeFits(flat.params, centre[:, 0], noise_cov[:, 0], chi2_f, ok[:, 0], None, H[:, :8, :8])
-    shaded = EdgeFits(theta + step, centre[:, 1], noise_cov[:, 1], chi2_s, ok[:, 1], None, H)
+    chi2_f = np.where(ok, cost / np.maximum(npix - 8, 1), np.inf)
+    chi2_s = np.where(ok, (cost - gstep) / np.maximum(npix - 10, 1), np.inf)
+    flat_fits = EdgeFits(theta[:, :8], centre[:, 0], noise_cov[:, 0], chi2_f, ok2[:, 0], None, H[:, :8, :8])
+    shaded = EdgeFits(theta + step, centre[:, 1], noise_cov[:, 1], chi2_s, ok2[:, 1], None, H)
     return ShadingFits(flat_fits, shaded, jack[:, 0], jack[:, 1])
 
