@@ -7,8 +7,8 @@ import pytest
 from scipy.special import ndtr
 
 from finepose.errors import ShapeError
-from finepose.markers.edgefit import (fit_blurred_ellipses, fit_textured_edges, point_conic_params, residual_centre_covariance,
-                                      without_shading)
+from finepose.markers.edgefit import (fit_blurred_ellipses, fit_flat_and_shaded, fit_textured_edges, point_conic_params,
+                                      refine_shaded, residual_centre_covariance, sector_groups, without_shading)
 
 
 def _ellipse_image(centre, axes, angle, level, step, sigma, grid):
@@ -153,6 +153,41 @@ def test_compiled_system_matches_the_numpy_formulation(shading):
     np.testing.assert_allclose(g, g0, rtol=1e-6, atol=1e-6 * np.abs(g0).max())
     np.testing.assert_allclose(cost, c0, rtol=1e-6)
     assert np.all(H[1] == 0) and cost[1] == 0  # a fit that is not ok is skipped
+
+
+def test_grouped_system_sums_to_the_system_by_sector_pairs():
+    """blurred_edge_groups: per antipodal sector pair the NumPy system of that pair's pixels (sector_groups),
+    and summed over the pairs blurred_edge_system's."""
+    from finepose.markers._kernels import blurred_edge_groups, blurred_edge_system
+
+    rng = np.random.default_rng(6)
+    xs, ys, ths, counts, cs = [], [], [], [], []
+    for centre, axes, angle in [((0.02, -0.01), (1.0, 0.8), 0.3), ((-0.05, 0.03), (1.1, 1.05), 1.2)]:
+        x, y = _band(rng, centre, axes, angle)
+        xs.append(x), ys.append(y), counts.append(x.size), cs.append(centre)
+        ths.append(np.r_[_start(centre, axes, angle, rng), 40.0, 200.0, np.log(0.08), rng.normal(0, 0.05, 2)])
+    x, y, theta, centre = np.concatenate(xs), np.concatenate(ys), np.array(ths), np.array(cs, float)
+    centre += [1.234e-4, -2.345e-4]  # (off the pixel grid's diagonals: no pixel on a sector boundary)
+    counts = np.array(counts)
+    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    intensity = rng.uniform(30, 250, x.size)
+    na, nb = np.full(x.size, 4.0), np.full(x.size, 0.3)
+    ok = np.ones(2, bool)
+    Hg, gg, cost, npg = blurred_edge_groups(theta, x, y, intensity, na, nb, starts, counts, ok, centre, 12)
+    seg = np.repeat(np.arange(2), counts)
+    grp = sector_groups(x, y, centre, seg, 24)
+    assert np.array_equal(npg, np.array([np.bincount(grp[seg == s], minlength=12) for s in range(2)]))
+    for s in range(2):
+        for q in (0, 5, 11):
+            m = (seg == s) & (grp == q)
+            H0, g0, _ = _numpy_system(theta[s:s + 1], x[m], y[m], intensity[m], na[m], nb[m], np.array([0]),
+                                      np.array([m.sum()]), np.ones(1, bool))
+            np.testing.assert_allclose(Hg[s, q], H0[0], rtol=1e-6, atol=1e-7 * np.abs(H0).max())
+            np.testing.assert_allclose(gg[s, q], g0[0], rtol=1e-6, atol=1e-6 * np.abs(g0).max())
+    H, g, c = blurred_edge_system(theta, x, y, intensity, na, nb, starts, counts, ok)
+    np.testing.assert_allclose(Hg.sum(axis=1), H, rtol=1e-9, atol=1e-12 * np.abs(H).max())
+    np.testing.assert_allclose(gg.sum(axis=1), g, rtol=1e-9, atol=1e-9 * np.abs(g).max())
+    np.testing.assert_allclose(cost, c, rtol=1e-9)
 
 
 def test_kernel_normal_cdf_is_within_1e7_of_scipy():
@@ -373,3 +408,55 @@ def test_shading_removes_the_centre_shift_of_a_brightness_gradient():
     # (here, at a 9000-count step, that is ~2 σ; at the detector's noise and shifts ≪ σ)
     held = without_shading(shaded)
     assert np.all(np.linalg.norm(held.centre - flat.centre, axis=1) < 0.05 * predicted)
+
+
+
+def test_flat_and_shaded_match_the_separate_fits_and_their_jackknifes():
+    """fit_flat_and_shaded (the flat fit, the shaded model one Newton step away, both jackknifes from one grouped
+    pass) against the separate fits run to convergence and residual_centre_covariance of each: the centres to a
+    few hundredths of their σ, the noise covariances and the jackknifes to a few per cent, on edges with and
+    without a brightness gradient."""
+    rng = np.random.default_rng(7)
+    c, ax, ang, sig = np.array([0.01, 0.0]), (1.0, 0.85), 0.4, 0.08
+    x, y = _band(rng, c, ax, ang)
+    n = 12
+    X, Y, seg = np.tile(x, n), np.tile(y, n), np.repeat(np.arange(n), x.size)
+    gain = np.repeat(np.where(np.arange(n) % 2 == 0, 0.0, 0.03), x.size)  # every second edge shaded
+    clean = np.tile(_ellipse_image(c, ax, ang, 450.0, 9000.0, sig, (x, y)), n) * (1.0 + gain * X)
+    I = clean + rng.normal(0, 1, X.size) * np.sqrt(10.0 + clean)
+    noise = np.tile([10.0, 1.0], (n, 1))
+    c0 = np.array([_start(c, ax, ang, rng) for _ in range(n)])
+    args = (X, Y, I, seg, noise, c0, np.full(n, 450.0), np.full(n, 9000.0), np.full(n, sig))
+    # the default: the flat fit is fit_blurred_ellipses' (two Gauss-Newton steps)
+    flat2 = fit_blurred_ellipses(*args)
+    se2 = np.sqrt(flat2.centre_cov[:, 0, 0] / np.maximum(flat2.chi2, 1.0))
+    assert np.all(np.linalg.norm(fit_flat_and_shaded(*args).flat.centre - flat2.centre, axis=1) < 1e-3 * se2)
+    # converged (8 steps): the shaded model one step from the flat solution is the shaded fit's
+    one = fit_flat_and_shaded(*args, iterations=8)
+    both = refine_shaded(one, np.ones(n, bool), X, Y, I, seg, noise)
+    flat = fit_blurred_ellipses(*args, iterations=8)
+    shaded = fit_blurred_ellipses(*args, iterations=8, shading=True)
+    se_f = np.sqrt(flat.centre_cov[:, 0, 0] / np.maximum(flat.chi2, 1.0))
+    se_s = np.sqrt(shaded.centre_cov[:, 0, 0] / np.maximum(shaded.chi2, 1.0))
+    assert np.all(both.flat.ok & both.shaded.ok)
+    assert np.all(np.linalg.norm(both.flat.centre - flat.centre, axis=1) < 1e-3 * se_f)
+    # the gradient moves the centre by ~40 σ here (a 9000-count step); each Newton step leaves ≲ 6 % of what
+    # is left (the weights follow the model): one step from the flat solution ~2.5 σ, the second ~0.15 σ
+    # (at the detector's noise the shift is a few σ, so the second step leaves a few hundredths of σ)
+    shift = np.linalg.norm(flat.centre - shaded.centre, axis=1)
+    off1 = np.linalg.norm(one.shaded.centre - shaded.centre, axis=1)
+    off2 = np.linalg.norm(both.shaded.centre - shaded.centre, axis=1)
+    assert np.all(shift[1::2] > 25 * se_s[1::2])
+    assert np.all(off1[1::2] < 0.08 * shift[1::2]) and np.all(off2[1::2] < 0.1 * off1[1::2])
+    assert np.all(off2 < 0.25 * se_s) and np.all(off2[0::2] < 0.05 * se_s[0::2])
+    np.testing.assert_allclose(both.shaded.params[:, 8], shaded.params[:, 8], atol=0.002)  # the gradient itself
+    np.testing.assert_allclose(np.sqrt(both.flat.centre_cov[:, 0, 0]), se_f, rtol=0.02)
+    np.testing.assert_allclose(np.sqrt(both.shaded.centre_cov[:, 0, 0]), se_s, rtol=0.02)
+    np.testing.assert_allclose(both.shaded.chi2, shaded.chi2, rtol=0.01)
+    V_f, _ = residual_centre_covariance(flat, X, Y, I, seg, noise)
+    V_s, _ = residual_centre_covariance(shaded, X, Y, I, seg, noise)
+    for V, ref in ((both.flat_residual_cov, V_f), (both.shaded_residual_cov, V_s)):
+        np.testing.assert_allclose(np.sqrt(V[:, 0, 0]), np.sqrt(ref[:, 0, 0]), rtol=0.05)
+        np.testing.assert_allclose(np.sqrt(V[:, 1, 1]), np.sqrt(ref[:, 1, 1]), rtol=0.05)
+    with pytest.raises(ShapeError, match="iterations"):
+        fit_flat_and_shaded(*args, iterations=0)

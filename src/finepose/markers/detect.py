@@ -87,6 +87,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from scipy.special import chdtri
 
 from ..camera.detections import Detections
 from ..camera.model import Intrinsics, distort_jacobian, project_normalized, unproject
@@ -94,7 +95,7 @@ from ..errors import InputError, ShapeError
 from .conic import cone_centres, ellipses_from_conics, pencil_centres_jacobian, solve_dual_conics
 from ._kernels import annulus_pixels, fit_points, window_stage
 from .edgefit import (SECTORS, EdgeFits, dual_conic_params, fit_flat_and_shaded, fit_textured_edges, grouped_covariance,
-                      point_conic_params, residual_centre_covariance, sector_groups)
+                      point_conic_params, refine_shaded, residual_centre_covariance, sector_groups)
 
 __all__ = [
     "MAX_MISFIT",
@@ -1137,7 +1138,13 @@ def _intensity_fits(wins, params, reason):
     # the residual covariance of both, from the flat fit and one more pass (:func:`.edgefit.fit_flat_and_shaded`).
     both = fit_flat_and_shaded(x, y, val, seg, noise, conic0, ring, dot - ring, sigma)
     ef_s, ef_f = both.shaded, both.flat
-    shaded, bias = _shading_matters(ef_f, ef_s, np.maximum(ef_s.chi2, 1.0))
+    shaded, bias, d2 = _shading_matters(ef_f, ef_s, np.maximum(ef_s.chi2, 1.0))
+    if _image_shaded(d2):  # the image as a whole shows a brightness gradient: every marker takes the shaded fit
+        shaded = ef_s.ok.copy()
+    if np.any(shaded):  # the shaded model kept: a second Newton step (the first leaves ~3 % of its shift)
+        both = refine_shaded(both, shaded, x, y, val, seg, noise)
+        ef_s = both.shaded
+        shaded &= ef_s.ok
     V = np.where(shaded[:, None, None], both.shaded_residual_cov, both.flat_residual_cov)
     cov_noise = np.where(shaded[:, None, None], ef_s.centre_cov, ef_f.centre_cov)
     flat = ~shaded
@@ -1166,8 +1173,9 @@ def _shading_matters(flat, shaded, misfit) -> np.ndarray:
     by ``Δ``, whose covariance where there is no shading is ``V_shaded - V_flat`` (the shaded estimate is
     efficient under either, the flat one only without shading: Hausman's test), times ``misfit`` ``(S,)``
     (the variance inflation the residuals show: a profile the model misfits moves both fits apart too);
-    shading where ``d² = Δᵀ (V_shaded - V_flat)⁻¹ Δ / misfit > 13.8`` (χ²₂, 99.9 %). Returns that ``(S,)`` and
-    the covariance ``(S, 2, 2)`` to add to a flat centre for the shading the test may have missed."""
+    shading where ``d² = Δᵀ (V_shaded - V_flat)⁻¹ Δ / misfit > 13.8`` (χ²₂, 99.9 %). Returns that ``(S,)``,
+    the covariance ``(S, 2, 2)`` to add to a flat centre for the shading the test may have missed, and ``d²``
+    ``(S,)`` (inf where not computable; :func:`_image_shaded` pools them)."""
     d = flat.centre - shaded.centre
     Vd = (shaded.centre_cov - flat.centre_cov) * np.asarray(misfit)[:, None, None] + 1e-30 * np.eye(2)
     good = np.all(np.isfinite(Vd), axis=(1, 2)) & np.all(np.isfinite(d), axis=1) & (np.linalg.det(Vd) > 0)
@@ -1177,7 +1185,23 @@ def _shading_matters(flat, shaded, misfit) -> np.ndarray:
     # max(0, 1 - 2/d²) Δ Δᵀ) joins the flat fit's covariance
     keep = np.where(good & (d2 > 2.0), 1.0 - 2.0 / np.where(good & (d2 > 2.0), d2, 1.0), 0.0)
     bias = keep[:, None, None] * np.einsum("si,sj->sij", np.where(good[:, None], d, 0.0), np.where(good[:, None], d, 0.0))
-    return (d2 > _SHADING_D2) & shaded.ok, bias
+    return (d2 > _SHADING_D2) & shaded.ok, bias, d2
+
+
+_IMAGE_SHADING_P = 1e-3  # the image-wide test's false-alarm rate (χ²₂ₘ at 99.9 %)
+
+
+def _image_shaded(d2) -> bool:
+    """Whether the markers of one image together show shading: the sum of their Hausman ``d²`` (:func:`_shading_matters`,
+    each χ²₂ without shading) beyond χ²₂ₘ at 99.9 % for ``m`` markers (two or more).
+
+    Vignetting and uneven light are smooth over the image: every marker sees a gradient, most too weak for its
+    own test (a printed ring grid at 30 % vignetting: 13-21 of 35 beyond it, the rest a few σ short and left
+    with a bias the flat fit cannot show — 0.0199 px RMS against 0.0171 px with the shaded fit everywhere,
+    docs/uncertainty.md). Pooled, the markers' tests find it; where there is none (the twin's frames, every
+    condition of the robustness set but the vignetted ones) the sum stays at its χ²₂ₘ (mean ``d²`` 0.4-2.8)."""
+    d2 = np.asarray(d2)[np.isfinite(d2)]
+    return d2.size >= 2 and float(d2.sum()) > float(chdtri(2.0 * d2.size, _IMAGE_SHADING_P))
 
 
 def _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior, harmonics=None):

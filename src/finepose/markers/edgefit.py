@@ -36,7 +36,8 @@ from ._kernels import blurred_edge_groups, blurred_edge_system, shading_models, 
 from .conic import duals_from_params
 
 __all__ = ["EdgeFits", "ShadingFits", "dual_conic_params", "fit_blurred_ellipses", "fit_flat_and_shaded", "fit_textured_edges",
-           "grouped_covariance", "point_conic_params", "residual_centre_covariance", "sector_groups", "without_shading"]
+           "grouped_covariance", "point_conic_params", "refine_shaded", "residual_centre_covariance", "sector_groups",
+           "without_shading"]
 
 
 @dataclass(frozen=True)
@@ -458,3 +459,32 @@ def fit_flat_and_shaded(x, y, intensity, seg, noise, conic0, level0, step0, sigm
     shaded = EdgeFits(theta + step, centre[:, 1], noise_cov[:, 1], chi2_s, ok2[:, 1], None, H)
     return ShadingFits(flat_fits, shaded, jack[:, 0], jack[:, 1])
 
+
+
+def refine_shaded(fits: ShadingFits, which, x, y, intensity, seg, noise, *, sectors: int = SECTORS) -> ShadingFits:
+    """``fits`` (:func:`fit_flat_and_shaded`) with the shaded model of the fits ``which`` (``(S,)`` bool) one
+    Newton step further, its noise covariance, χ² and jackknife from one grouped pass at its solution.
+
+    The first step starts at the flat solution, where the shading moves the centre (0.03 px at 40 %
+    vignetting, several σ); the model is not linear in the conic, and one step leaves ~3 % of that shift
+    (its test: tests/markers/test_edgefit.py). Where the shaded model is the one kept, this second step
+    leaves ~0.1 %. Pixel arguments as :func:`fit_flat_and_shaded`.
+    """
+    which = np.asarray(which, bool) & fits.shaded.ok
+    if not np.any(which):
+        return fits
+    sh = fits.shaded
+    S, G = sh.params.shape[0], sectors // 2
+    x, y, I, na, nb, starts, npix = _flat_inputs("refine_shaded", x, y, intensity, seg, noise, S)
+    Hg, gg, cost, counts = blurred_edge_groups(sh.params, x, y, I, na, nb, starts, npix, which, sh.centre, G)
+    step, centre, noise_cov, jack, gstep, ok = shading_models(Hg, gg, counts, which & np.isfinite(cost), sh.params)
+    upd = which & ok[:, 1]
+    params, c, N, chi2, ok_s, H = (np.array(a, copy=True) for a in (sh.params, sh.centre, sh.centre_cov, sh.chi2, sh.ok,
+                                                                     sh.normal_matrix))
+    V = fits.shaded_residual_cov.copy()
+    params[upd] += step[upd]
+    c[upd], N[upd], V[upd] = centre[upd, 1], noise_cov[upd, 1], jack[upd, 1]
+    chi2[upd] = (cost[upd] - gstep[upd]) / np.maximum(npix[upd] - 10, 1)
+    H[upd] = Hg[upd].sum(axis=1)
+    ok_s[which & ~ok[:, 1]] = False
+    return ShadingFits(fits.flat, EdgeFits(params, c, N, chi2, ok_s, None, H), fits.flat_residual_cov, V)
