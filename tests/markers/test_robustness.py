@@ -113,3 +113,40 @@ def test_robustness_condition_statistics(name, intrinsics):
     z, false, outside, n = _pooled(name, 4, intrinsics)
     assert n == (140 if name == "printed_grid" else 24)
     _assert_honest(name, z, false, outside)
+
+
+def test_image_shading_test_holds_its_false_alarm_rate_and_finds_a_weak_gradient():
+    """_image_shaded pools the markers' Hausman d² (χ²₂ each without shading): on χ²₂ draws of 20 markers it
+    fires at its 0.1 % rate (Monte Carlo, 20 000 images); where every marker's d² is doubled (a gradient each
+    marker's own 99.9 % test finds in ~3 % of the markers) it fires in ~60 % of the images, tripled in nearly all."""
+    from finepose.markers.detect import _SHADING_D2, _image_shaded
+
+    rng = np.random.default_rng(0)
+    d2 = rng.chisquare(2, (20000, 20))
+    rate = np.mean([_image_shaded(d) for d in d2])
+    assert rate < 0.002  # binomial: 0.1 % ± 0.045 % (2σ 0.19 %)
+    weak = 2.0 * rng.chisquare(2, (2000, 20))
+    assert np.mean(weak > _SHADING_D2) < 0.04
+    assert np.mean([_image_shaded(d) for d in weak]) > 0.5
+    assert np.mean([_image_shaded(d) for d in 1.5 * weak]) > 0.98
+    assert not _image_shaded(np.array([np.inf, 3.0])) and not _image_shaded(np.array([40.0]))  # one finite marker: no pooling
+
+
+def test_printed_grid_without_intrinsics_no_worse_than_the_gradient_pole():
+    """Issue 17, "defaults that never hurt": on the printed ring grid (30 % vignetting, JPEG 90, 35°) the default
+    pole (intensity fits of both edges, shading tested over the image) is at least as accurate as the pole of
+    the two gradient fits (``outer_fit_harmonics=None``, the correction before the intensity fits), and its σ
+    holds (2 images, 70 markers)."""
+    from finepose.markers.detect import DetectorConfig
+
+    e_def, e_grad, z = [], [], []
+    for k in range(2):
+        case = make_case("printed_grid", rng=1000 + k)
+        r = evaluate(case)
+        e_def.append(r["errors"]), z.append(r["z"])
+        e_grad.append(evaluate(case, lambda im: detect_markers(im, config=DetectorConfig(outer_fit_harmonics=None)))["errors"])
+    rms = [float(np.sqrt(np.mean(np.sum(np.concatenate(e) ** 2, axis=1)))) for e in (e_def, e_grad)]
+    print("printed grid rms px: default", round(rms[0], 4), "gradient pole", round(rms[1], 4))
+    assert len(np.concatenate(e_def)) == 70
+    assert rms[0] <= rms[1]
+    _assert_honest("printed_grid", np.concatenate(z), 0, 0)
