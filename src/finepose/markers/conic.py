@@ -629,7 +629,7 @@ def _cone_centres(p: np.ndarray, origin: np.ndarray, unit: np.ndarray) -> tuple[
     return c, good, n
 
 
-def cone_centres(p, origin, unit, *, step: float = 1e-7) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def cone_centres(p, origin, unit, *, step: float = 1e-7, derivatives: bool = True) -> tuple:
     """Images of a circle's centre from its image alone, for the two plane solutions of a calibrated camera.
 
     The image of the centre is the pole of the plane's vanishing line (module
@@ -649,12 +649,14 @@ def cone_centres(p, origin, unit, *, step: float = 1e-7) -> tuple[np.ndarray, np
     unit : (k,) float
     step : float
         Relative step of the central differences.
+    derivatives : bool
+        False: no Jacobians (None; a tenth of the work).
 
     Returns
     -------
     centres : (k, 2, 2) float
         ``[:, s]``: centre (fit coordinates) for plane solution ``s``.
-    jacobians : (k, 2, 2, 5) float
+    jacobians : (k, 2, 2, 5) float or None
         Derivatives of each centre with respect to ``p``.
     ok : (k,) bool
         False where the conic is singular or not an ellipse's cone.
@@ -664,6 +666,9 @@ def cone_centres(p, origin, unit, *, step: float = 1e-7) -> tuple[np.ndarray, np
     p = np.asarray(p, dtype=np.float64)
     origin = np.asarray(origin, dtype=np.float64)
     unit = np.asarray(unit, dtype=np.float64)
+    if not derivatives:
+        c, good, nrm = _cone_centres(p, origin, unit)
+        return c, None, good, nrm
     h = step * np.maximum(1.0, np.abs(p))
     Q = np.repeat(p[:, None], 11, axis=1)  # (k, 11, 5): p, p + h e_j, p - h e_j
     Q[:, 1:6][:, np.arange(5), np.arange(5)] += h

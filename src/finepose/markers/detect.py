@@ -930,7 +930,9 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
     origin = np.array([w.origin for w in wins])
     if inner_only:
         p_in, cov_in, _ = _intensity_fits(wins, fits.params[0::per], reason)
-        c_n, _, mix = _cone_choice(p_in, origin, unit, np.zeros((n, 2)), np.full((n, 2, 2), np.inf), reason, prior)
+        # (the centres' derivatives are not needed here: the cone without its finite differences)
+        c_n, _, mix = _cone_choice(p_in, origin, unit, np.zeros((n, 2)), np.full((n, 2, 2), np.inf), reason, prior,
+                                   cone_centres(p_in, origin, unit, derivatives=False))
         cov_n = cov_in + mix
     elif mode == "cone":
         c_n, cov_n = _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior, cfg.outer_fit_harmonics)
@@ -1337,7 +1339,8 @@ def _cone_choice(p_in, origin, unit, c_pencil, cov_pencil, reason, prior=None, c
     ``prior`` ``(normals (n, 3) camera frame or NaN rows, σ rad)``: predicted plane normals (the
     tracker knows the sample's pose); each solution's weight gains ``exp(-½ (angle to the prior / σ)²)``.
     At a 45° tilt the two solutions' normals are ~90° apart, so even a rough prior decides.
-    ``cones``: :func:`.conic.cone_centres` of ``p_in`` where the caller has it already.
+    ``cones``: :func:`.conic.cone_centres` of ``p_in`` where the caller has it already (its Jacobians None:
+    ``L`` is left zero).
 
     Returns
     -------
@@ -1363,7 +1366,8 @@ def _cone_choice(p_in, origin, unit, c_pencil, cov_pencil, reason, prior=None, c
     wts /= wts.sum(axis=1, keepdims=True)
     c = np.einsum("ns,nsi->ni", wts, cc)
     L = np.zeros((n, 2, 10))
-    L[:, :, :5] = np.einsum("ns,nsij->nij", wts, Jc)
+    if Jc is not None:
+        L[:, :, :5] = np.einsum("ns,nsij->nij", wts, Jc)
     dc = cc - c[:, None]
     mix = np.einsum("ns,nsi,nsj->nij", wts, dc, dc)
     bad = ~ok
