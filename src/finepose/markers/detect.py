@@ -46,9 +46,11 @@ Full-frame search (:func:`detect_markers`):
      misfits many neighbouring pixels alike), and a pair of opposite sectors shares one group, so that
      a misfit that cancels in the centre (a profile that is not Gaussian) does not count;
    * *shading*: the inner edge is fitted also with a brightness gradient across the marker
-     (``fit_blurred_ellipses(shading=True)``; vignetting moves a flat model's centre by up to
-     0.03 px unseen by its residuals); the shaded fit is kept where Hausman's test says the gradient
-     is there, else the flat one with what the test may have missed added to its covariance
+     (vignetting moves a flat model's centre by up to 0.03 px unseen by its residuals; both models
+     and both jackknifes for one pass more than the flat fit, :func:`.edgefit.fit_flat_and_shaded`);
+     the shaded fit is kept where Hausman's test says the gradient is there — per marker, or over all
+     markers of the image together (:func:`_image_shaded`: vignetting is smooth, most markers' own
+     tests miss it) — else the flat one with what the test may have missed added to its covariance
      (:func:`_shading_matters`);
    * *a floor*: 5 % of the bias correction ``|c - c_inner|`` per axis, at most 0.004 px (what the
      corrected centres keep on noise-free independent renders, docs/uncertainty.md).
@@ -1113,7 +1115,7 @@ def _centres_and_derivatives(mode, fits, axe, ci, co_, reason):
 
 
 def _intensity_fits(wins, params, reason):
-    """The inner edge of every window with a band, refitted by :func:`.edgefit.fit_blurred_ellipses`
+    """The inner edge of every window with a band, refitted by :func:`.edgefit.fit_flat_and_shaded`
     from its gradient fit ``params`` ``(n, 5)``.
 
     Returns dual-conic parameters ``(n, 5)`` of the inner edges (the gradient fit where there was no
