@@ -1273,9 +1273,12 @@ def _outer_pencils(wins, fits, reason, p_in, cov_in, done, cones, starts, counts
             good = ef.ok & ok0
             if with_refit:  # (the pole: this edge's centre is in the result, so is what its residuals say)
                 V, c0_ = residual_centre_covariance(ef, x, y, val, seg, nz, textured=(conic0, harmonics, 1))
-                infl = _misfit_factor(V, c0_) / np.maximum(ef.chi2, 1.0)  # conic_cov is χ²-inflated already
+                # its noise covariance times the jackknife's inflation, as the inner edge's (conic_cov is χ²-inflated:
+                # undone). The χ² also counts misfits that cancel in the centre; with it kept as a floor the code-band
+                # rings' σ was 1.4× too large (z 0.70 per axis).
+                infl = _misfit_factor(V, c0_) / np.maximum(ef.chi2, 1.0)
                 ef = EdgeFits(ef.params, ef.centre, ef.centre_cov, ef.chi2, ef.ok,
-                              ef.conic_cov * np.maximum(infl, 1.0)[:, None, None], ef.normal_matrix)
+                              ef.conic_cov * infl[:, None, None], ef.normal_matrix)
             if np.any(good):
                 gi = np.asarray(use)[good]
                 dual, Dj = _dual_params_jacobian(ef.params[good, :5])
