@@ -1145,7 +1145,7 @@ def _intensity_fits(wins, params, reason):
     shaded, bias, d2 = _shading_matters(ef_f, ef_s, np.maximum(ef_s.chi2, 1.0))
     if _image_shaded(d2):  # the image as a whole shows a brightness gradient: every marker takes the shaded fit
         shaded = ef_s.ok.copy()
-    if np.any(shaded):  # the shaded model kept: a second Newton step (the first leaves ~3 % of its shift)
+    if np.any(shaded):  # the shaded model kept: a second Newton step (the first leaves ~6 % of its shift)
         both = refine_shaded(both, shaded, x, y, val, seg, noise)
         ef_s = both.shaded
         shaded &= ef_s.ok

@@ -421,8 +421,9 @@ def fit_flat_and_shaded(x, y, intensity, seg, noise, conic0, level0, step0, sigm
     step's trial is evaluated by one pass of the shaded model's system at it (shading zero, where its first
     eight rows are the flat model's system), which gives, per
     antipodal sector pair (:func:`._kernels.blurred_edge_groups`), the sums that both need: the shaded fit
-    is one Newton step from there (exact for the linearised fit, which the flat solution is the start of:
-    the shading is a few per cent, its model linear in ``u, v``), and the jackknife of either model
+    is one Newton step from there (exact for the linearised fit; where the shading moves the centre by
+    several σ this step leaves ~6 % of the shift, and :func:`refine_shaded` takes a second one), and the
+    jackknife of either model
     (:func:`residual_centre_covariance`) comes from the same sums — the flat one's from their first eight
     rows, the shaded one's with its scores moved by the step (``s_g - H_g δ``, the linearised residuals of
     the shaded solution). The shaded fit's χ² is the flat one's less the step's reduction ``gᵀ δ``.
@@ -466,9 +467,9 @@ def refine_shaded(fits: ShadingFits, which, x, y, intensity, seg, noise, *, sect
     Newton step further, its noise covariance, χ² and jackknife from one grouped pass at its solution.
 
     The first step starts at the flat solution, where the shading moves the centre (0.03 px at 40 %
-    vignetting, several σ); the model is not linear in the conic, and one step leaves ~3 % of that shift
-    (its test: tests/markers/test_edgefit.py). Where the shaded model is the one kept, this second step
-    leaves ~0.1 %. Pixel arguments as :func:`fit_flat_and_shaded`.
+    vignetting, several σ); the model is not linear in the conic and its weights follow the model, so one
+    step leaves ~6 % of that shift (tests/markers/test_edgefit.py). Where the shaded model is the one kept,
+    this second step leaves ~0.4 %. Pixel arguments as :func:`fit_flat_and_shaded`.
     """
     which = np.asarray(which, bool) & fits.shaded.ok
     if not np.any(which):
