@@ -46,9 +46,11 @@ Full-frame search (:func:`detect_markers`):
      misfits many neighbouring pixels alike), and a pair of opposite sectors shares one group, so that
      a misfit that cancels in the centre (a profile that is not Gaussian) does not count;
    * *shading*: the inner edge is fitted also with a brightness gradient across the marker
-     (``fit_blurred_ellipses(shading=True)``; vignetting moves a flat model's centre by up to
-     0.03 px unseen by its residuals); the shaded fit is kept where Hausman's test says the gradient
-     is there, else the flat one with what the test may have missed added to its covariance
+     (vignetting moves a flat model's centre by up to 0.03 px unseen by its residuals; both models
+     and both jackknifes for one pass more than the flat fit, :func:`.edgefit.fit_flat_and_shaded`);
+     the shaded fit is kept where Hausman's test says the gradient is there — per marker, or over all
+     markers of the image together (:func:`_image_shaded`: vignetting is smooth, most markers' own
+     tests miss it) — else the flat one with what the test may have missed added to its covariance
      (:func:`_shading_matters`);
    * *a floor*: 5 % of the bias correction ``|c - c_inner|`` per axis, at most 0.004 px (what the
      corrected centres keep on noise-free independent renders, docs/uncertainty.md).
@@ -87,14 +89,15 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from scipy.special import chdtri
 
 from ..camera.detections import Detections
 from ..camera.model import Intrinsics, distort_jacobian, project_normalized, unproject
 from ..errors import InputError, ShapeError
 from .conic import cone_centres, ellipses_from_conics, pencil_centres_jacobian, solve_dual_conics
 from ._kernels import annulus_pixels, fit_points, window_stage
-from .edgefit import (SECTORS, EdgeFits, dual_conic_params, fit_blurred_ellipses, fit_textured_edges, grouped_covariance,
-                      point_conic_params, residual_centre_covariance, sector_groups, without_shading)
+from .edgefit import (SECTORS, EdgeFits, dual_conic_params, fit_flat_and_shaded, fit_textured_edges, grouped_covariance,
+                      point_conic_params, refine_shaded, residual_centre_covariance, sector_groups)
 
 __all__ = [
     "MAX_MISFIT",
@@ -879,12 +882,12 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
     inner_only = prior_all and mode == "cone" and cfg.intensity_fit and cfg.max_refine_diameter_px is None
     lenses = _LensPatch.for_candidates(intr, cands, cfg) if intr is not None else [None] * len(cands)
     wins, rej, kept = [], [], []
-    rings = _outer_rings(cands)
+    rings = None if inner_only else _outer_rings(cands)  # (only the outer edge's band keeps clear of neighbours)
     for j, (cand, lens) in enumerate(zip(cands, lenses)):
         try:
             wins.append(_window_edges(img, cand, cfg, intr, lens, outer=not inner_only,
                                       step=_track_step(cand, cfg) if tracking else 1,
-                                      neighbours=_neighbours_of(cands, j, _window_half(cand, cfg)[1], rings)))
+                                      neighbours=None if inner_only else _neighbours_of(cands, j, _window_half(cand, cfg)[1], rings)))
             kept.append(j)
         except _Reject as r:
             rej.append((cand["centre"], r.reason))
@@ -929,7 +932,9 @@ def _refine_all(img, cands, cfg: DetectorConfig, intr: Intrinsics | None, normal
     origin = np.array([w.origin for w in wins])
     if inner_only:
         p_in, cov_in, _ = _intensity_fits(wins, fits.params[0::per], reason)
-        c_n, _, mix = _cone_choice(p_in, origin, unit, np.zeros((n, 2)), np.full((n, 2, 2), np.inf), reason, prior)
+        # (the centres' derivatives are not needed here: the cone without its finite differences)
+        c_n, _, mix = _cone_choice(p_in, origin, unit, np.zeros((n, 2)), np.full((n, 2, 2), np.inf), reason, prior,
+                                   cone_centres(p_in, origin, unit, derivatives=False))
         cov_n = cov_in + mix
     elif mode == "cone":
         c_n, cov_n = _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior, cfg.outer_fit_harmonics)
@@ -1110,7 +1115,7 @@ def _centres_and_derivatives(mode, fits, axe, ci, co_, reason):
 
 
 def _intensity_fits(wins, params, reason):
-    """The inner edge of every window with a band, refitted by :func:`.edgefit.fit_blurred_ellipses`
+    """The inner edge of every window with a band, refitted by :func:`.edgefit.fit_flat_and_shaded`
     from its gradient fit ``params`` ``(n, 5)``.
 
     Returns dual-conic parameters ``(n, 5)`` of the inner edges (the gradient fit where there was no
@@ -1131,20 +1136,21 @@ def _intensity_fits(wins, params, reason):
     noise = np.array([wins[i].noise for i in use])
     dot, ring = (np.array([wins[i].levels[j] for i in use]) for j in (0, 1))
     sigma = np.array([wins[i].spread / np.sqrt(2.0 * np.pi) / wins[i].r_in_px for i in use])
-    # Shaded model (a brightness gradient across the marker, e.g. vignetting) and the same held flat: the flat
+    # The flat model and the shaded one (a brightness gradient across the marker, e.g. vignetting): the flat
     # one is kept unless the data show the shading (:func:`_shading_matters`); the shading's two more
-    # parameters cost ~30 % in σ where there is none, and an ignored one moves the centre unseen.
-    ef_s = fit_blurred_ellipses(x, y, val, seg, noise, conic0, ring, dot - ring, sigma, shading=True)
-    ef_f = without_shading(ef_s)
-    shaded, bias = _shading_matters(ef_f, ef_s, np.maximum(ef_s.chi2, 1.0))
-    # the residual covariance of the model kept, per window (the other one's is not needed)
-    V, cov_noise = np.empty((len(use), 2, 2)), np.empty((len(use), 2, 2))
-    for keep_shaded, ef in ((True, ef_s), (False, ef_f)):
-        which = np.flatnonzero(shaded == keep_shaded)
-        if which.size:
-            ef_w, px = _fits_subset(ef, which, seg)
-            V[which], cov_noise[which] = residual_centre_covariance(ef_w, x[px], y[px], val[px],
-                                                                    np.searchsorted(which, seg[px]), noise[which])
+    # parameters cost ~30 % in σ where there is none, and an ignored one moves the centre unseen. Both, and
+    # the residual covariance of both, from the flat fit and one more pass (:func:`.edgefit.fit_flat_and_shaded`).
+    both = fit_flat_and_shaded(x, y, val, seg, noise, conic0, ring, dot - ring, sigma)
+    ef_s, ef_f = both.shaded, both.flat
+    shaded, bias, d2 = _shading_matters(ef_f, ef_s, np.maximum(ef_s.chi2, 1.0))
+    if _image_shaded(d2):  # the image as a whole shows a brightness gradient: every marker takes the shaded fit
+        shaded = ef_s.ok.copy()
+    if np.any(shaded):  # the shaded model kept: a second Newton step (the first leaves ~6 % of its shift)
+        both = refine_shaded(both, shaded, x, y, val, seg, noise)
+        ef_s = both.shaded
+        shaded &= ef_s.ok
+    V = np.where(shaded[:, None, None], both.shaded_residual_cov, both.flat_residual_cov)
+    cov_noise = np.where(shaded[:, None, None], ef_s.centre_cov, ef_f.centre_cov)
     flat = ~shaded
     V[flat] += bias[flat]
     cov_noise[flat] += bias[flat]
@@ -1163,16 +1169,6 @@ def _intensity_fits(wins, params, reason):
     return p, cov, done
 
 
-def _fits_subset(ef, which, seg):
-    """The fits ``which`` (sorted indices) of ``ef`` and the mask of their pixels (``seg``: each pixel's fit)."""
-    def take(a):
-        return None if a is None else a[which]
-
-    sub = type(ef)(ef.params[which], ef.centre[which], ef.centre_cov[which], ef.chi2[which], ef.ok[which],
-                   take(ef.conic_cov), take(ef.normal_matrix))
-    return sub, np.isin(seg, which)
-
-
 _SHADING_D2 = 13.8  # χ²₂ at 99.9 %: the shading is kept where the two centres differ beyond this
 
 
@@ -1181,10 +1177,11 @@ def _shading_matters(flat, shaded, misfit) -> np.ndarray:
     by ``Δ``, whose covariance where there is no shading is ``V_shaded - V_flat`` (the shaded estimate is
     efficient under either, the flat one only without shading: Hausman's test), times ``misfit`` ``(S,)``
     (the variance inflation the residuals show: a profile the model misfits moves both fits apart too);
-    shading where ``d² = Δᵀ (V_shaded - V_flat)⁻¹ Δ / misfit > 13.8`` (χ²₂, 99.9 %). Returns that ``(S,)`` and
-    the covariance ``(S, 2, 2)`` to add to a flat centre for the shading the test may have missed."""
+    shading where ``d² = Δᵀ (V_shaded - V_flat)⁻¹ Δ / misfit > 13.8`` (χ²₂, 99.9 %). Returns that ``(S,)``,
+    the covariance ``(S, 2, 2)`` to add to a flat centre for the shading the test may have missed, and ``d²``
+    ``(S,)`` (inf where not computable; :func:`_image_shaded` pools them)."""
     d = flat.centre - shaded.centre
-    Vd = (_shaded_cov(shaded) - flat.centre_cov) * np.asarray(misfit)[:, None, None] + 1e-30 * np.eye(2)
+    Vd = (shaded.centre_cov - flat.centre_cov) * np.asarray(misfit)[:, None, None] + 1e-30 * np.eye(2)
     good = np.all(np.isfinite(Vd), axis=(1, 2)) & np.all(np.isfinite(d), axis=1) & (np.linalg.det(Vd) > 0)
     d2 = np.full(d.shape[0], np.inf)
     d2[good] = np.einsum("si,sij,sj->s", d[good], np.linalg.inv(Vd[good]), d[good])
@@ -1192,12 +1189,23 @@ def _shading_matters(flat, shaded, misfit) -> np.ndarray:
     # max(0, 1 - 2/d²) Δ Δᵀ) joins the flat fit's covariance
     keep = np.where(good & (d2 > 2.0), 1.0 - 2.0 / np.where(good & (d2 > 2.0), d2, 1.0), 0.0)
     bias = keep[:, None, None] * np.einsum("si,sj->sij", np.where(good[:, None], d, 0.0), np.where(good[:, None], d, 0.0))
-    return (d2 > _SHADING_D2) & shaded.ok, bias
+    return (d2 > _SHADING_D2) & shaded.ok, bias, d2
 
 
-def _shaded_cov(fits) -> np.ndarray:
-    """Noise covariance ``(S, 2, 2)`` of the centres of shaded fits (``J_c H⁻¹ J_cᵀ``, not χ²-inflated)."""
-    return fits.centre_cov / np.maximum(fits.chi2, 1.0)[:, None, None]
+_IMAGE_SHADING_P = 1e-3  # the image-wide test's false-alarm rate (χ²₂ₘ at 99.9 %)
+
+
+def _image_shaded(d2) -> bool:
+    """Whether the markers of one image together show shading: the sum of their Hausman ``d²`` (:func:`_shading_matters`,
+    each χ²₂ without shading) beyond χ²₂ₘ at 99.9 % for ``m`` markers (two or more).
+
+    Vignetting and uneven light are smooth over the image: every marker sees a gradient, most too weak for its
+    own test (a printed ring grid at 30 % vignetting: 13-21 of 35 beyond it, the rest a few σ short and left
+    with a bias the flat fit cannot show — 0.0199 px RMS against 0.0171 px with the shaded fit everywhere,
+    docs/uncertainty.md). Pooled, the markers' tests find it; where there is none (the twin's frames, every
+    condition of the robustness set but the vignetted ones) the sum stays at its χ²₂ₘ (mean ``d²`` 0.4-2.8)."""
+    d2 = np.asarray(d2)[np.isfinite(d2)]
+    return d2.size >= 2 and float(d2.sum()) > float(chdtri(2.0 * d2.size, _IMAGE_SHADING_P))
 
 
 def _cone_centres(wins, fits, reason, origin, unit, starts, counts, prior, harmonics=None):
@@ -1265,9 +1273,12 @@ def _outer_pencils(wins, fits, reason, p_in, cov_in, done, cones, starts, counts
             good = ef.ok & ok0
             if with_refit:  # (the pole: this edge's centre is in the result, so is what its residuals say)
                 V, c0_ = residual_centre_covariance(ef, x, y, val, seg, nz, textured=(conic0, harmonics, 1))
-                infl = _misfit_factor(V, c0_) / np.maximum(ef.chi2, 1.0)  # conic_cov is χ²-inflated already
+                # its noise covariance times the jackknife's inflation, as the inner edge's (conic_cov is χ²-inflated:
+                # undone). The χ² also counts misfits that cancel in the centre; with it kept as a floor the code-band
+                # rings' σ was 1.4× too large (z 0.70 per axis).
+                infl = _misfit_factor(V, c0_) / np.maximum(ef.chi2, 1.0)
                 ef = EdgeFits(ef.params, ef.centre, ef.centre_cov, ef.chi2, ef.ok,
-                              ef.conic_cov * np.maximum(infl, 1.0)[:, None, None], ef.normal_matrix)
+                              ef.conic_cov * infl[:, None, None], ef.normal_matrix)
             if np.any(good):
                 gi = np.asarray(use)[good]
                 dual, Dj = _dual_params_jacobian(ef.params[good, :5])
@@ -1333,7 +1344,8 @@ def _cone_choice(p_in, origin, unit, c_pencil, cov_pencil, reason, prior=None, c
     ``prior`` ``(normals (n, 3) camera frame or NaN rows, σ rad)``: predicted plane normals (the
     tracker knows the sample's pose); each solution's weight gains ``exp(-½ (angle to the prior / σ)²)``.
     At a 45° tilt the two solutions' normals are ~90° apart, so even a rough prior decides.
-    ``cones``: :func:`.conic.cone_centres` of ``p_in`` where the caller has it already.
+    ``cones``: :func:`.conic.cone_centres` of ``p_in`` where the caller has it already (its Jacobians None:
+    ``L`` is left zero).
 
     Returns
     -------
@@ -1359,7 +1371,8 @@ def _cone_choice(p_in, origin, unit, c_pencil, cov_pencil, reason, prior=None, c
     wts /= wts.sum(axis=1, keepdims=True)
     c = np.einsum("ns,nsi->ni", wts, cc)
     L = np.zeros((n, 2, 10))
-    L[:, :, :5] = np.einsum("ns,nsij->nij", wts, Jc)
+    if Jc is not None:
+        L[:, :, :5] = np.einsum("ns,nsij->nij", wts, Jc)
     dc = cc - c[:, None]
     mix = np.einsum("ns,nsi,nsj->nij", wts, dc, dc)
     bad = ~ok
