@@ -11,6 +11,21 @@ examples::
 
 Within one run every point shares one calibration draw, so one run's coverage moves by several
 points from seed to seed; quote the pooled number over many seeds.
+
+``--decompose`` splits every done point's deviation of the true error from the measured one with the
+twin's truth. The run's tracker-to-instrument transform in force is a signed sum of reference
+measurements (the gauge-volume calibration's, the gauge re-checks': ``_Run.chain``), so
+
+    ε - ê = Σ_k w_k (e_k + a_k) - ē_t
+
+with ``e_k`` the tracker's error (rotation vector, shift of the gauge centre) at reference ``k``, ``a_k``
+its alignment error and ``ē_t`` the tracker's error at the point (mean over the hold samples). Each
+tracker error is split by re-running the tracker on the same detections with the true rig and true
+markers, perspective-corrected ("random": image noise), without the correction ("perspective"), with the
+true rig and the scanned markers ("reference_scan"), as the run did ("calibration"), and the stand's
+drift since the start ("rig_drift", ``Scene.rig_drift``). Each source is compared with its share of the
+budget: RMS, predicted RMS, mean d² (3 if right), share inside its own U95 ball; "closure" is what the
+linear split leaves of ε - ê (the arm moving during the hold, second-order terms).
 """
 
 from __future__ import annotations
@@ -23,6 +38,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from finepose.geometry import apply, rotvec_from_matrix
 
 
 def _rows(db) -> list[dict]:
@@ -50,6 +67,185 @@ def _line(name, pts) -> str:
             f"{np.median(ua):8.2f}  {zr[0]:5.2f} {zr[1]:5.2f} {zr[2]:5.2f}")
 
 
+class _Split:
+    """Records, for every tracker measurement of a twin run, its error split by source (see --decompose)."""
+
+    def __init__(self):
+        from finepose.run import runner, twin
+        from finepose.sim.scene import Scene
+        from finepose.tracking import Tracker
+
+        self.frames, self.by_id, self.busy = [], {}, False
+        self.scene = None
+        self.refs = {}  # the run's reference key -> split of that reference (with its alignment error)
+        self.points = []  # per done point: the split of ε - ê and the budget's parts
+        self._last_ref = None
+        self._cache = {}
+        split = self
+        o_track, o_scene, o_init = Tracker.measure, Scene.measure, twin.TwinWorld.__init__
+        o_ref, o_use, o_result = twin.TwinWorld.reference, runner._Run._use_reference, runner._Run.result
+
+        def tracker_measure(tr, det, *a, **k):
+            m = o_track(tr, det, *a, **k)
+            sc = split.scene
+            if not split.busy and sc is not None and tr is getattr(sc.tracker, "_tracker", sc.tracker):
+                split.busy = True
+                try:
+                    extra = [t.measure(det).T_rig_sample for t in split._trackers(sc)]
+                except Exception:  # noqa: BLE001 - a reference tracker failing drops this frame from the split
+                    extra = None
+                finally:
+                    split.busy = False
+                split.frames.append((m.T_rig_sample, extra, sc.true_T_rig_sample(), sc.rig_drift()))
+            return m
+
+        def scene_measure(sc, frames=1):
+            split.frames = []
+            m = o_scene(sc, frames)
+            if sc is split.scene:
+                split.by_id[id(m)] = split._aggregate(sc, split.frames)
+            return m
+
+        def init(w, *a, **k):
+            o_init(w, *a, **k)
+            split.scene = w.scene
+
+        def reference(w, T_inst, p, **k):
+            out = o_ref(w, T_inst, p, **k)
+            m_split = split.by_id.get(split._last_id)
+            if m_split is not None:
+                # the alignment error the twin drew: the reference minus what the tracker alone implies
+                T_ref = np.array(out["T_ref_mm"], float)
+                T_ref[:3, 3] *= 1e-3
+                e = {kk: v.copy() for kk, v in m_split.items()}
+                M = np.asarray(out["measurement"]["T_meas"], float)
+                from finepose.geometry import invert
+                a = T_ref[:3, 3] - (M @ invert(w.scene.true_T_rig_sample()))[:3, 3]
+                e["alignment"] = np.concatenate([np.zeros(3), a])
+                split._last_ref = e
+            return out
+
+        def use_reference(run, R, T_ref, t=None, measurement=None):
+            res = o_use(run, R, T_ref, t, measurement)
+            key = list(run.ref_records)[-1]
+            split.refs[key], split._last_ref = split._last_ref, None
+            return res
+
+        def result(run, pp, attempt, res, samples, truth, T_des, p_target, *a, **k):
+            out = o_result(run, pp, attempt, res, samples, truth, T_des, p_target, *a, **k)
+            split._point(run, samples, truth, T_des, p_target, out)
+            return out
+
+        Tracker.measure, Scene.measure, twin.TwinWorld.__init__ = tracker_measure, scene_measure, init
+        twin.TwinWorld.reference, runner._Run._use_reference, runner._Run.result = reference, use_reference, result
+        self._last_id = None
+        o_tw_measure = twin.TwinWorld.measure
+
+        def tw_measure(w, frames):
+            m = o_tw_measure(w, frames)
+            split._last_id = id(m)
+            return m
+
+        twin.TwinWorld.measure = tw_measure
+
+    def _trackers(self, sc):
+        from finepose.tracking import Tracker
+
+        key = (id(sc), id(sc.P_sample_ref))
+        if key not in self._cache:
+            kw = dict(normals=sc.normals_sample, tolerance=sc.tolerance, reference_sigma_m=sc.tracker.reference_sigma_m)
+            self._cache[key] = (Tracker(sc.rig_true, sc.P_sample_true, diameters=sc.diameters, correct_perspective=True,
+                                        **kw),
+                                Tracker(sc.rig_true, sc.P_sample_true, **kw), Tracker(sc.rig_true, sc.P_sample_ref, **kw))
+        return self._cache[key]
+
+    @staticmethod
+    def _aggregate(sc, frames) -> dict | None:
+        """Per source, the mean over the frames of (rotation vector, shift of the gauge centre) (6,)."""
+        from finepose.geometry import invert
+
+        ok = [f for f in frames if f[1] is not None]
+        if not ok:
+            return None
+        g = np.asarray(sc.gauge_volume_rig, float)
+
+        def d6(Ta, Tb, p):  # Ta against Tb at the sample point p: (rotation vector, shift)
+            return np.concatenate([rotvec_from_matrix(Ta[:3, :3] @ Tb[:3, :3].T), apply(Ta, p) - apply(Tb, p)])
+
+        out = {k: [] for k in ("random", "perspective", "reference_scan", "calibration", "rig_drift")}
+        for T_m, (T_x, T_xb, T_s), T_true, D in ok:
+            p = apply(invert(T_true), g)  # the sample point at the gauge centre
+            DT = D @ T_true
+            out["rig_drift"].append(d6(DT, T_true, p))
+            out["random"].append(d6(T_x, DT, p))
+            out["perspective"].append(d6(T_xb, T_x, p))
+            out["reference_scan"].append(d6(T_s, T_xb, p))
+            out["calibration"].append(d6(T_m, T_s, p))
+        return {k: np.mean(v, axis=0) for k, v in out.items()}
+
+    def _point(self, run, samples, truth, T_des, p_target, out):
+        if not truth:
+            return
+        e_t = [self.by_id.get(id(m)) for m in samples]
+        g = self.by_id.get(id(self.scene.gauge_measurement))
+        refs = {k: (g if k == "g" else self.refs.get(k)) for k in run.chain}
+        if any(v is None for v in e_t) or any(v is None for v in refs.values()):
+            return
+        src = ("random", "perspective", "reference_scan", "calibration", "rig_drift", "alignment")
+        split = {}
+        for k in src:
+            x = sum(w * refs[r].get(k, np.zeros(6)) for r, w in run.chain.items())
+            split[k] = x - np.mean([e.get(k, np.zeros(6)) for e in e_t], axis=0)
+        b = run.budget(samples, T_des, p_target)
+        ev = np.mean([t[0] for t in truth], axis=0)
+        av = np.mean([t[1] for t in truth], axis=0)
+        dev = np.concatenate([av - b.angle_estimate, ev - b.position_estimate])
+        self.points.append({"seed": self.scene.seed, "index": out["index"], "split": split, "deviation": dev,
+                            "parts": b.parts, "chain": dict(run.chain), "age_s": run.reference_age(),
+                            "P": b.position_covariance, "A": b.angle_covariance})
+
+
+_BUDGET_OF = {"random": ("tracker_random", "gauge_measurement_random"), "perspective": (),
+              "reference_scan": ("reference_scan",), "calibration": ("tracker_systematic",),
+              "rig_drift": ("rig_drift",), "alignment": ("gauge_alignment",)}
+
+
+def decomposition(points) -> str:
+    """The per-source table of --decompose (position in µm, angle in µrad)."""
+    from finepose.servo.uncertainty import u95_radius
+
+    lines = [f"{'kind':<9}{'source':<16}{'rms':>8}{'pred rms':>9}{'mean d2':>9}{'in own U95':>11}"]
+    for kind, sl in (("position", slice(3, 6)), ("angle", slice(0, 3))):
+        rows = list(_BUDGET_OF.items()) + [("closure", None), ("total", None)]
+        for key, parts in rows:
+            if key == "closure":
+                e = np.array([p["deviation"][sl] - sum(v[sl] for v in p["split"].values()) for p in points])
+                C = None
+            elif key == "total":
+                e = np.array([p["deviation"][sl] for p in points])
+                C = np.array([p["P" if kind == "position" else "A"] for p in points])
+            else:
+                e = np.array([p["split"][key][sl] for p in points])
+                C = np.array([sum((p["parts"].get(f"{kind}/{q}", np.zeros((3, 3))) for q in parts), np.zeros((3, 3)))
+                              for p in points])
+            rms = float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))) * 1e6
+            if C is None:
+                lines.append(f"{kind:<9}{key:<16}{rms:8.2f}")
+                continue
+            pred = float(np.sqrt(np.mean(np.trace(C, axis1=1, axis2=2)))) * 1e6
+            d2, inside = [], []
+            for x, S in zip(e, C):
+                w = np.linalg.eigvalsh(S)
+                if w[0] <= 1e-30:
+                    continue
+                d2.append(float(x @ np.linalg.solve(S, x)))
+                inside.append(np.linalg.norm(x) <= u95_radius(S))
+            nan = float("nan")
+            lines.append(f"{kind:<9}{key:<16}{rms:8.2f}{pred:9.2f}{np.mean(d2) if d2 else nan:9.2f}"
+                         f"{100 * np.mean(inside) if inside else nan:10.1f}%")
+    return "\n".join(lines)
+
+
 HEADER = (f"{'run':<28} {'points':>6} {'pos in':>9} {'ang in':>9} {'U95 um':>8} {'max um':>8} {'U95 mdeg':>8}"
           "  z rms (x y z)")
 
@@ -62,7 +258,10 @@ def main(argv=None) -> int:
     ap.add_argument("--plan", default=None, help="a plan.json instead of the twin plan")
     ap.add_argument("--scene", default=None)
     ap.add_argument("--journals", nargs="*", default=None, help="only read these journals")
+    ap.add_argument("--decompose", action="store_true", help="split every point's true error by source (twin)")
+    ap.add_argument("--keep", default=None, help="keep the runs' journals in this folder")
     a = ap.parse_args(argv)
+    split = _Split() if a.decompose and not a.journals else None
     print(HEADER)
     pooled = []
     if a.journals:
@@ -75,7 +274,9 @@ def main(argv=None) -> int:
         from finepose.run.twin import make_twin_plan, twin_scene_config
         from finepose.sim.scene import Scene
 
-        with tempfile.TemporaryDirectory() as tmp:
+        with tempfile.TemporaryDirectory() as tmp_dir:
+            tmp = a.keep or tmp_dir
+            Path(tmp).mkdir(parents=True, exist_ok=True)
             plan = a.plan
             if plan is None:
                 plan = Path(tmp) / "plan.json"
@@ -90,6 +291,17 @@ def main(argv=None) -> int:
                 pooled += pts
                 print(_line(f"seed {seed} ({time.perf_counter() - t0:.0f} s)", pts), flush=True)
     print(_line("pooled", pooled))
+    if split is not None and split.points:
+        print(f"\nsplit of the true error's deviation from the measured one, {len(split.points)} points "
+              "(position um, angle urad):")
+        print(decomposition(split.points))
+        for name, sel in (("transform as calibrated", lambda p: p["chain"] == {"g": 1.0}),
+                          ("re-referenced", lambda p: p["chain"] != {"g": 1.0})):
+            pts = [p for p in split.points if sel(p)]
+            if pts:
+                print(f"\n{name}: {len(pts)} points, reference age {np.median([p['age_s'] for p in pts]) / 60:.1f} min "
+                      "median")
+                print(decomposition(pts))
     print("in: true error vector (hold mean) within U95 of the measured one (goal 93-97 %); z rms: (true - measured) "
           "/ σ per tracker axis")
     return 0

@@ -465,15 +465,18 @@ class _Run:
         T0 = self.w.T_trk_inst
         done = self.j.events("calibration_done")
         t_cal = done[-1]["world"] if done and done[-1]["world"] is not None else self.w.now()
+        # the reference measurements the transform in force rests on (budget): key -> measurement
+        # (None: not known), when it was taken, and the transform's error as their signed sum
+        cal_ref = self.w.calibration_reference() if hasattr(self.w, "calibration_reference") else None
+        self.ref_records, self.ref_times, self.chain = {"g": cal_ref}, {"g": t_cal}, {"g": 1.0}
         self.baselines = [{"R": np.asarray(cal["R_inst_sample_reference"], float), "T_ref": T0, "T_at": T0,
-                           "t": t_cal}]
-        self.drift_rates: list = []  # (m/s, rad/s) of the rig drift each re-reference measured
-        self.last_reref_world = t_cal  # when the tracker-to-instrument transform was last corrected
+                           "t": t_cal, "key": "g", "chain": {"g": 1.0}}]
+        self.drift_obs: list = []  # (Δt s, shift (6,) rotation vector and gauge-centre shift, its noise (6, 6))
         refs = self.j.events("gauge_check")
         for e in refs:
             d = e["data"]
             self._use_reference(np.asarray(d["R_inst_sample"], float), _from_mm(d["T_ref_mm"]),
-                                e["world"] if e["world"] is not None else t_cal)
+                                e["world"] if e["world"] is not None else t_cal, d.get("measurement"))
         self.last_check_world = refs[-1]["world"] if refs else None
         if self.last_check_world is None:
             self.last_check_world = t_cal
@@ -835,28 +838,96 @@ class _Run:
 
     def budget(self, samples, T_des, p_target):
         """The per-point uncertainty budget of a hold (:class:`~finepose.servo.uncertainty.TargetUncertainty`):
-        the world's own (the twin: tracker random and systematic parts, the gauge-volume measurement,
-        the alignment), or, for a world that gives none, the tracker's reported covariance of the
-        hold mean; both with the arm's repeatability after acceptance (:class:`RunConfig`)."""
+        the world's own (the twin: tracker random and systematic parts against the reference
+        measurements the tracker-to-instrument transform in force rests on, :meth:`references`, and
+        their alignments), or, for a world that gives none, the tracker's reported covariance of the
+        hold mean; both with the arm's repeatability after acceptance (:class:`RunConfig`) and the
+        rig drift left in the transform (:meth:`drift_covariance`)."""
         from ..servo.uncertainty import TargetUncertainty, target_budget
 
         arm = {"arm_sigma_m": self.cfg.arm_sigma_um * 1e-6, "arm_sigma_rad": float(np.radians(self.cfg.arm_sigma_deg))}
         if hasattr(self.w, "budget"):
-            b = self.w.budget(samples, T_des, p_target, **arm)
+            refs = self.references()
+            b = self.w.budget(samples, T_des, p_target, **arm, **({} if refs is None else {"references": refs}))
         else:
             T = np.stack([m.T_rig_sample for m in samples])
             T_ach = transform_from(chordal_mean(T[:, :3, :3]), T[:, :3, 3].mean(axis=0))
             C = np.mean([m.covariance for m in samples], axis=0)
             b = target_budget(T_ach, T_des, p_target, random_cov=C, **arm)
-        # the rig's drift since the transform was last corrected, at the fastest rate measured so
-        # far (or the configured one), in an unknown direction: σ per axis = rate · Δt / √3
-        rate_m = max([self.cfg.rig_drift_um_per_h * 1e-6 / 3600.0] + [r[0] for r in self.drift_rates])
-        rate_rad = max([np.radians(self.cfg.rig_drift_deg_per_h) / 3600.0] + [r[1] for r in self.drift_rates])
-        dt = max(self.w.now() - self.last_reref_world, 0.0)
-        Sp = (rate_m * dt) ** 2 / 3.0 * np.eye(3)
-        Sa = (rate_rad * dt) ** 2 / 3.0 * np.eye(3)
+        Sp, Sa = self.drift_covariance()
         return TargetUncertainty(b.position_estimate, b.position_covariance + Sp, b.angle_estimate,
                                  b.angle_covariance + Sa, {**b.parts, "position/rig_drift": Sp, "angle/rig_drift": Sa})
+
+    def references(self):
+        """The transform in force as ``[(weight, reference measurement)]`` for the budget
+        (``target_budget(references=)``), or None if one of them is not known (a journal of an
+        earlier version: the calibration's measurement alone is used then)."""
+        out = []
+        for k, w in self.chain.items():
+            rec = self.ref_records.get(k)
+            if rec is None:
+                return None
+            out.append((w, rec))
+        return out
+
+    def reference_age(self, t=None) -> float:
+        """Δt (s) over which the rig's drift is not corrected in the transform in force: its error is
+        ``Σ w_k e_k`` over the references ``k`` taken at ``t_k`` (weights summing to 1), so a drift
+        ``v t`` leaves ``v (t - Σ w_k t_k)`` at time ``t`` (a baseline at a new orientation corrects
+        nothing: the drift before it stays in)."""
+        t = self.w.now() if t is None else float(t)
+        return max(t - sum(w * self.ref_times[k] for k, w in self.chain.items()), 0.0)
+
+    def drift_rate(self):
+        """The rig's drift rate as estimated from the re-references: ``(v̂, Σ_v̂)`` for the gauge-centre
+        shift (m/s, (3,), (3, 3)) and for the rotation (rad/s). Each re-reference measured a shift
+        ``s = v Δt + n`` with the noise covariance ``N`` of the two references it compares (their
+        image noise, calibration and scan differences, alignments: the budget of one against the
+        other); generalised least squares over them, with ``RunConfig.rig_drift_um_per_h`` /
+        ``_deg_per_h`` as a prior ``v ~ N(0, rate²/3 I)`` if given. Without either: zero (nothing is
+        known of the stand)."""
+        out = []
+        for sl, prior in ((slice(3, 6), self.cfg.rig_drift_um_per_h * 1e-6 / 3600.0),
+                          (slice(0, 3), np.radians(self.cfg.rig_drift_deg_per_h) / 3600.0)):
+            H = (3.0 / prior ** 2) * np.eye(3) if prior > 0 else np.zeros((3, 3))
+            b = np.zeros(3)
+            for dt, shift, N in self.drift_obs:
+                Ni = np.linalg.inv(N[sl, sl])
+                H += dt * dt * Ni
+                b += dt * Ni @ shift[sl]
+            if not np.any(H):
+                out.append((np.zeros(3), np.zeros((3, 3))))
+                continue
+            S = np.linalg.inv(H)
+            out.append((S @ b, S))
+        return out[0], out[1]
+
+    def drift_covariance(self):
+        """The rig-drift term of the budget, position and angle (3, 3) each: the drift left in the
+        transform in force, ``v Δt`` with ``Δt`` the :meth:`reference_age`, as its mean square over
+        the estimated rate, ``Δt² (v̂ v̂ᵀ + Σ_v̂)`` (the run does not correct the drift it predicts,
+        so the estimate stays the measured error and the drift is an uncorrected bias)."""
+        dt = self.reference_age()
+        (vp, Sp), (va, Sa) = self.drift_rate()
+        return dt * dt * (np.outer(vp, vp) + Sp), dt * dt * (np.outer(va, va) + Sa)
+
+    def _shift_noise(self, k_new, k_old):
+        """(6, 6) covariance (rotation, gauge-centre shift) of the difference of two reference
+        measurements' tracker errors, from the world's budget of one against the other (None if
+        either is unknown or the world gives no budget)."""
+        rn, ro = self.ref_records.get(k_new), self.ref_records.get(k_old)
+        if rn is None or ro is None or not hasattr(self.w, "budget"):
+            return None
+        from types import SimpleNamespace
+
+        m = SimpleNamespace(T_rig_sample=rn["T_meas"], covariance=rn["random_cov"], covariance_image=rn["random_cov"],
+                            calibration_jacobian=rn.get("systematic_jacobian"),
+                            reference_jacobian=rn.get("reference_jacobian"))
+        b = self.w.budget([m], rn["T_meas"], rn["p_target_sample"], references=[(1.0, ro)])
+        N = np.zeros((6, 6))
+        N[:3, :3] = b.angle_covariance
+        N[3:, 3:] = b.position_covariance + float(rn.get("alignment_sigma_m") or 0.0) ** 2 * np.eye(3)
+        return N
 
     def result(self, pp, attempt, res, samples, truth, T_des, p_target, drift_um, drift_deg, mid, r, t_split,
                markers=None):
@@ -902,7 +973,7 @@ class _Run:
 
     REFERENCE_SHARE_DEG = 10.0
 
-    def _use_reference(self, R, T_ref, t=None) -> dict:
+    def _use_reference(self, R, T_ref, t=None, measurement=None) -> dict:
         """Fold a reference measurement into the tracker-to-instrument transform.
 
         The tracker's systematic error depends on how the sample is turned (which markers, seen how),
@@ -911,9 +982,16 @@ class _Run:
         :attr:`REFERENCE_SHARE_DEG` of the same orientation (the calibration's, at first): their
         difference is the drift since then, applied to the transform in force at that time. A
         reference at a new orientation becomes that orientation's baseline and changes nothing.
-        A re-reference also measures the rig's drift rate (its shift over the time since the
-        reference it is compared with), for the drift term of the per-point budget."""
+
+        For the budget the transform's error is kept as the signed sum of the reference
+        measurements' errors (:attr:`chain`): a re-reference against baseline ``b`` makes it
+        ``e_new - e_b + (the chain of b's transform)``. A re-reference also measures the rig's drift
+        (its shift over the time since the reference it is compared with), for :meth:`drift_rate`.
+        ``measurement``: the reference's own measurement (:meth:`TwinWorld.reference`), or None."""
         t = self.w.now() if t is None else float(t)
+        key = f"check{len(self.ref_records)}"
+        self.ref_records[key] = _record_arrays(measurement)
+        self.ref_times[key] = t
         best, best_a = None, np.radians(self.REFERENCE_SHARE_DEG)
         for b in self.baselines:
             a = float(rotation_angle_between(R, b["R"]))
@@ -921,18 +999,25 @@ class _Run:
                 best, best_a = b, a
         old = self.w.T_trk_inst
         if best is None:
-            self.baselines.append({"R": R, "T_ref": T_ref, "T_at": old, "t": t})
+            self.baselines.append({"R": R, "T_ref": T_ref, "T_at": old, "t": t, "key": key, "chain": dict(self.chain)})
             return {"action": "baseline", "shift_um": None, "shift_deg": None}
         D = T_ref @ invert(best["T_ref"])  # the drift since that reference
         new = D @ best["T_at"]
         g = self.w.gauge_inst
         dt = t - best["t"]
         if dt > 0:
-            self.drift_rates.append((float(np.linalg.norm(apply(D, g) - g)) / dt,
-                                     float(rotation_angle_between(D, np.eye(4))) / dt))
-        best.update(T_ref=T_ref, T_at=new, t=t)
+            N = self._shift_noise(key, best["key"])
+            if N is not None:
+                from ..geometry import rotvec_from_matrix
+
+                self.drift_obs.append((dt, np.concatenate([rotvec_from_matrix(D[:3, :3]), apply(D, g) - g]), N))
+        chain = dict(best["chain"])
+        chain[key] = chain.get(key, 0.0) + 1.0
+        chain[best["key"]] = chain.get(best["key"], 0.0) - 1.0
+        chain = {k: w for k, w in chain.items() if abs(w) > 1e-12}
+        best.update(T_ref=T_ref, T_at=new, t=t, key=key, chain=chain)
+        self.chain = dict(chain)
         self.w.T_trk_inst = new
-        self.last_reref_world = t
         return {"action": "re-referenced",
                 "shift_um": float(np.linalg.norm(apply(new, g) - apply(old, g))) * 1e6,
                 "shift_deg": float(np.degrees(rotation_angle_between(new, old)))}
@@ -949,11 +1034,20 @@ class _Run:
             self.j.event("error", point=pp.index, phase="gauge_check", message=str(exc))
             return
         R = T_inst[:3, :3]
-        used = self._use_reference(R, _from_mm(ref["T_ref_mm"]))
+        used = self._use_reference(R, _from_mm(ref["T_ref_mm"]), measurement=ref.get("measurement"))
         self.j.event("gauge_check", point=pp.index, attempt=attempt, reason="points" if due_n else "minutes",
                      R_inst_sample=R, T_trk_inst_mm=_mm(self.w.T_trk_inst), **ref, **used)
         self.last_check_world = self.w.now()
         self.since_check = 0
+
+
+def _record_arrays(d):
+    """A reference measurement (:meth:`TwinWorld.reference`'s ``measurement``, perhaps read back
+    from the journal as lists) with arrays, or None."""
+    if not d:
+        return None
+    return {k: (v if v is None or isinstance(v, str) or k == "alignment_sigma_m" else np.asarray(v, dtype=float))
+            for k, v in d.items()}
 
 
 def _densify(arm, q_from, q_to, *, max_step_m: float = 0.1, max_joint: float = float(np.radians(20.0))) -> list:

@@ -166,14 +166,15 @@ class TwinWorld:
         """Robot-world/hand-eye calibration, then the gauge volume (moves the robot: journaled by the proxy)."""
         s = self.scene
         s.calibrate()
-        s.calibrate_gauge_volume()
+        s.calibrate_gauge_volume(uncertainty_m=self.alignment_uncertainty_m)
         R = s.R_rig_sample_des_true
         T_inst_gauge = transform_from(R, self.gauge_inst - R @ s.p_target_sample)
         self.T_trk_inst = s.T_rig_sample_gauge @ invert(T_inst_gauge)
         g = s.gauge_measurement
         self.gauge_measurement = {"T_rig_sample": g.T_rig_sample, "covariance_image": _image_cov(g),
                                   "calibration_jacobian": g.calibration_jacobian,
-                                  "reference_jacobian": g.reference_jacobian}
+                                  "reference_jacobian": g.reference_jacobian,
+                                  "p_target_sample": s.p_target_sample, "alignment_sigma_m": s.gauge_alignment_sigma_m}
         return self.calibration()
 
     def calibration(self) -> dict:
@@ -199,15 +200,33 @@ class TwinWorld:
         self.gauge_measurement = None if not g else {k: (None if v is None else np.asarray(v, float))
                                                      for k, v in g.items()}
 
+    def calibration_reference(self) -> dict | None:
+        """The gauge-volume calibration's measurement as a reference of the tracker-to-instrument
+        transform (the form of :meth:`reference`'s ``measurement``), or None if unknown."""
+        g = self.gauge_measurement
+        if not g or g.get("T_rig_sample") is None:
+            return None
+        p = g.get("p_target_sample")
+        a = g.get("alignment_sigma_m")
+        return {"T_meas": g["T_rig_sample"], "random_cov": g["covariance_image"],
+                "systematic_jacobian": g.get("calibration_jacobian"), "reference_jacobian": g.get("reference_jacobian"),
+                "p_target_sample": self.scene.p_target_sample if p is None else p,
+                "alignment_sigma_m": self.alignment_uncertainty_m if a is None else float(a)}
+
     # ------------------------------------------------------------------ uncertainty budget
-    def budget(self, samples, T_des, p_target_sample, *, arm_sigma_m: float = 0.0, arm_sigma_rad: float = 0.0):
+    def budget(self, samples, T_des, p_target_sample, *, arm_sigma_m: float = 0.0, arm_sigma_rad: float = 0.0,
+               references=None):
         """The per-point uncertainty budget (:func:`finepose.servo.uncertainty.target_budget`) of the
         hold: ``samples`` the hold's pose measurements (their mean is the estimate), ``T_des`` the
         desired pose (tracker frame). Random parts: the image noise of the hold samples (independent
         between samples: their mean's covariance is the mean over n) and of the gauge-volume
         measurement; systematic: the rig calibration and the reference scan, through the difference of
         their Jacobians between the point and the gauge-volume measurement (what both share cancels);
-        the gauge alignment (``alignment_uncertainty_m``) and the arm after acceptance."""
+        the gauge alignment (``alignment_uncertainty_m``) and the arm after acceptance.
+
+        ``references`` (the run's): the reference measurements the tracker-to-instrument transform in
+        force rests on, ``[(weight, measurement dict of reference())]`` (``target_budget(references=)``);
+        without it, the gauge-volume calibration's measurement alone (the transform as calibrated)."""
         from ..geometry import chordal_mean
         from ..servo.uncertainty import target_budget
 
@@ -222,6 +241,12 @@ class TwinWorld:
 
         g = self.gauge_measurement or {}
         s = self.scene
+        if references is not None:
+            return target_budget(
+                T_mean, T_des, p_target_sample, random_cov=rand, systematic_jacobian=mean_of("calibration_jacobian"),
+                calibration_covariance=s.rig_covariance.covariance, arm_sigma_m=arm_sigma_m,
+                arm_sigma_rad=arm_sigma_rad, reference_jacobian=mean_of("reference_jacobian"),
+                reference_sigma_m=s.tracker.reference_sigma_m, references=references)
         return target_budget(
             T_mean, T_des, p_target_sample, random_cov=rand,
             systematic_jacobian=mean_of("calibration_jacobian"),
@@ -245,7 +270,13 @@ class TwinWorld:
         T_true = self.scene.true_T_rig_sample()
         T_ref = m.T_rig_sample @ invert(T_true)
         T_ref[:3, 3] += self._rng.normal(scale=self.alignment_uncertainty_m, size=3)
-        return {"T_ref_mm": _mm(T_ref), "frames": int(m.frames), "n_markers": int(m.n_markers)}
+        # the measurement itself (SI), for the budget of the points measured against this reference
+        meas = {"T_meas": m.T_rig_sample, "random_cov": _image_cov(m),
+                "systematic_jacobian": getattr(m, "calibration_jacobian", None),
+                "reference_jacobian": getattr(m, "reference_jacobian", None),
+                "p_target_sample": np.asarray(p_target_sample, dtype=float),
+                "alignment_sigma_m": self.alignment_uncertainty_m}
+        return {"T_ref_mm": _mm(T_ref), "frames": int(m.frames), "n_markers": int(m.n_markers), "measurement": meas}
 
     def set_reference(self, T_trk_inst_mm) -> None:
         self.T_trk_inst = _from_mm(T_trk_inst_mm)

@@ -192,6 +192,7 @@ def target_budget(
     reference_sigma_m: float = 0.0,
     gauge_p_target_sample=None,
     gauge_T_des=None,
+    references=None,
 ) -> TargetUncertainty:
     """Covariance of the achieved error at a target defined against the gauge volume.
 
@@ -244,6 +245,15 @@ def target_budget(
         The gauge-volume pose the targets are defined from (``T_rig_sample`` at the gauge volume
         as calibrated); only its rotation is used, for ``R_turn``. Default: ``gauge_T_meas``
         (equal to first order: they differ by the arm's error at the gauge pose).
+    references : sequence of (weight, dict), optional
+        Instead of the single gauge-volume measurement: the target is defined in a frame
+        (``T_des = X T_inst``, the run's tracker-to-instrument transform ``X``) that several
+        reference measurements made, as the signed sum ``Σ w_k e_k`` of their tracker errors at the
+        gauge centre (a re-referenced run: ``X = E_n E_b⁻¹ X_b``, weights ±1). Each dict holds
+        ``T_meas`` (4, 4), ``p_target_sample`` (3,) (the sample point at the gauge centre then),
+        ``random_cov`` (6, 6), and optionally ``systematic_jacobian``, ``reference_jacobian`` and
+        ``alignment_sigma_m`` (that reference's independent alignment). The turn of the target is
+        inside ``X``'s argument, so no ``R_turn`` applies. Replaces every ``gauge_*`` argument.
 
     Returns
     -------
@@ -268,6 +278,9 @@ def target_budget(
     Ct = np.asarray(random_cov, dtype=float)
     parts["position/tracker_random"] = Jt @ Ct @ Jt.T
     parts["angle/tracker_random"] = Ct[:3, :3].copy()
+    if references is not None:
+        return _chain_budget(T_meas, p, Jt, e_pos, e_ang, Ct, parts, references, systematic_jacobian,
+                             calibration_covariance, reference_jacobian, reference_sigma_m, arm_sigma_m, arm_sigma_rad)
     if gauge_random_cov is not None:
         Cg = np.asarray(gauge_random_cov, dtype=float)
         parts["position/gauge_measurement_random"] = Jg @ Cg @ Jg.T
@@ -289,6 +302,51 @@ def target_budget(
         parts["position/reference_scan"] = s2 * Pd @ Pd.T
         parts["angle/reference_scan"] = s2 * Ad @ Ad.T
     parts["position/gauge_alignment"] = float(gauge_alignment_sigma_m) ** 2 * np.eye(3)
+    parts["position/arm_after_acceptance"] = float(arm_sigma_m) ** 2 * np.eye(3)
+    parts["angle/arm_after_acceptance"] = float(arm_sigma_rad) ** 2 * np.eye(3)
+    P = sum(v for k, v in parts.items() if k.startswith("position/"))
+    A = sum(v for k, v in parts.items() if k.startswith("angle/"))
+    return TargetUncertainty(e_pos, P, e_ang, A, parts)
+
+
+def _chain_budget(T_meas, p, Jt, e_pos, e_ang, Ct, parts, references, systematic_jacobian, calibration_covariance,
+                  reference_jacobian, reference_sigma_m, arm_sigma_m, arm_sigma_rad) -> TargetUncertainty:
+    """:func:`target_budget` with ``references``: ``ε = ê + Σ w_k e_k - e_t + r`` (see there)."""
+    Dt = None if systematic_jacobian is None else np.asarray(systematic_jacobian, dtype=float)
+    Gt = None if reference_jacobian is None else np.asarray(reference_jacobian, dtype=float)
+    Pd = None if Dt is None or calibration_covariance is None else Jt @ Dt
+    Ad = None if Pd is None else Dt[:3].copy()
+    Pg = None if Gt is None or reference_sigma_m <= 0 else Jt @ Gt
+    Ag = None if Pg is None else Gt[:3].copy()
+    Pr, Ar, align = np.zeros((3, 3)), np.zeros((3, 3)), 0.0
+    for w, ref in references:
+        w = float(w)
+        Jk = _point_jacobian(np.asarray(ref["T_meas"], float), np.asarray(ref["p_target_sample"], float).reshape(3))
+        Ck = np.asarray(ref["random_cov"], dtype=float)
+        Pr += w * w * Jk @ Ck @ Jk.T
+        Ar += w * w * Ck[:3, :3]
+        align += w * w * float(ref.get("alignment_sigma_m") or 0.0) ** 2
+        Dk = ref.get("systematic_jacobian")
+        if Pd is not None and Dk is not None:
+            Dk = np.asarray(Dk, dtype=float)
+            Pd = Pd - w * Jk @ Dk
+            Ad = Ad - w * Dk[:3]
+        Gk = ref.get("reference_jacobian")
+        if Pg is not None and Gk is not None:
+            Gk = np.asarray(Gk, dtype=float)
+            Pg = Pg - w * Jk @ Gk
+            Ag = Ag - w * Gk[:3]
+    parts["position/gauge_measurement_random"] = Pr
+    parts["angle/gauge_measurement_random"] = Ar
+    if Pd is not None:
+        St = np.asarray(calibration_covariance, dtype=float)
+        parts["position/tracker_systematic"] = Pd @ St @ Pd.T
+        parts["angle/tracker_systematic"] = Ad @ St @ Ad.T
+    if Pg is not None:
+        s2 = float(reference_sigma_m) ** 2
+        parts["position/reference_scan"] = s2 * Pg @ Pg.T
+        parts["angle/reference_scan"] = s2 * Ag @ Ag.T
+    parts["position/gauge_alignment"] = align * np.eye(3)
     parts["position/arm_after_acceptance"] = float(arm_sigma_m) ** 2 * np.eye(3)
     parts["angle/arm_after_acceptance"] = float(arm_sigma_rad) ** 2 * np.eye(3)
     P = sum(v for k, v in parts.items() if k.startswith("position/"))
