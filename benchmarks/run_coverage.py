@@ -127,6 +127,8 @@ class _Split:
 
         def use_reference(run, R, T_ref, t=None, measurement=None):
             res = o_use(run, R, T_ref, t, measurement)
+            if res["action"] == "re-referenced":
+                split.last_reref = run.w.now() if t is None else float(t)
             key = list(run.ref_records)[-1]
             split.refs[key], split._last_ref = split._last_ref, None
             return res
@@ -139,6 +141,7 @@ class _Split:
         Tracker.measure, Scene.measure, twin.TwinWorld.__init__ = tracker_measure, scene_measure, init
         twin.TwinWorld.reference, runner._Run._use_reference, runner._Run.result = reference, use_reference, result
         self._last_id = None
+        self.last_reref = None
         o_tw_measure = twin.TwinWorld.measure
 
         def tw_measure(w, frames):
@@ -197,12 +200,23 @@ class _Split:
             x = sum(w * refs[r].get(k, np.zeros(6)) for r, w in run.chain.items())
             split[k] = x - np.mean([e.get(k, np.zeros(6)) for e in e_t], axis=0)
         b = run.budget(samples, T_des, p_target)
+        # the budget before this work (main): the calibration's measurement alone (turned by R_turn),
+        # and the drift at the fastest rate measured, over the time since the last re-reference
+        bo = run.w.budget(samples, T_des, p_target)
+        t_cal = run.ref_times["g"]
+        rate_p = max([np.linalg.norm(sh[3:]) / dt for dt, sh, _ in run.drift_obs] + [0.0])
+        rate_a = max([np.linalg.norm(sh[:3]) / dt for dt, sh, _ in run.drift_obs] + [0.0])
+        age = max(run.w.now() - (self.last_reref if self.last_reref is not None else t_cal), 0.0)
+        parts_old = {**bo.parts, "position/rig_drift": (rate_p * age) ** 2 / 3 * np.eye(3),
+                     "angle/rig_drift": (rate_a * age) ** 2 / 3 * np.eye(3)}
         ev = np.mean([t[0] for t in truth], axis=0)
         av = np.mean([t[1] for t in truth], axis=0)
         dev = np.concatenate([av - b.angle_estimate, ev - b.position_estimate])
         self.points.append({"seed": self.scene.seed, "index": out["index"], "split": split, "deviation": dev,
                             "parts": b.parts, "chain": dict(run.chain), "age_s": run.reference_age(),
-                            "P": b.position_covariance, "A": b.angle_covariance})
+                            "P": b.position_covariance, "A": b.angle_covariance, "parts_old": parts_old,
+                            "P_old": sum(v for k, v in parts_old.items() if k.startswith("position/")),
+                            "A_old": sum(v for k, v in parts_old.items() if k.startswith("angle/"))})
 
 
 _BUDGET_OF = {"random": ("tracker_random", "gauge_measurement_random"), "perspective": (),
@@ -210,10 +224,12 @@ _BUDGET_OF = {"random": ("tracker_random", "gauge_measurement_random"), "perspec
               "rig_drift": ("rig_drift",), "alignment": ("gauge_alignment",)}
 
 
-def decomposition(points) -> str:
-    """The per-source table of --decompose (position in µm, angle in µrad)."""
+def decomposition(points, old: bool = False) -> str:
+    """The per-source table of --decompose (position in µm, angle in µrad); ``old``: against the
+    budget before the reference chain (the calibration's measurement alone, the fastest drift rate)."""
     from finepose.servo.uncertainty import u95_radius
 
+    sfx = "_old" if old else ""
     lines = [f"{'kind':<9}{'source':<16}{'rms':>8}{'pred rms':>9}{'mean d2':>9}{'in own U95':>11}"]
     for kind, sl in (("position", slice(3, 6)), ("angle", slice(0, 3))):
         rows = list(_BUDGET_OF.items()) + [("closure", None), ("total", None)]
@@ -223,10 +239,10 @@ def decomposition(points) -> str:
                 C = None
             elif key == "total":
                 e = np.array([p["deviation"][sl] for p in points])
-                C = np.array([p["P" if kind == "position" else "A"] for p in points])
+                C = np.array([p[("P" if kind == "position" else "A") + sfx] for p in points])
             else:
                 e = np.array([p["split"][key][sl] for p in points])
-                C = np.array([sum((p["parts"].get(f"{kind}/{q}", np.zeros((3, 3))) for q in parts), np.zeros((3, 3)))
+                C = np.array([sum((p["parts" + sfx].get(f"{kind}/{q}", np.zeros((3, 3))) for q in parts), np.zeros((3, 3)))
                               for p in points])
             rms = float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))) * 1e6
             if C is None:
@@ -295,6 +311,9 @@ def main(argv=None) -> int:
         print(f"\nsplit of the true error's deviation from the measured one, {len(split.points)} points "
               "(position um, angle urad):")
         print(decomposition(split.points))
+        print("\nthe same against the budget before the reference chain (calibration measurement alone, fastest "
+              "drift rate):")
+        print(decomposition(split.points, old=True))
         for name, sel in (("transform as calibrated", lambda p: p["chain"] == {"g": 1.0}),
                           ("re-referenced", lambda p: p["chain"] != {"g": 1.0})):
             pts = [p for p in split.points if sel(p)]

@@ -1,0 +1,182 @@
+"""The run's budget against its re-referenced transform: the reference chain, the drift rate and age.
+
+A run's tracker-to-instrument transform in force is a signed sum of reference measurements (the
+gauge-volume calibration's, the gauge re-checks'); ``target_budget(references=)`` propagates their
+covariances into the point. Checked here against a Monte Carlo of re-drawn rig calibrations and image
+noise on the twin's tracker, and the drift estimate against its closed form and a Monte Carlo.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from finepose.run.runner import RunConfig, _Run
+from finepose.servo.uncertainty import target_budget
+
+
+def _mean_d2(Y, C):
+    return float(np.mean(np.einsum("ki,ij,kj->k", Y, np.linalg.inv(C), Y)))
+
+
+def test_reference_chain_budget_against_monte_carlo_of_calibrations_and_image_noise():
+    """Gauge calibration g facing the cameras; a baseline b0 and a later re-reference n of the sample
+    turned 50°; a point measured at 52° after them: the transform in force is ``e_n - e_b0 + e_g`` and
+    ``ε - ê = e_n - e_b0 + e_g - e_t`` (tracker errors at the gauge centre). Over re-drawn rig
+    calibrations and image noise its spread matches the budget (mean d² 3), for the position and the
+    angle; the budget of the calibration's measurement alone, its angle share turned with the target
+    (the demo's frame, not the run's), does not."""
+    from finepose.camera.simulate import perturb_rig, simulate_detections
+    from finepose.geometry import apply, invert, matrix_from_rotvec, rotvec_from_matrix, transform_from
+    from finepose.sim.scene import Scene
+    from finepose.tracking import Tracker
+
+    sc = Scene(seed=3)
+    g0 = np.zeros(3)  # the gauge centre (rig origin)
+    Tg = sc.desired_pose(g0)
+    axis = np.array([1.0, 0.3, 0.0]) / np.linalg.norm([1.0, 0.3, 0.0])
+
+    def turned(deg, p):  # the sample point p at the gauge centre, turned by deg about axis
+        R = matrix_from_rotvec(np.radians(deg) * axis) @ Tg[:3, :3]
+        return transform_from(R, g0 - R @ p)
+
+    p_g = sc.p_target_sample
+    p_b, p_t = p_g + np.array([4e-3, -2e-3, 0.0]), p_g + np.array([-3e-3, 3e-3, 0.0])
+    poses = {"g": Tg, "b0": turned(50.0, p_b), "n": turned(53.0, p_b), "t": turned(52.0, p_t)}
+    points = {"g": p_g, "b0": p_b, "n": p_b, "t": p_t}
+    frames = {"g": 4, "b0": 4, "n": 4, "t": 2}
+
+    def detect(T, rng):
+        return simulate_detections(sc.rig_true, apply(T, sc.P_sample_true), sc.normals_sample @ T[:3, :3].T,
+                                   sc.diameters, rng=rng, noise=sc.detection_noise).detections
+
+    def measure(tr, k, rng):  # a frame-averaged measurement, as Scene.measure makes it
+        ms = [tr.measure(detect(poses[k], rng)) for _ in range(frames[k])]
+        T = np.mean([m.T_rig_sample for m in ms], axis=0)
+        U, _, Vt = np.linalg.svd(T[:3, :3])
+        T[:3, :3] = U @ Vt
+        return T, ms
+
+    def err6(T, k):  # tracker error at the gauge centre: (rotation vector, shift)
+        Tt = poses[k]
+        p = apply(invert(Tt), g0)
+        return np.concatenate([rotvec_from_matrix(T[:3, :3] @ Tt[:3, :3].T), apply(T, p) - apply(Tt, p)])
+
+    # the budget, from one measurement of each with the servo side's tracker
+    rng = np.random.default_rng(1)
+    refs, meas = {}, {}
+    for k in poses:
+        T, ms = measure(sc.tracker, k, rng)
+        meas[k] = {"T_meas": T, "p_target_sample": points[k],
+                   "random_cov": np.mean([m.covariance - m.covariance_reference for m in ms], axis=0) / len(ms),
+                   "systematic_jacobian": np.mean([m.calibration_jacobian for m in ms], axis=0)}
+    chain = [(1.0, meas["n"]), (-1.0, meas["b0"]), (1.0, meas["g"])]
+    t = meas["t"]
+    S = sc.rig_covariance.covariance
+    b = target_budget(t["T_meas"], t["T_meas"], p_t, random_cov=t["random_cov"],
+                      systematic_jacobian=t["systematic_jacobian"], calibration_covariance=S, references=chain)
+    old = target_budget(t["T_meas"], t["T_meas"], p_t, random_cov=t["random_cov"],
+                        systematic_jacobian=t["systematic_jacobian"], calibration_covariance=S,
+                        gauge_T_meas=meas["g"]["T_meas"], gauge_random_cov=meas["g"]["random_cov"],
+                        gauge_systematic_jacobian=meas["g"]["systematic_jacobian"], gauge_p_target_sample=p_g,
+                        gauge_T_des=Tg)
+    # the parts are what the chain says: random variances add, the gauge's weight enters squared
+    np.testing.assert_allclose(np.trace(b.parts["angle/gauge_measurement_random"]),
+                               sum(np.trace(meas[k]["random_cov"][:3, :3]) for k in ("g", "b0", "n")), rtol=1e-12)
+    g = np.random.default_rng(7)
+    X = []
+    for _ in range(40):
+        tr = Tracker(perturb_rig(sc.rig_true, sc.calibration_error, rng=g), sc.P_sample_ref, normals=sc.normals_sample,
+                     tolerance=sc.tolerance, reference_sigma_m=sc.tracker.reference_sigma_m)
+        e = {k: err6(measure(tr, k, g)[0], k) for k in poses}
+        X.append(e["n"] - e["b0"] + e["g"] - e["t"])
+    X = np.array(X)
+    X -= X.mean(axis=0)  # the scan error's constant share (one scan for every trial)
+    d2_pos, d2_ang = _mean_d2(X[:, 3:], b.position_covariance), _mean_d2(X[:, :3], b.angle_covariance)
+    assert 1.8 < d2_pos < 4.2, d2_pos
+    assert 1.8 < d2_ang < 4.2, d2_ang
+    # the budget before: the angle share of the calibration's measurement turned by 52° with the
+    # target, the re-references' noise left out
+    assert _mean_d2(X[:, :3], old.angle_covariance) > 2 * d2_ang
+
+
+class _World:
+    """The least of a world that :meth:`_Run._use_reference` and the drift terms need."""
+
+    def __init__(self):
+        self.t = 0.0
+        self.T_trk_inst = np.eye(4)
+        self.gauge_inst = np.zeros(3)
+
+    def now(self):
+        return self.t
+
+
+def _bare_run(cfg=None):
+    run = object.__new__(_Run)
+    run.cfg, run.w = cfg or RunConfig(), _World()
+    run.ref_records, run.ref_times, run.chain = {"g": None}, {"g": 0.0}, {"g": 1.0}
+    run.baselines = [{"R": np.eye(3), "T_ref": np.eye(4), "T_at": np.eye(4), "t": 0.0, "key": "g", "chain": {"g": 1.0}}]
+    run.drift_obs = []
+    return run
+
+
+def test_reference_age_follows_the_chain_through_a_baseline_at_a_new_orientation():
+    """A baseline at a new orientation corrects nothing: the drift before it stays in the transform.
+    Calibration at 0, baseline of a 30° orientation at 600 s, re-reference of it at 1800 s: the
+    transform is ``e_n - e_b + e_g``, so at 2400 s the drift of 2400 - (1800 - 600 + 0) = 1200 s is
+    left (not the 600 s since the last re-reference); a re-reference at the calibration's orientation
+    then leaves only the time since it."""
+    from finepose.geometry import matrix_from_rotvec, transform_from
+
+    run = _bare_run()
+    R30 = matrix_from_rotvec(np.radians([30.0, 0.0, 0.0]))
+    drift = lambda t: transform_from(np.eye(3), np.array([1e-9, 0.0, 0.0]) * t)  # noqa: E731
+    run.w.t = 600.0
+    assert run._use_reference(R30, drift(600.0))["action"] == "baseline"
+    run.w.t = 1800.0
+    assert run._use_reference(R30, drift(1800.0))["action"] == "re-referenced"
+    assert run.chain == {"check2": 1.0, "check1": -1.0, "g": 1.0}
+    run.w.t = 2400.0
+    assert run.reference_age() == pytest.approx(1200.0)
+    run.w.t = 3000.0
+    run._use_reference(np.eye(3), drift(3000.0))
+    assert run.chain == {"check3": 1.0} and run.reference_age(3300.0) == pytest.approx(300.0)
+
+
+def test_drift_rate_is_the_generalised_least_squares_estimate_and_covers_the_truth():
+    """The rate from shifts ``s_i = v Δt_i + n_i``, ``n_i ~ N(0, N_i)``: equal to the whitened
+    least-squares solution (a second implementation), its covariance ``(Σ Δt² N⁻¹)⁻¹`` right over a
+    Monte Carlo of the noise (mean d² 3), the prior of ``RunConfig.rig_drift_um_per_h`` alone when
+    nothing was measured, and zero without either."""
+    g = np.random.default_rng(4)
+    v = np.array([4.0, -3.0, 2.0]) * 1e-6 / 3600.0  # m/s
+    dts = np.array([900.0, 1500.0, 1200.0, 2400.0])
+    Ns = []
+    for _ in dts:
+        A = g.normal(size=(6, 6)) * 2e-6
+        Ns.append(A @ A.T + (1e-6) ** 2 * np.eye(6))
+    run = _bare_run()
+    assert np.all(run.drift_rate()[0][1] == 0.0) and np.all(run.drift_covariance()[0] == 0.0)
+    d2 = []
+    for trial in range(400):
+        run.drift_obs = [(dt, np.r_[np.zeros(3), v * dt] + g.multivariate_normal(np.zeros(6), N), N)
+                         for dt, N in zip(dts, Ns)]
+        (vh, Sv), _ = run.drift_rate()
+        if trial == 0:  # whitened stacked least squares
+            L = [np.linalg.cholesky(np.linalg.inv(N[3:, 3:])).T for N in Ns]
+            A = np.vstack([Li * dt for Li, dt in zip(L, dts)])
+            y = np.concatenate([Li @ s[3:] for Li, (_, s, _) in zip(L, run.drift_obs)])
+            np.testing.assert_allclose(vh, np.linalg.lstsq(A, y, rcond=None)[0], rtol=1e-8, atol=1e-16)
+            np.testing.assert_allclose(Sv, np.linalg.inv(A.T @ A), rtol=1e-8)
+        d2.append(float((vh - v) @ np.linalg.solve(Sv, vh - v)))
+    assert 2.6 < np.mean(d2) < 3.4
+    # the drift term: the mean square of the drift left after the reference age
+    run.w.t = 1800.0
+    Sp, _ = run.drift_covariance()
+    (vh, Sv), _ = run.drift_rate()
+    np.testing.assert_allclose(Sp, 1800.0 ** 2 * (np.outer(vh, vh) + Sv), rtol=1e-12)
+    # a prior alone: v ~ N(0, rate²/3 I)
+    run = _bare_run(RunConfig(rig_drift_um_per_h=6.0))
+    run.w.t = 3600.0
+    np.testing.assert_allclose(run.drift_covariance()[0], (6e-6) ** 2 / 3 * np.eye(3), rtol=1e-12)
