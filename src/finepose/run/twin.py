@@ -246,7 +246,9 @@ class TwinWorld:
                 T_mean, T_des, p_target_sample, random_cov=rand, systematic_jacobian=mean_of("calibration_jacobian"),
                 calibration_covariance=s.rig_covariance.covariance, arm_sigma_m=arm_sigma_m,
                 arm_sigma_rad=arm_sigma_rad, reference_jacobian=mean_of("reference_jacobian"),
-                reference_sigma_m=s.tracker.reference_sigma_m, references=references)
+                reference_sigma_m=s.tracker.reference_sigma_m, references=references,
+                reference_covariance=getattr(s, "reference_covariance", None),
+                calibration_reference_covariance=getattr(s, "calibration_reference_covariance", None))
         return target_budget(
             T_mean, T_des, p_target_sample, random_cov=rand,
             systematic_jacobian=mean_of("calibration_jacobian"),
