@@ -142,6 +142,7 @@ class _Split:
         twin.TwinWorld.reference, runner._Run._use_reference, runner._Run.result = reference, use_reference, result
         self._last_id = None
         self.last_reref = None
+        self.alternatives = {}  # name -> RunConfig: the drift term recomputed with it (offline)
         o_tw_measure = twin.TwinWorld.measure
 
         def tw_measure(w, frames):
@@ -212,7 +213,16 @@ class _Split:
         ev = np.mean([t[0] for t in truth], axis=0)
         av = np.mean([t[1] for t in truth], axis=0)
         dev = np.concatenate([av - b.angle_estimate, ev - b.position_estimate])
-        self.points.append({"seed": self.scene.seed, "index": out["index"], "split": split, "deviation": dev,
+        alt = {}
+        for name, cfg in self.alternatives.items():  # the same point with another drift prior
+            cfg0, run.cfg = run.cfg, cfg
+            try:
+                Sp2, Sa2 = run.drift_covariance()
+            finally:
+                run.cfg = cfg0
+            alt[name] = (b.position_covariance - b.parts["position/rig_drift"] + Sp2,
+                         b.angle_covariance - b.parts["angle/rig_drift"] + Sa2)
+        self.points.append({"seed": self.scene.seed, "alternatives": alt, "index": out["index"], "split": split, "deviation": dev,
                             "parts": b.parts, "chain": dict(run.chain), "age_s": run.reference_age(),
                             "P": b.position_covariance, "A": b.angle_covariance, "parts_old": parts_old,
                             "P_old": sum(v for k, v in parts_old.items() if k.startswith("position/")),
@@ -276,8 +286,20 @@ def main(argv=None) -> int:
     ap.add_argument("--journals", nargs="*", default=None, help="only read these journals")
     ap.add_argument("--decompose", action="store_true", help="split every point's true error by source (twin)")
     ap.add_argument("--keep", default=None, help="keep the runs' journals in this folder")
+    ap.add_argument("--rig-drift-um-per-h", type=float, default=0.0, help="the runs' drift prior (RunConfig)")
+    ap.add_argument("--rig-drift-deg-per-h", type=float, default=0.0)
+    ap.add_argument("--alt-prior", type=float, nargs=2, default=None, metavar=("UM_PER_H", "DEG_PER_H"),
+                    help="with --decompose: also the coverage with this drift prior instead (offline, same runs)")
     a = ap.parse_args(argv)
     split = _Split() if a.decompose and not a.journals else None
+    from finepose.run import RunConfig
+
+    config = RunConfig(rig_drift_um_per_h=a.rig_drift_um_per_h, rig_drift_deg_per_h=a.rig_drift_deg_per_h)
+    if split is not None:
+        split.alternatives["no prior"] = RunConfig()
+        if a.alt_prior:
+            split.alternatives[f"prior {a.alt_prior[0]:g} um/h, {a.alt_prior[1]:g} deg/h"] = RunConfig(
+                rig_drift_um_per_h=a.alt_prior[0], rig_drift_deg_per_h=a.alt_prior[1])
     print(HEADER)
     pooled = []
     if a.journals:
@@ -301,7 +323,10 @@ def main(argv=None) -> int:
             for seed in range(a.first_seed, a.first_seed + a.seeds):
                 db = Path(tmp) / f"run-{seed}.db"
                 t0 = time.perf_counter()
-                out, j = start_run(plan, db, scene_path=a.scene, seed=seed, twin_state_path=str(Path(tmp) / f"t{seed}"))
+                if db.exists():
+                    db.unlink()
+                out, j = start_run(plan, db, scene_path=a.scene, seed=seed, config=config,
+                                   twin_state_path=str(Path(tmp) / f"t{seed}"))
                 j.close()
                 pts = _rows(db)
                 pooled += pts
@@ -321,6 +346,17 @@ def main(argv=None) -> int:
                 print(f"\n{name}: {len(pts)} points, reference age {np.median([p['age_s'] for p in pts]) / 60:.1f} min "
                       "median")
                 print(decomposition(pts))
+        from finepose.servo.uncertainty import u95_radius
+
+        for name in split.alternatives:
+            print(f"\ncoverage with the drift term of {name!r} (offline, same runs): points, position, angle")
+            for seed in sorted({p["seed"] for p in split.points}) + [None]:
+                pts = [p for p in split.points if seed is None or p["seed"] == seed]
+                ins = np.array([(np.linalg.norm(p["deviation"][3:]) <= u95_radius(p["alternatives"][name][0]),
+                                 np.linalg.norm(p["deviation"][:3]) <= u95_radius(p["alternatives"][name][1]))
+                                for p in pts], float)
+                label = "pooled" if seed is None else f"seed {seed}"
+                print(f"  {label:<10} {len(pts):5d} {100 * ins[:, 0].mean():7.1f}% {100 * ins[:, 1].mean():7.1f}%")
     print("in: true error vector (hold mean) within U95 of the measured one (goal 93-97 %); z rms: (true - measured) "
           "/ σ per tracker axis")
     return 0

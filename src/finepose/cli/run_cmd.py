@@ -43,6 +43,9 @@ def add_parser(sub) -> None:
     p.add_argument("--max-attempts", type=int, default=None, help="positioning attempts per point (3)")
     p.add_argument("--recheck-points", type=int, default=None, help="gauge-volume re-check every N points (10; 0 off)")
     p.add_argument("--recheck-minutes", type=float, default=None, help="... or every M minutes (30; 0 off)")
+    p.add_argument("--rig-drift-um-per-h", type=float, default=None, help="the camera stand's drift rate as known "
+                   "beforehand (its stability), a prior of the budget's drift term (0: none, the re-checks alone)")
+    p.add_argument("--rig-drift-deg-per-h", type=float, default=None, help="... and of its rotation (0)")
     p.add_argument("--no-uncertainty-gate", action="store_true", help="accept a point on its measured error alone, "
                    "not on the 95 %% bound of its full uncertainty budget (docs/run.md)")
     p.add_argument("--no-report", action="store_true", help="do not write the HTML report")
@@ -120,7 +123,8 @@ def _config(args, base=None):
     for flag, key in (("count_s", "count_s"), ("on_lost_tracking", "on_lost_tracking"),
                       ("on_robot_error", "on_robot_error"), ("instrument_retries", "instrument_retries"),
                       ("max_attempts", "max_attempts"), ("recheck_points", "recheck_points"),
-                      ("recheck_minutes", "recheck_minutes")):
+                      ("recheck_minutes", "recheck_minutes"), ("rig_drift_um_per_h", "rig_drift_um_per_h"),
+                      ("rig_drift_deg_per_h", "rig_drift_deg_per_h")):
         v = getattr(args, flag)
         if v is not None:
             d[key] = v

@@ -187,7 +187,14 @@ class TwinWorld:
                 # the gauge-volume calibration's measurement, for the per-point uncertainty budget
                 # (SI: m, rad; Jacobians as the tracker returns them)
                 "gauge_measurement": {k: (None if v is None else np.asarray(v, float).tolist()) for k, v in g.items()},
-                "tracker": s.tracker_state()}  # the rig and markers refined by the calibration (sim.scene)
+                "tracker": s.tracker_state(),  # the rig and markers refined by the calibration (sim.scene)
+                # what the budget knows of the calibration's own uncertainty (the refinement's posterior,
+                # sim.scene), so that a resumed run has the same budget
+                "budget_covariances": {"rig": np.asarray(s.rig_covariance.covariance).tolist(),
+                                       "rig_source": s.rig_covariance.source,
+                                       "reference": _list_or_none(getattr(s, "reference_covariance", None)),
+                                       "calibration_reference": _list_or_none(
+                                           getattr(s, "calibration_reference_covariance", None))}}
 
     def restore_calibration(self, d: dict) -> None:
         s = self.scene
@@ -196,6 +203,14 @@ class TwinWorld:
         s.T_rig_sample_gauge = _from_mm(d["T_rig_sample_gauge_mm"])
         self.T_trk_inst = _from_mm(d["T_trk_inst_mm"])
         s.restore_tracker_state(d.get("tracker", {}))
+        bc = d.get("budget_covariances")
+        if bc:
+            from ..camera.uncertainty import RigCovariance
+
+            s._set_rig_est(s.rig_est, RigCovariance(s.rig_est.names, np.asarray(bc["rig"], float), bc.get("rig_source", "")))
+            s.reference_covariance = None if bc.get("reference") is None else np.asarray(bc["reference"], float)
+            s.calibration_reference_covariance = None if bc.get("calibration_reference") is None else \
+                np.asarray(bc["calibration_reference"], float)
         g = d.get("gauge_measurement")
         self.gauge_measurement = None if not g else {k: (None if v is None else np.asarray(v, float))
                                                      for k, v in g.items()}
@@ -258,6 +273,8 @@ class TwinWorld:
             gauge_alignment_sigma_m=self.alignment_uncertainty_m, arm_sigma_m=arm_sigma_m, arm_sigma_rad=arm_sigma_rad,
             reference_jacobian=mean_of("reference_jacobian"), gauge_reference_jacobian=g.get("reference_jacobian"),
             reference_sigma_m=s.tracker.reference_sigma_m,
+            reference_covariance=getattr(s, "reference_covariance", None),
+            calibration_reference_covariance=getattr(s, "calibration_reference_covariance", None),
             gauge_p_target_sample=s.p_target_sample,  # the calibration's point at the gauge centre
             gauge_T_des=s.T_rig_sample_gauge)  # turned points carry the gauge's angle error turned with them
 
@@ -321,6 +338,10 @@ class _RecordingTracker:
         m = self._tracker.measure(*args, **kwargs)
         self._used.update(int(i) for i in np.asarray(m.marker_ids).ravel())
         return m
+
+
+def _list_or_none(a):
+    return None if a is None else np.asarray(a, dtype=float).tolist()
 
 
 def _image_cov(m) -> np.ndarray:
