@@ -88,8 +88,9 @@ class RunConfig:
         The arm's repeatability after the accepting measurement (σ per axis), in the per-point
         uncertainty budget; 0 in the twin (the arm holds still), the robot's datasheet on hardware.
     rig_drift_um_per_h, rig_drift_deg_per_h : float
-        The camera stand's drift rate as far as known beforehand (its stability); the budget's
-        rig-drift term uses the larger of this and the fastest drift the gauge re-checks measured.
+        The camera stand's drift rate as far as known beforehand (its stability): the prior
+        ``v ~ N(0, rate²/3 I)`` of the drift rate the budget's rig-drift term estimates from the
+        gauge re-checks (:meth:`_Run.drift_rate`); 0: no prior (the re-checks alone).
     accept_on_bound95 : bool
         Uncertainty gate before the count: a point whose 95 % bound on the error (full budget) is
         beyond the tolerance is servoed again to the tolerance less its U95 (once per point).
