@@ -180,3 +180,54 @@ def test_drift_rate_is_the_generalised_least_squares_estimate_and_covers_the_tru
     run = _bare_run(RunConfig(rig_drift_um_per_h=6.0))
     run.w.t = 3600.0
     np.testing.assert_allclose(run.drift_covariance()[0], (6e-6) ** 2 / 3 * np.eye(3), rtol=1e-12)
+
+
+def test_a_resumed_run_rebuilds_the_reference_chain_and_the_drift_rate(tmp_path, plan_file, scene_file, monkeypatch):
+    """The chain (weights, reference times and measurements) and the drift estimate a run had when it
+    was stopped are rebuilt from the journal on resume: the budget of the points after the resume
+    rests on the same references."""
+    import threading
+
+    from finepose.run import RunConfig, resume_run, start_run
+    from finepose.run import runner
+
+    runs = []
+    orig_setup = runner._Run.setup
+
+    def setup(self):
+        orig_setup(self)
+        self.setup_chain, self.setup_drift_rate = dict(self.chain), self.drift_rate()
+        runs.append(self)
+
+    monkeypatch.setattr(runner._Run, "setup", setup)
+    stop = threading.Event()
+
+    def progress(done, total):
+        if done >= 4:
+            stop.set()
+
+    cfg = RunConfig(recheck_points=1, recheck_minutes=0.0, count_s=300.0)
+    out, j = start_run(plan_file, tmp_path / "run.db", scene_path=scene_file, stop=stop, progress=progress, config=cfg)
+    j.close()
+    assert out.state == "stopped"
+    live = runs[-1]
+    assert len(live.chain) >= 1 and any(k != "g" for k in live.ref_records) and live.drift_obs
+    chain, times = dict(live.chain), dict(live.ref_times)
+    recs = {k: v for k, v in live.ref_records.items()}
+    rate = live.drift_rate()
+    out2, j = resume_run(tmp_path / "run.db", stop=threading.Event())
+    j.close()
+    rebuilt = runs[-1]
+    assert rebuilt is not live and out2.state == "completed"
+    # the chain as it was at the stop: the resumed run has re-checked since (its chain moved on), so
+    # compare what setup() rebuilt: replay the same references
+    n = len(times)
+    assert list(rebuilt.ref_times)[:n] == list(times)
+    np.testing.assert_allclose([rebuilt.ref_times[k] for k in times], list(times.values()), rtol=0, atol=1e-9)
+    for k, rec in recs.items():
+        for name in ("T_meas", "random_cov", "systematic_jacobian", "p_target_sample"):
+            np.testing.assert_allclose(rebuilt.ref_records[k][name], rec[name], rtol=1e-12, atol=1e-15)
+    assert rebuilt.setup_chain == chain
+    for (v1, S1), (v2, S2) in zip(rate, rebuilt.setup_drift_rate):
+        np.testing.assert_allclose(v2, v1, rtol=1e-9, atol=1e-18)
+        np.testing.assert_allclose(S2, S1, rtol=1e-9, atol=1e-30)
