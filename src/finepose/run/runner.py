@@ -881,10 +881,11 @@ class _Run:
 
     def drift_rate(self):
         """The rig's drift rate as estimated from the re-references: ``(v̂, Σ_v̂)`` for the gauge-centre
-        shift (m/s, (3,), (3, 3)) and for the rotation (rad/s). Each re-reference measured a shift
-        ``s = v Δt + n`` with the noise covariance ``N`` of the two references it compares (their
-        image noise, calibration and scan differences, alignments: the budget of one against the
-        other); generalised least squares over them, with ``RunConfig.rig_drift_um_per_h`` /
+        shift (m/s, (3,), (3, 3)) and for the rotation (rad/s). Each check measured a shift
+        ``s = v Δt + n`` with the noise covariance ``N`` of the references it compares (their image
+        noise, calibration and scan differences, alignments: the budget of one against the other; a
+        baseline at a new orientation against the transform in force, see :meth:`_use_reference`);
+        generalised least squares over them (treated as independent), with ``RunConfig.rig_drift_um_per_h`` /
         ``_deg_per_h`` as a prior ``v ~ N(0, rate²/3 I)`` if given. Without either: zero (nothing is
         known of the stand)."""
         out = []
@@ -912,19 +913,21 @@ class _Run:
         (vp, Sp), (va, Sa) = self.drift_rate()
         return dt * dt * (np.outer(vp, vp) + Sp), dt * dt * (np.outer(va, va) + Sa)
 
-    def _shift_noise(self, k_new, k_old):
-        """(6, 6) covariance (rotation, gauge-centre shift) of the difference of two reference
-        measurements' tracker errors, from the world's budget of one against the other (None if
-        either is unknown or the world gives no budget)."""
-        rn, ro = self.ref_records.get(k_new), self.ref_records.get(k_old)
-        if rn is None or ro is None or not hasattr(self.w, "budget"):
+    def _shift_noise(self, k_new, against):
+        """(6, 6) covariance (rotation, gauge-centre shift) of the difference between a reference
+        measurement's tracker error and the signed sum ``against`` (``[(key, weight)]``) of others',
+        from the world's budget of one against the others (None if one is unknown or the world gives
+        no budget)."""
+        rn = self.ref_records.get(k_new)
+        ro = [(w, self.ref_records.get(k)) for k, w in against]
+        if rn is None or any(r is None for _, r in ro) or not hasattr(self.w, "budget"):
             return None
         from types import SimpleNamespace
 
         m = SimpleNamespace(T_rig_sample=rn["T_meas"], covariance=rn["random_cov"], covariance_image=rn["random_cov"],
                             calibration_jacobian=rn.get("systematic_jacobian"),
                             reference_jacobian=rn.get("reference_jacobian"))
-        b = self.w.budget([m], rn["T_meas"], rn["p_target_sample"], references=[(1.0, ro)])
+        b = self.w.budget([m], rn["T_meas"], rn["p_target_sample"], references=ro)
         N = np.zeros((6, 6))
         N[:3, :3] = b.angle_covariance
         N[3:, 3:] = b.position_covariance + float(rn.get("alignment_sigma_m") or 0.0) ** 2 * np.eye(3)
@@ -986,8 +989,11 @@ class _Run:
 
         For the budget the transform's error is kept as the signed sum of the reference
         measurements' errors (:attr:`chain`): a re-reference against baseline ``b`` makes it
-        ``e_new - e_b + (the chain of b's transform)``. A re-reference also measures the rig's drift
-        (its shift over the time since the reference it is compared with), for :meth:`drift_rate`.
+        ``e_new - e_b + (the chain of b's transform)``. Every check also observes the rig's drift, for
+        :meth:`drift_rate`: a re-reference its shift over the time since the reference it is compared
+        with; a baseline its difference from the transform in force over the reference age, whose
+        noise includes the tracker's orientation-dependent error (the budget of the new reference
+        against the chain: larger, and weighted accordingly).
         ``measurement``: the reference's own measurement (:meth:`TwinWorld.reference`), or None."""
         t = self.w.now() if t is None else float(t)
         key = f"check{len(self.ref_records)}"
@@ -999,15 +1005,25 @@ class _Run:
             if a <= best_a:
                 best, best_a = b, a
         old = self.w.T_trk_inst
+        g = self.w.gauge_inst
         if best is None:
+            # not a correction, but an observation of the drift: the reference against the transform in
+            # force differs by the drift over the reference age, plus the tracker's orientation-dependent
+            # error (in the noise: the budget of this reference against the chain)
+            age = self.reference_age(t)
+            N = self._shift_noise(key, list(self.chain.items())) if age > 0 else None
+            if N is not None:
+                from ..geometry import rotvec_from_matrix
+
+                S = T_ref @ invert(old)
+                self.drift_obs.append((age, np.concatenate([rotvec_from_matrix(S[:3, :3]), apply(S, g) - g]), N))
             self.baselines.append({"R": R, "T_ref": T_ref, "T_at": old, "t": t, "key": key, "chain": dict(self.chain)})
             return {"action": "baseline", "shift_um": None, "shift_deg": None}
         D = T_ref @ invert(best["T_ref"])  # the drift since that reference
         new = D @ best["T_at"]
-        g = self.w.gauge_inst
         dt = t - best["t"]
         if dt > 0:
-            N = self._shift_noise(key, best["key"])
+            N = self._shift_noise(key, [(best["key"], 1.0)])
             if N is not None:
                 from ..geometry import rotvec_from_matrix
 
