@@ -222,7 +222,13 @@ class _Split:
                 run.cfg = cfg0
             alt[name] = (b.position_covariance - b.parts["position/rig_drift"] + Sp2,
                          b.angle_covariance - b.parts["angle/rig_drift"] + Sa2)
-        self.points.append({"seed": self.scene.seed, "alternatives": alt, "index": out["index"], "split": split, "deviation": dev,
+        # the drift's prediction taken out of the estimate instead: ê - v̂ Δt, covariance with Σ_v̂ Δt² only
+        (vp, Svp), (va, Sva) = run.drift_rate()
+        age = run.reference_age()
+        centred = (b.position_covariance - b.parts["position/rig_drift"] + age ** 2 * Svp,
+                   b.angle_covariance - b.parts["angle/rig_drift"] + age ** 2 * Sva)
+        shift = np.concatenate([-va * age, -vp * age])  # the predicted drift part of ε - ê
+        self.points.append({"seed": self.scene.seed, "alternatives": alt, "centred": centred, "centred_shift": shift, "index": out["index"], "split": split, "deviation": dev,
                             "parts": b.parts, "chain": dict(run.chain), "age_s": run.reference_age(),
                             "P": b.position_covariance, "A": b.angle_covariance, "parts_old": parts_old,
                             "P_old": sum(v for k, v in parts_old.items() if k.startswith("position/")),
@@ -354,6 +360,16 @@ def main(argv=None) -> int:
                 pts = [p for p in split.points if seed is None or p["seed"] == seed]
                 ins = np.array([(np.linalg.norm(p["deviation"][3:]) <= u95_radius(p["alternatives"][name][0]),
                                  np.linalg.norm(p["deviation"][:3]) <= u95_radius(p["alternatives"][name][1]))
+                                for p in pts], float)
+                label = "pooled" if seed is None else f"seed {seed}"
+                print(f"  {label:<10} {len(pts):5d} {100 * ins[:, 0].mean():7.1f}% {100 * ins[:, 1].mean():7.1f}%")
+        if split.points and "centred" in split.points[0]:
+            print("\ncoverage with the predicted drift taken out of the estimate (ê - v̂ Δt, covariance with Σ_v̂ Δt²; "
+                  "offline, same runs): points, position, angle")
+            for seed in sorted({p["seed"] for p in split.points}) + [None]:
+                pts = [p for p in split.points if seed is None or p["seed"] == seed]
+                ins = np.array([(np.linalg.norm(p["deviation"][3:] - p["centred_shift"][3:]) <= u95_radius(p["centred"][0]),
+                                 np.linalg.norm(p["deviation"][:3] - p["centred_shift"][:3]) <= u95_radius(p["centred"][1]))
                                 for p in pts], float)
                 label = "pooled" if seed is None else f"seed {seed}"
                 print(f"  {label:<10} {len(pts):5d} {100 * ins[:, 0].mean():7.1f}% {100 * ins[:, 1].mean():7.1f}%")
