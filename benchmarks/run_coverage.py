@@ -207,29 +207,34 @@ class _Split:
         t_cal = run.ref_times["g"]
         rate_p = max([np.linalg.norm(sh[3:]) / dt for dt, sh, _ in run.drift_obs] + [0.0])
         rate_a = max([np.linalg.norm(sh[:3]) / dt for dt, sh, _ in run.drift_obs] + [0.0])
-        age = max(run.w.now() - (self.last_reref if self.last_reref is not None else t_cal), 0.0)
-        parts_old = {**bo.parts, "position/rig_drift": (rate_p * age) ** 2 / 3 * np.eye(3),
-                     "angle/rig_drift": (rate_a * age) ** 2 / 3 * np.eye(3)}
+        age_old = max(run.w.now() - (self.last_reref if self.last_reref is not None else t_cal), 0.0)
+        parts_old = {**bo.parts, "position/rig_drift": (rate_p * age_old) ** 2 / 3 * np.eye(3),
+                     "angle/rig_drift": (rate_a * age_old) ** 2 / 3 * np.eye(3)}
         ev = np.mean([t[0] for t in truth], axis=0)
         av = np.mean([t[1] for t in truth], axis=0)
-        dev = np.concatenate([av - b.angle_estimate, ev - b.position_estimate])
-        alt = {}
-        for name, cfg in self.alternatives.items():  # the same point with another drift prior
+        corr = np.concatenate(run.drift_correction()[::-1])  # (angle, position), in the estimate
+        dev_meas = np.concatenate([av - b.angle_estimate, ev - b.position_estimate]) + corr  # against the measured
+        alt = {}  # the same point with another drift prior: (correction, position cov, angle cov)
+        for name, cfg in self.alternatives.items():
             cfg0, run.cfg = run.cfg, cfg
             try:
                 Sp2, Sa2 = run.drift_covariance()
+                c2 = np.concatenate(run.drift_correction()[::-1])
             finally:
                 run.cfg = cfg0
-            alt[name] = (b.position_covariance - b.parts["position/rig_drift"] + Sp2,
+            alt[name] = (c2, b.position_covariance - b.parts["position/rig_drift"] + Sp2,
                          b.angle_covariance - b.parts["angle/rig_drift"] + Sa2)
-        # the drift's prediction taken out of the estimate instead: ê - v̂ Δt, covariance with Σ_v̂ Δt² only
+        # the drift left uncorrected, as a mean square around the measured error (Δt² (v̂ v̂ᵀ + Σ_v̂))
         (vp, Svp), (va, Sva) = run.drift_rate()
         age = run.reference_age()
-        centred = (b.position_covariance - b.parts["position/rig_drift"] + age ** 2 * Svp,
-                   b.angle_covariance - b.parts["angle/rig_drift"] + age ** 2 * Sva)
-        shift = np.concatenate([-va * age, -vp * age])  # the predicted drift part of ε - ê
-        self.points.append({"seed": self.scene.seed, "alternatives": alt, "centred": centred, "centred_shift": shift, "index": out["index"], "split": split, "deviation": dev,
-                            "parts": b.parts, "chain": dict(run.chain), "age_s": run.reference_age(),
+        alt["uncorrected, second moment"] = (
+            np.zeros(6), b.position_covariance - b.parts["position/rig_drift"] + age ** 2 * (np.outer(vp, vp) + Svp),
+            b.angle_covariance - b.parts["angle/rig_drift"] + age ** 2 * (np.outer(va, va) + Sva))
+        split_meas = dict(split)
+        split["rig_drift"] = split["rig_drift"] - corr  # what the correction leaves
+        self.points.append({"seed": self.scene.seed, "alternatives": alt, "index": out["index"], "split": split,
+                            "split_old": split_meas, "deviation": dev_meas - corr, "deviation_old": dev_meas,
+                            "parts": b.parts, "chain": dict(run.chain), "age_s": age,
                             "P": b.position_covariance, "A": b.angle_covariance, "parts_old": parts_old,
                             "P_old": sum(v for k, v in parts_old.items() if k.startswith("position/")),
                             "A_old": sum(v for k, v in parts_old.items() if k.startswith("angle/"))})
@@ -251,13 +256,13 @@ def decomposition(points, old: bool = False) -> str:
         rows = list(_BUDGET_OF.items()) + [("closure", None), ("total", None)]
         for key, parts in rows:
             if key == "closure":
-                e = np.array([p["deviation"][sl] - sum(v[sl] for v in p["split"].values()) for p in points])
+                e = np.array([p["deviation" + sfx][sl] - sum(v[sl] for v in p["split" + sfx].values()) for p in points])
                 C = None
             elif key == "total":
-                e = np.array([p["deviation"][sl] for p in points])
+                e = np.array([p["deviation" + sfx][sl] for p in points])
                 C = np.array([p[("P" if kind == "position" else "A") + sfx] for p in points])
             else:
-                e = np.array([p["split"][key][sl] for p in points])
+                e = np.array([p["split" + sfx][key][sl] for p in points])
                 C = np.array([sum((p["parts" + sfx].get(f"{kind}/{q}", np.zeros((3, 3))) for q in parts), np.zeros((3, 3)))
                               for p in points])
             rms = float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))) * 1e6
@@ -354,23 +359,16 @@ def main(argv=None) -> int:
                 print(decomposition(pts))
         from finepose.servo.uncertainty import u95_radius
 
-        for name in split.alternatives:
+        for name in split.points[0]["alternatives"]:
             print(f"\ncoverage with the drift term of {name!r} (offline, same runs): points, position, angle")
             for seed in sorted({p["seed"] for p in split.points}) + [None]:
                 pts = [p for p in split.points if seed is None or p["seed"] == seed]
-                ins = np.array([(np.linalg.norm(p["deviation"][3:]) <= u95_radius(p["alternatives"][name][0]),
-                                 np.linalg.norm(p["deviation"][:3]) <= u95_radius(p["alternatives"][name][1]))
-                                for p in pts], float)
-                label = "pooled" if seed is None else f"seed {seed}"
-                print(f"  {label:<10} {len(pts):5d} {100 * ins[:, 0].mean():7.1f}% {100 * ins[:, 1].mean():7.1f}%")
-        if split.points and "centred" in split.points[0]:
-            print("\ncoverage with the predicted drift taken out of the estimate (ê - v̂ Δt, covariance with Σ_v̂ Δt²; "
-                  "offline, same runs): points, position, angle")
-            for seed in sorted({p["seed"] for p in split.points}) + [None]:
-                pts = [p for p in split.points if seed is None or p["seed"] == seed]
-                ins = np.array([(np.linalg.norm(p["deviation"][3:] - p["centred_shift"][3:]) <= u95_radius(p["centred"][0]),
-                                 np.linalg.norm(p["deviation"][:3] - p["centred_shift"][:3]) <= u95_radius(p["centred"][1]))
-                                for p in pts], float)
+                ins = []
+                for p in pts:
+                    c, P, A = p["alternatives"][name]
+                    d = p["deviation_old"] - c
+                    ins.append((np.linalg.norm(d[3:]) <= u95_radius(P), np.linalg.norm(d[:3]) <= u95_radius(A)))
+                ins = np.array(ins, float)
                 label = "pooled" if seed is None else f"seed {seed}"
                 print(f"  {label:<10} {len(pts):5d} {100 * ins[:, 0].mean():7.1f}% {100 * ins[:, 1].mean():7.1f}%")
     print("in: true error vector (hold mean) within U95 of the measured one (goal 93-97 %); z rms: (true - measured) "

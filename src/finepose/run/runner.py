@@ -856,7 +856,8 @@ class _Run:
             C = np.mean([m.covariance for m in samples], axis=0)
             b = target_budget(T_ach, T_des, p_target, random_cov=C, **arm)
         Sp, Sa = self.drift_covariance()
-        return TargetUncertainty(b.position_estimate, b.position_covariance + Sp, b.angle_estimate,
+        cp, ca = self.drift_correction()
+        return TargetUncertainty(b.position_estimate + cp, b.position_covariance + Sp, b.angle_estimate + ca,
                                  b.angle_covariance + Sa, {**b.parts, "position/rig_drift": Sp, "angle/rig_drift": Sa})
 
     def references(self):
@@ -904,14 +905,22 @@ class _Run:
             out.append((S @ b, S))
         return out[0], out[1]
 
-    def drift_covariance(self):
-        """The rig-drift term of the budget, position and angle (3, 3) each: the drift left in the
-        transform in force, ``v Δt`` with ``Δt`` the :meth:`reference_age`, as its mean square over
-        the estimated rate, ``Δt² (v̂ v̂ᵀ + Σ_v̂)`` (the run does not correct the drift it predicts,
-        so the estimate stays the measured error and the drift is an uncorrected bias)."""
+    def drift_correction(self):
+        """The drift predicted to be left in the transform in force, as a correction of the measured
+        error (position m, rotation vector rad; (3,) each): the true error differs from the measured
+        one by ``-v Δt`` (``Δt`` the :meth:`reference_age`), estimated ``-v̂ Δt`` (GUM: a recognised
+        systematic effect is corrected, the correction's uncertainty is in :meth:`drift_covariance`).
+        The run does not move the robot by it; the budget's estimate carries it."""
         dt = self.reference_age()
-        (vp, Sp), (va, Sa) = self.drift_rate()
-        return dt * dt * (np.outer(vp, vp) + Sp), dt * dt * (np.outer(va, va) + Sa)
+        (vp, _), (va, _) = self.drift_rate()
+        return -vp * dt, -va * dt
+
+    def drift_covariance(self):
+        """The rig-drift term of the budget, position and angle (3, 3) each: the uncertainty of
+        :meth:`drift_correction`, ``Δt² Σ_v̂``."""
+        dt = self.reference_age()
+        (_, Sp), (_, Sa) = self.drift_rate()
+        return dt * dt * Sp, dt * dt * Sa
 
     def _shift_noise(self, k_new, against):
         """(6, 6) covariance (rotation, gauge-centre shift) of the difference between a reference
@@ -954,6 +963,9 @@ class _Run:
             "uncertainty": u,
             "position_U95_um": u["position_U95_um"], "angle_U95_deg": u["angle_U95_deg"],
             "position_bound95_um": u["position_bound95_um"], "angle_bound95_deg": u["angle_bound95_deg"],
+            # the stand's drift predicted since the transform in force was made (in the estimate above;
+            # tracker axes), not applied to the robot
+            "rig_drift_correction_um": (self.drift_correction()[0] * 1e6).tolist(),
             "marker_ids": ids,
             "servo_steps": int(res.steps), "servo_restarts": int(res.restarts),
             "initial_error_um": (rec0.error_pos * 1e6) if rec0 is not None else None,
