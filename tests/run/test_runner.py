@@ -79,19 +79,23 @@ def test_run_measures_every_point_within_tolerance_and_rechecks_the_drifting_rig
         assert expected > 10.0
         assert c["data"]["shift_um"] == pytest.approx(expected, abs=6.0)
         prev = c["world"]
-    # the budget's rig-drift term: the drift rate the re-references measured, over the time since
-    # the last one (none before the first check: nothing was known of the stand then)
+    # the budget's drift: the drift rate the re-references measured, over the time since the last one
+    # (one orientation cluster: the reference age), corrected in the estimate (-v Δt, the stand's
+    # velocity seen at the gauge centre) with its uncertainty in rig_drift; nothing before the first
+    # check (nothing was known of the stand then)
     for p in pts:
         if p["status"] != "done":
             continue
         r = p["result"]
         before = [c["world"] for c in checks if c["world"] <= r["world_time_s"]]
         drift = r["uncertainty"]["budget_sigma_um"]["rig_drift"]
+        corr = np.asarray(r["rig_drift_correction_um"])
         if not before:
-            assert drift == 0.0
+            assert drift == 0.0 and np.all(corr == 0.0)
         else:
-            expected = DRIFT_UM_PER_H * (r["world_time_s"] - before[-1]) / 3600.0
-            assert drift == pytest.approx(expected, rel=0.5)
+            expected = -np.array([36.0, -30.0, 36.0]) * (r["world_time_s"] - before[-1]) / 3600.0
+            np.testing.assert_allclose(corr, expected, atol=0.3 * np.linalg.norm(expected) + 2.0)
+            assert 0.0 < drift < np.linalg.norm(expected) + 2.0
 
 
 def test_without_gauge_checks_the_rig_drift_escapes_the_tracker(tmp_path, plan_file):
