@@ -212,28 +212,25 @@ class _Split:
                      "angle/rig_drift": (rate_a * age_old) ** 2 / 3 * np.eye(3)}
         ev = np.mean([t[0] for t in truth], axis=0)
         av = np.mean([t[1] for t in truth], axis=0)
-        corr = np.concatenate(run.drift_correction()[::-1])  # (angle, position), in the estimate
-        dev_meas = np.concatenate([av - b.angle_estimate, ev - b.position_estimate]) + corr  # against the measured
-        alt = {}  # the same point with another drift prior: (correction, position cov, angle cov)
-        for name, cfg in self.alternatives.items():
+        dev = np.concatenate([av - b.angle_estimate, ev - b.position_estimate])  # against the measured error
+        alt = {}  # the same point with another drift term: (centre shift, position cov, angle cov)
+        for name, cfg in self.alternatives.items():  # another prior
             cfg0, run.cfg = run.cfg, cfg
             try:
                 Sp2, Sa2 = run.drift_covariance()
-                c2 = np.concatenate(run.drift_correction()[::-1])
             finally:
                 run.cfg = cfg0
-            alt[name] = (c2, b.position_covariance - b.parts["position/rig_drift"] + Sp2,
+            alt[name] = (np.zeros(6), b.position_covariance - b.parts["position/rig_drift"] + Sp2,
                          b.angle_covariance - b.parts["angle/rig_drift"] + Sa2)
-        # the drift left uncorrected, as a mean square around the measured error (Δt² (v̂ v̂ᵀ + Σ_v̂))
+        # the predicted drift corrected in the estimate instead (ê - v̂ Δt, covariance with Δt² Σ_v̂ only)
         (vp, Svp), (va, Sva) = run.drift_rate()
         age = run.reference_age()
-        alt["uncorrected, second moment"] = (
-            np.zeros(6), b.position_covariance - b.parts["position/rig_drift"] + age ** 2 * (np.outer(vp, vp) + Svp),
-            b.angle_covariance - b.parts["angle/rig_drift"] + age ** 2 * (np.outer(va, va) + Sva))
-        split_meas = dict(split)
-        split["rig_drift"] = split["rig_drift"] - corr  # what the correction leaves
+        alt["corrected, ê - v̂ Δt"] = (
+            np.concatenate(run.drift_correction()[::-1]),
+            b.position_covariance - b.parts["position/rig_drift"] + age ** 2 * Svp,
+            b.angle_covariance - b.parts["angle/rig_drift"] + age ** 2 * Sva)
         self.points.append({"seed": self.scene.seed, "alternatives": alt, "index": out["index"], "split": split,
-                            "split_old": split_meas, "deviation": dev_meas - corr, "deviation_old": dev_meas,
+                            "split_old": split, "deviation": dev, "deviation_old": dev,
                             "parts": b.parts, "chain": dict(run.chain), "age_s": age,
                             "P": b.position_covariance, "A": b.angle_covariance, "parts_old": parts_old,
                             "P_old": sum(v for k, v in parts_old.items() if k.startswith("position/")),

@@ -147,8 +147,7 @@ def test_reference_age_follows_the_chain_through_a_baseline_at_a_new_orientation
 def test_drift_rate_is_the_generalised_least_squares_estimate_and_covers_the_truth():
     """The rate from shifts ``s_i = v Δt_i + n_i``, ``n_i ~ N(0, N_i)``: equal to the whitened
     least-squares solution (a second implementation), its covariance ``(Σ Δt² N⁻¹)⁻¹`` right over a
-    Monte Carlo of the noise (mean d² 3), so the corrected drift ``(v - v̂) Δt`` is covered by the
-    term ``Δt² Σ_v̂``; the prior of ``RunConfig.rig_drift_um_per_h`` alone when nothing was measured,
+    Monte Carlo of the noise (mean d² 3), the term the drift's mean square ``Δt² (v̂ v̂ᵀ + Σ_v̂)``; the prior of ``RunConfig.rig_drift_um_per_h`` alone when nothing was measured,
     and zero without either."""
     g = np.random.default_rng(4)
     v = np.array([4.0, -3.0, 2.0]) * 1e-6 / 3600.0  # m/s
@@ -172,11 +171,11 @@ def test_drift_rate_is_the_generalised_least_squares_estimate_and_covers_the_tru
             np.testing.assert_allclose(Sv, np.linalg.inv(A.T @ A), rtol=1e-8)
         d2.append(float((vh - v) @ np.linalg.solve(Sv, vh - v)))
     assert 2.6 < np.mean(d2) < 3.4
-    # the drift left after the reference age: corrected in the estimate, its uncertainty in the term
+    # the drift left after the reference age: its mean square is the term (the correction is not applied)
     run.w.t = 1800.0
     Sp, _ = run.drift_covariance()
     (vh, Sv), _ = run.drift_rate()
-    np.testing.assert_allclose(Sp, 1800.0 ** 2 * Sv, rtol=1e-12)
+    np.testing.assert_allclose(Sp, 1800.0 ** 2 * (np.outer(vh, vh) + Sv), rtol=1e-12)
     np.testing.assert_allclose(run.drift_correction()[0], -vh * 1800.0, rtol=1e-12)
     # a prior alone: v ~ N(0, rate²/3 I)
     run = _bare_run(RunConfig(rig_drift_um_per_h=6.0))

@@ -80,22 +80,22 @@ def test_run_measures_every_point_within_tolerance_and_rechecks_the_drifting_rig
         assert c["data"]["shift_um"] == pytest.approx(expected, abs=6.0)
         prev = c["world"]
     # the budget's drift: the drift rate the re-references measured, over the time since the last one
-    # (one orientation cluster: the reference age), corrected in the estimate (-v Δt, the stand's
-    # velocity seen at the gauge centre) with its uncertainty in rig_drift; nothing before the first
-    # check (nothing was known of the stand then)
+    # (one orientation cluster: the reference age), predicted (v Δt, the stand's velocity seen at the
+    # gauge centre) and as the mean square in rig_drift; nothing before the first check (nothing was
+    # known of the stand then)
     for p in pts:
         if p["status"] != "done":
             continue
         r = p["result"]
         before = [c["world"] for c in checks if c["world"] <= r["world_time_s"]]
         drift = r["uncertainty"]["budget_sigma_um"]["rig_drift"]
-        corr = np.asarray(r["rig_drift_correction_um"])
+        pred = np.asarray(r["rig_drift_predicted_um"])
         if not before:
-            assert drift == 0.0 and np.all(corr == 0.0)
+            assert drift == 0.0 and np.all(pred == 0.0)
         else:
-            expected = -np.array([36.0, -30.0, 36.0]) * (r["world_time_s"] - before[-1]) / 3600.0
-            np.testing.assert_allclose(corr, expected, atol=0.3 * np.linalg.norm(expected) + 2.0)
-            assert 0.0 < drift < np.linalg.norm(expected) + 2.0
+            expected = np.array([36.0, -30.0, 36.0]) * (r["world_time_s"] - before[-1]) / 3600.0
+            np.testing.assert_allclose(pred, expected, atol=0.3 * np.linalg.norm(expected) + 2.0)
+            assert drift == pytest.approx(np.linalg.norm(expected), rel=0.5, abs=2.0)
 
 
 def test_without_gauge_checks_the_rig_drift_escapes_the_tracker(tmp_path, plan_file):

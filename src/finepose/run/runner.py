@@ -856,8 +856,7 @@ class _Run:
             C = np.mean([m.covariance for m in samples], axis=0)
             b = target_budget(T_ach, T_des, p_target, random_cov=C, **arm)
         Sp, Sa = self.drift_covariance()
-        cp, ca = self.drift_correction()
-        return TargetUncertainty(b.position_estimate + cp, b.position_covariance + Sp, b.angle_estimate + ca,
+        return TargetUncertainty(b.position_estimate, b.position_covariance + Sp, b.angle_estimate,
                                  b.angle_covariance + Sa, {**b.parts, "position/rig_drift": Sp, "angle/rig_drift": Sa})
 
     def references(self):
@@ -906,21 +905,23 @@ class _Run:
         return out[0], out[1]
 
     def drift_correction(self):
-        """The drift predicted to be left in the transform in force, as a correction of the measured
-        error (position m, rotation vector rad; (3,) each): the true error differs from the measured
-        one by ``-v Δt`` (``Δt`` the :meth:`reference_age`), estimated ``-v̂ Δt`` (GUM: a recognised
-        systematic effect is corrected, the correction's uncertainty is in :meth:`drift_covariance`).
-        The run does not move the robot by it; the budget's estimate carries it."""
+        """The correction the drift estimate would make to the measured error (position m, rotation
+        vector rad; (3,) each): ``-v̂ Δt`` (``Δt`` the :meth:`reference_age`). **Not applied**: ``v̂``
+        comes from the same reference measurements the transform in force rests on, so a corrected
+        estimate is correlated with the chain's noise in a way the budget's independent shares do not
+        hold (measured: docs/uncertainty.md, "Per-point U95 coverage in the run")."""
         dt = self.reference_age()
         (vp, _), (va, _) = self.drift_rate()
         return -vp * dt, -va * dt
 
     def drift_covariance(self):
-        """The rig-drift term of the budget, position and angle (3, 3) each: the uncertainty of
-        :meth:`drift_correction`, ``Δt² Σ_v̂``."""
+        """The rig-drift term of the budget, position and angle (3, 3) each: the drift left in the
+        transform in force, ``v Δt`` with ``Δt`` the :meth:`reference_age`, as its mean square over
+        the estimated rate, ``Δt² (v̂ v̂ᵀ + Σ_v̂)`` (the run does not correct the drift it predicts,
+        so the estimate stays the measured error and the drift is an uncorrected bias)."""
         dt = self.reference_age()
-        (_, Sp), (_, Sa) = self.drift_rate()
-        return dt * dt * Sp, dt * dt * Sa
+        (vp, Sp), (va, Sa) = self.drift_rate()
+        return dt * dt * (np.outer(vp, vp) + Sp), dt * dt * (np.outer(va, va) + Sa)
 
     def _shift_noise(self, k_new, against):
         """(6, 6) covariance (rotation, gauge-centre shift) of the difference between a reference
@@ -963,9 +964,9 @@ class _Run:
             "uncertainty": u,
             "position_U95_um": u["position_U95_um"], "angle_U95_deg": u["angle_U95_deg"],
             "position_bound95_um": u["position_bound95_um"], "angle_bound95_deg": u["angle_bound95_deg"],
-            # the stand's drift predicted since the transform in force was made (in the estimate above;
-            # tracker axes), not applied to the robot
-            "rig_drift_correction_um": (self.drift_correction()[0] * 1e6).tolist(),
+            # the stand's drift predicted since the transform in force was made (tracker axes): neither
+            # applied to the robot nor to the estimate; its mean square is the budget's rig_drift share
+            "rig_drift_predicted_um": (-self.drift_correction()[0] * 1e6).tolist(),
             "marker_ids": ids,
             "servo_steps": int(res.steps), "servo_restarts": int(res.restarts),
             "initial_error_um": (rec0.error_pos * 1e6) if rec0 is not None else None,
