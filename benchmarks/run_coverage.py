@@ -12,6 +12,9 @@ examples::
 Within one run every point shares one calibration draw, so one run's coverage moves by several
 points from seed to seed; quote the pooled number over many seeds.
 
+``--rig-drift-um-per-h`` / ``--rig-drift-deg-per-h`` give the runs a drift prior (``RunConfig``);
+``--keep DIR`` keeps their journals.
+
 ``--decompose`` splits every done point's deviation of the true error from the measured one with the
 twin's truth. The run's tracker-to-instrument transform in force is a signed sum of reference
 measurements (the gauge-volume calibration's, the gauge re-checks': ``_Run.chain``), so
@@ -25,7 +28,10 @@ markers, perspective-corrected ("random": image noise), without the correction (
 true rig and the scanned markers ("reference_scan"), as the run did ("calibration"), and the stand's
 drift since the start ("rig_drift", ``Scene.rig_drift``). Each source is compared with its share of the
 budget: RMS, predicted RMS, mean d² (3 if right), share inside its own U95 ball; "closure" is what the
-linear split leaves of ε - ê (the arm moving during the hold, second-order terms).
+linear split leaves of ε - ê (the arm moving during the hold, second-order terms). It also prints
+the coverage of the same points with the drift term recomputed offline: without a prior, with the
+prior of ``--alt-prior UM_PER_H DEG_PER_H``, and with the predicted drift corrected in the estimate
+(``ê - v̂ Δt``, covariance with ``Δt² Σ_v̂``), the variant the run does not use (docs/uncertainty.md).
 """
 
 from __future__ import annotations
@@ -160,7 +166,8 @@ class _Split:
             kw = dict(normals=sc.normals_sample, tolerance=sc.tolerance, reference_sigma_m=sc.tracker.reference_sigma_m)
             self._cache[key] = (Tracker(sc.rig_true, sc.P_sample_true, diameters=sc.diameters, correct_perspective=True,
                                         **kw),
-                                Tracker(sc.rig_true, sc.P_sample_true, **kw), Tracker(sc.rig_true, sc.P_sample_ref, **kw))
+                                Tracker(sc.rig_true, sc.P_sample_true, **kw),
+                                Tracker(sc.rig_true, sc.P_sample_ref, **kw))
         return self._cache[key]
 
     @staticmethod
@@ -260,8 +267,8 @@ def decomposition(points, old: bool = False) -> str:
                 C = np.array([p[("P" if kind == "position" else "A") + sfx] for p in points])
             else:
                 e = np.array([p["split" + sfx][key][sl] for p in points])
-                C = np.array([sum((p["parts" + sfx].get(f"{kind}/{q}", np.zeros((3, 3))) for q in parts), np.zeros((3, 3)))
-                              for p in points])
+                C = np.array([sum((p["parts" + sfx].get(f"{kind}/{q}", np.zeros((3, 3))) for q in parts),
+                                  np.zeros((3, 3))) for p in points])
             rms = float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))) * 1e6
             if C is None:
                 lines.append(f"{kind:<9}{key:<16}{rms:8.2f}")

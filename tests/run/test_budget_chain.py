@@ -64,7 +64,7 @@ def test_reference_chain_budget_against_monte_carlo_of_calibrations_and_image_no
 
     # the budget, from one measurement of each with the servo side's tracker
     rng = np.random.default_rng(1)
-    refs, meas = {}, {}
+    meas = {}
     for k in poses:
         T, ms = measure(sc.tracker, k, rng)
         meas[k] = {"T_meas": T, "p_target_sample": points[k],
@@ -147,7 +147,8 @@ def test_reference_age_follows_the_chain_through_a_baseline_at_a_new_orientation
 def test_drift_rate_is_the_generalised_least_squares_estimate_and_covers_the_truth():
     """The rate from shifts ``s_i = v Δt_i + n_i``, ``n_i ~ N(0, N_i)``: equal to the whitened
     least-squares solution (a second implementation), its covariance ``(Σ Δt² N⁻¹)⁻¹`` right over a
-    Monte Carlo of the noise (mean d² 3), the term the drift's mean square ``Δt² (v̂ v̂ᵀ + Σ_v̂)``; the prior of ``RunConfig.rig_drift_um_per_h`` alone when nothing was measured,
+    Monte Carlo of the noise (mean d² 3), the term the drift's mean square ``Δt² (v̂ v̂ᵀ + Σ_v̂)``; the
+    prior of ``RunConfig.rig_drift_um_per_h`` alone when nothing was measured,
     and zero without either."""
     g = np.random.default_rng(4)
     v = np.array([4.0, -3.0, 2.0]) * 1e-6 / 3600.0  # m/s

@@ -207,7 +207,8 @@ class TwinWorld:
         if bc:
             from ..camera.uncertainty import RigCovariance
 
-            s._set_rig_est(s.rig_est, RigCovariance(s.rig_est.names, np.asarray(bc["rig"], float), bc.get("rig_source", "")))
+            cov = RigCovariance(s.rig_est.names, np.asarray(bc["rig"], float), bc.get("rig_source", ""))
+            s._set_rig_est(s.rig_est, cov)
             s.reference_covariance = None if bc.get("reference") is None else np.asarray(bc["reference"], float)
             s.calibration_reference_covariance = None if bc.get("calibration_reference") is None else \
                 np.asarray(bc["calibration_reference"], float)
