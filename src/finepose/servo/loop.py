@@ -215,6 +215,8 @@ _SERVO_RANGES = (
     ("fit_p_false", 0.0, 1.0, True),
     ("fit_ratio_limit", 1.0, 1e6, False),
     ("suspect_k", 0.0, 10.0, False),
+    ("stuck_fraction", 0.0, 1.0, False),
+    ("stuck_z", 0.0, 100.0, True),
 )
 _SERVO_OPTIONAL = ("approach_joint", "correction_approach_joint", "motion_slack_pos", "motion_slack_ang")
 #: ``(key, lo, hi)`` of every count.
@@ -313,6 +315,17 @@ class ServoConfig:
     suspect_k : float
         Once a target is suspect (an implausible fit, a flagged motion) every controller, the
         paper's included, accepts only when error + ``suspect_k`` σ is inside the tolerance.
+    stuck_fraction, stuck_z : float
+        A stopped arm. When a confirmed motion inconsistency at a target shows the arm covered less
+        than ``stuck_fraction`` (0.25: nearer a stopped arm than a 50 % lag) of the commanded motion
+        (measured along the commanded direction at the target point), the next move counts as
+        *not made* too when it again covers less than ``stuck_fraction`` and "the arm followed" is
+        rejected by ``stuck_z`` (2) standard deviations of that fraction (one-sided, 2.3 %): after
+        a 6-dof χ² rejection at p = 1e-5 and its confirmation, one more move that does not move is
+        conclusive, where the χ² test alone needs the commands to pile up to ≈ 150 µm. The
+        re-measurement must confirm it; then the loop stops with ``inconsistent_motion`` instead
+        of correcting again.
+        ``stuck_fraction`` 0 switches it off.
     """
 
     controller: str = "finepose"
@@ -345,6 +358,8 @@ class ServoConfig:
     fit_p_false: float = 1e-6
     fit_ratio_limit: float = 4.0
     suspect_k: float = 2.0
+    stuck_fraction: float = 0.25
+    stuck_z: float = 2.0
 
     def __post_init__(self):
         choose("controller", self.controller, CONTROLLERS)
@@ -569,6 +584,25 @@ def _motion_chi2(a: _Obs, b: _Obs, cfg: ServoConfig, moves: int):
     return chi2, float(np.linalg.norm(rp)), float(np.linalg.norm(ra))
 
 
+def _covered_fraction(a: _Obs, b: _Obs, cfg: ServoConfig):
+    """``(f, σ_f)``: the fraction of the motion commanded between ``a`` and ``b`` (measured after
+    different moves) that the arm covered, along the commanded direction at the target point, and its
+    standard deviation; ``(nan, inf)`` when nothing was commanded.
+
+    The observed error is measured minus commanded position, so an arm that covers a fraction f
+    of the commanded change c changes it by (f − 1) c: f = 1 + (δp_b − δp_a)·c / |c|², with the
+    variance of the motion test (:func:`_motion_chi2`) projected on c."""
+    c = b.p_cmd - a.p_cmd
+    cc = float(c @ c)
+    if not cc > 0.0:
+        return float("nan"), float("inf")
+    sp, _ = cfg.motion_slack()
+    vp = 2 * cfg.motion_sigma_pos**2 + sp**2 + cfg.motion_slack_rel**2 * cc  # two draws of repeatability
+    S = a.Cp + b.Cp + vp * np.eye(3)
+    f = 1.0 + float((b.dp - a.dp) @ c) / cc
+    return f, float(np.sqrt(c @ S @ c)) / cc
+
+
 def _as_measurement(m) -> PoseMeasurement:
     """The measurement as a checked :class:`PoseMeasurement`, or :class:`CameraDeviceError` naming
     what is malformed. Anything with ``T_rig_sample``, ``covariance`` and ``n_markers`` is accepted
@@ -672,7 +706,7 @@ def servo_to(
     # "fallback": finepose after a confirmed motion inconsistency at this target — the arm (or the
     # world) does not do what the model and the one-sided approach assume, so the rest of the target
     # uses the paper's direct move and measured correction (Eq. 3), and the model stops learning.
-    state = {"remeasurements": 0, "suspect": False, "fallback": False}
+    state = {"remeasurements": 0, "suspect": False, "fallback": False, "stuck": False}
     direct_cfg = replace(cfg, approach_joint=None)
 
     def move_cfg():
@@ -829,6 +863,10 @@ def servo_to(
                                       f"the measured motion disagreed with the commanded one {reanchored + 1} times "
                                       f"at this target (robot not following its commands?): {state['flag']}")
                     reanchored += 1
+                    # Did the arm not move at all (rather than a bump, a lag)? Then the next move
+                    # needs less evidence to show that it still does not (``stuck_z``).
+                    f, _ = _covered_fraction(state["flag_ref"], obs, move_cfg())
+                    state["stuck"] = bool(f < cfg.stuck_fraction)
                     history = []
                     note = f" (motion inconsistency confirmed: {state['flag']}; re-anchored"
                     if finepose:
@@ -844,13 +882,19 @@ def servo_to(
                 refs = [h for h in (history[-1:] + history[:1]) if h.move < moves]
                 for h in refs:
                     chi2, dpos, dang = _motion_chi2(h, obs, move_cfg(), moves - h.move)
+                    c_pos = float(np.linalg.norm(obs.p_cmd - h.p_cmd))
                     if chi2 > chi2_limit:
-                        c_pos = float(np.linalg.norm(obs.p_cmd - h.p_cmd))
                         bad = (f"measured motion differs from the commanded {c_pos * 1e6:.1f} um by "
                                f"{dpos * 1e6:.1f} um / {np.degrees(dang):.4f} deg (chi2 {chi2:.1f} > {chi2_limit:.1f})")
                         break
+                    if state["stuck"]:  # the arm was confirmed not to move here: did it move this time?
+                        f, sf = _covered_fraction(h, obs, move_cfg())
+                        if f < cfg.stuck_fraction and (1.0 - f) > cfg.stuck_z * sf:
+                            bad = (f"the arm covered {f:.2f} (sd {sf:.2f}) of the commanded {c_pos * 1e6:.1f} um "
+                                   f"again (below {cfg.stuck_fraction:g}; following rejected at {cfg.stuck_z:g} sd)")
+                            break
                 if bad is not None:
-                    state["flag"] = bad
+                    state["flag"], state["flag_ref"] = bad, h
                     state["suspect"] = True
                     record(f"flagged: {bad}")
                     if retry():
