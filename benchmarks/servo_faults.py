@@ -2,7 +2,10 @@
 
 Prints, per fault class and controller, the trials, how they ended, false "converged"
 (true error beyond the tolerance while reporting success), escaped exceptions, unsafe
-commands, mean/max correction steps, re-measurements and the true final error; then the
+commands, mean/max correction steps, re-measurements and the true final error; then, per class
+and scenario, both step comparisons of finepose against the paper's loop with a verdict each
+(raw mean steps, and fault-induced extra steps: the class's steps minus the same controller's
+no-fault steps on the same seed and target; class ``none`` is always run for this); then the
 acceptance checks.
 
     python benchmarks/servo_faults.py [--seeds 3] [--first-seed 0] [--targets 5] [--rig two-camera|six-camera] [--json FILE]
@@ -45,6 +48,24 @@ def markdown_tables(summary) -> str:
     return "\n".join(lines)
 
 
+def _x(v) -> str:
+    return "n/a" if v is None else f"{v:+.2f}"
+
+
+def steps_markdown(steps) -> str:
+    """The step comparisons of docs/servo.md, one table per scenario."""
+    lines = []
+    for scenario, faults in steps.items():
+        lines += ["", f"Scenario `{scenario}`, correction steps per target:", "",
+                  "| fault | paper | finepose | finepose ≤ paper | paper extra | finepose extra | finepose ≤ paper |",
+                  "| --- | ---: | ---: | :---: | ---: | ---: | :---: |"]
+        for fault, d in faults.items():
+            ok = "n/a" if d["extra_ok"] is None else ("yes" if d["extra_ok"] else "**no**")
+            lines.append(f"| {fault} | {d['paper_steps']:.2f} | {d['finepose_steps']:.2f} | "
+                         f"{'yes' if d['steps_ok'] else '**no**'} | {_x(d['paper_extra'])} | {_x(d['finepose_extra'])} | {ok} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=3, help="number of seeds")
@@ -61,6 +82,8 @@ def main() -> None:
                     help="also run a robot_lag class per covered fraction (0 < f < 1)")
     args = ap.parse_args()
     faults = list(FAULT_CLASSES) if args.faults is None else list(args.faults)
+    if "none" not in faults:  # the fault-induced extra steps are counted against the no-fault trials
+        faults.insert(0, "none")
     for f in args.lag_fractions:
         if not 0.0 < f < 1.0:
             ap.error(f"--lag-fractions: {f} is not a fraction between 0 and 1")
@@ -77,7 +100,6 @@ def main() -> None:
           f"{len(out['trials'])} trials, {time.perf_counter() - t0:.0f} s")
     print(f"{'fault':<24} {'controller':<9} {'n':>3} {'false conv':>10} {'escaped':>7} {'unsafe':>6} "
           f"{'mean steps':>10} {'max':>4} {'remeas':>6} {'mean um':>8} {'max um':>8}  statuses")
-    worse = []
     for scenario, faults in out["summary"].items():
         print(f"-- scenario {scenario}")
         for fault, per in faults.items():
@@ -87,9 +109,19 @@ def main() -> None:
                 print(f"{fault:<24} {c:<9} {d['trials']:>3} {d['false_converged']:>10} {d['escaped']:>7} "
                       f"{d['unsafe_commands']:>6} {d['mean_steps']:>10.2f} {d['max_steps']:>4} "
                       f"{d['remeasurements']:>6} {d['mean_error_um']:>8.1f} {d['max_error_um']:>8.1f}  {st}")
-            if scenario == "learned" and per["finepose"]["mean_steps"] > per["paper"]["mean_steps"]:
-                worse.append(f"{scenario}/{fault} ({per['finepose']['mean_steps']:.2f} > "
-                             f"{per['paper']['mean_steps']:.2f})")
+    print("\nCorrection steps per target, finepose against paper: raw means, and fault-induced extra steps "
+          "(the class's steps minus the same controller's no-fault steps, paired by seed and target)")
+    print(f"{'scenario':<12} {'fault':<24} {'paper':>6} {'finep.':>6} {'ok':>3}  {'paper+':>7} {'finep.+':>7} {'ok':>3}")
+    worse, worse_x = [], []
+    for scenario, faults in out["steps"].items():
+        for fault, d in faults.items():
+            ok_x = "n/a" if d["extra_ok"] is None else ("yes" if d["extra_ok"] else "NO")
+            print(f"{scenario:<12} {fault:<24} {d['paper_steps']:>6.2f} {d['finepose_steps']:>6.2f} "
+                  f"{'yes' if d['steps_ok'] else 'NO':>3}  {_x(d['paper_extra']):>7} {_x(d['finepose_extra']):>7} {ok_x:>3}")
+            if not d["steps_ok"]:
+                worse.append(f"{scenario}/{fault} ({d['finepose_steps']:.2f} > {d['paper_steps']:.2f})")
+            if d["extra_ok"] is False:
+                worse_x.append(f"{scenario}/{fault} ({d['finepose_extra']:+.2f} > {d['paper_extra']:+.2f})")
     tr = out["trials"]
     fc = sum(r["false_converged"] for r in tr)
     esc = sum(bool(r["escaped"]) for r in tr)
@@ -105,10 +137,16 @@ def main() -> None:
             more[f] = more.get(f, 0) + 1
     print("scenario learned, trials where finepose made more corrections than paper on the same target: "
           + (", ".join(f"{f} {n}" for f, n in more.items()) or "none"))
-    print("finepose needs no more mean steps than paper on every class (scenario learned): "
-          + ("yes" if not worse else "NO: " + "; ".join(worse)))
+    for sc in out["steps"]:
+        bad = [w for w in worse if w.startswith(sc + "/")]
+        bad_x = [w for w in worse_x if w.startswith(sc + "/")]
+        print(f"scenario {sc}: finepose needs no more mean steps than paper on every class: "
+              + ("yes" if not bad else "NO: " + "; ".join(bad)))
+        print(f"scenario {sc}: finepose needs no more fault-induced extra steps than paper on every class: "
+              + ("yes" if not bad_x else "NO: " + "; ".join(bad_x)))
     if args.markdown:
         print(markdown_tables(out["summary"]))
+        print(steps_markdown(out["steps"]))
     if args.json:
         from finepose.utils import atomic_write
 

@@ -594,3 +594,54 @@ def test_under_lag_an_optional_correction_costs_one_move_as_without_a_fault(lag_
         assert fine["status"] == "converged" and fine["steps"] == 1 and not fine["false_converged"]
         assert fine["steps"] == none["steps"] and fine["error_um"] <= 50.0
         assert paper["status"] == "converged" and paper["steps"] <= 1
+
+
+def test_a_stopped_arm_in_the_twin_stops_after_one_more_move_that_does_not_move(lag_snapshot):
+    """Seed 0, two-camera, ``fresh_model``, targets 1 and 2 of the fault experiment: the arm stops
+    after the first measurement. The first correction is flagged by the χ² test and confirmed
+    (the arm covered ≈ 0 of it); the re-anchored Eq. (3) correction again does not move the arm
+    but is too small for the 6-dof χ² test alone (it needs the commands to pile up over a third
+    correction). The 1-dof covered-fraction test flags it, the re-measurement confirms, and the
+    target stops after two corrections instead of three; the paper's loop meets the same rule."""
+    from finepose.experiments.faults import fault_targets, fault_trial
+
+    scene, model = lag_snapshot
+    for ti in (1, 2):
+        off = fault_targets(5)[ti]
+        kw = dict(scenario="fresh_model", fault_seed=[0, 1, 9, ti])
+        fine = fault_trial(scene, model, "finepose", "robot_stuck", off, **kw)
+        chi2_only = fault_trial(scene, model, "finepose", "robot_stuck", off,
+                                config=ServoConfig(stuck_fraction=0.0), **kw)
+        assert chi2_only["status"] == "inconsistent_motion" and chi2_only["steps"] == 3
+        assert fine["status"] == "inconsistent_motion" and fine["steps"] == 2
+        assert fine["commands"] < chi2_only["commands"]  # one correction (one or two joint moves) fewer
+        assert fine["unsafe_commands"] == 0 and not fine["converged"]
+        # the arm never moved after the initial move: both end where the initial move put it
+        assert fine["error_um"] == pytest.approx(chi2_only["error_um"], abs=1e-6)
+
+
+def test_the_covered_fraction_of_a_move_closed_form():
+    """``_covered_fraction``: an arm covering f of the commanded change c changes the observed
+    error (measured − commanded) by (f − 1) c; its σ is the motion test's variance along c."""
+    from finepose.servo.loop import _covered_fraction, _Obs
+
+    cfg = ServoConfig()
+    rng = np.random.default_rng(3)
+    c = np.array([40e-6, -50e-6, 20e-6])
+    C = np.diag([4e-11, 9e-11, 1e-10])
+    for f_true in (0.0, 0.5, 1.0):
+        dp0 = rng.normal(0, 20e-6, 3)
+        a = _Obs(None, dp0, np.zeros(3), C, C, np.zeros(3), 1)
+        b = _Obs(None, dp0 + (f_true - 1) * c, np.zeros(3), C, C, c, 2)
+        f, sf = _covered_fraction(a, b, cfg)
+        assert f == pytest.approx(f_true, abs=1e-12)
+        sp, _ = cfg.motion_slack()
+        S = 2 * C + (2 * cfg.motion_sigma_pos**2 + sp**2 + cfg.motion_slack_rel**2 * (c @ c)) * np.eye(3)
+        u = c / np.linalg.norm(c)
+        assert sf == pytest.approx(np.sqrt(u @ S @ u) / np.linalg.norm(c), rel=1e-12)
+    # Monte Carlo: with a stopped arm and Gaussian noise of covariance S, f ~ N(0, sf)
+    draws = rng.multivariate_normal(np.zeros(3), S, 20000)
+    fs = [(_covered_fraction(_Obs(None, np.zeros(3), np.zeros(3), C, C, np.zeros(3), 1),
+                             _Obs(None, -c + d, np.zeros(3), C, C, c, 2), cfg))[0] for d in draws[:4000]]
+    assert np.std(fs) == pytest.approx(sf, rel=0.05) and abs(np.mean(fs)) < 4 * sf / np.sqrt(4000)
+    assert _covered_fraction(a, replace(b, p_cmd=a.p_cmd.copy()), cfg)[1] == np.inf

@@ -28,7 +28,8 @@ from ..metrics.iso9283 import seed000_cube_points
 from ..servo import ServoConfig, initial_command, servo_to
 from ..servo.error_model import LocalErrorModel
 
-__all__ = ["FAULT_CLASSES", "fault_snapshot", "fault_targets", "fault_trial", "run_fault_experiment", "summarize"]
+__all__ = ["FAULT_CLASSES", "fault_snapshot", "fault_targets", "fault_trial", "run_fault_experiment", "step_comparison",
+           "summarize"]
 
 #: Fault classes of the experiment: name -> options of :meth:`Scene.inject_fault` (None: no fault).
 #: ``after_measurements`` 0: the fault acts from the target's initial move on (the bump happens
@@ -203,7 +204,8 @@ def run_fault_experiment(*, seeds=(0, 1), rig: str = "two-camera", targets: int 
     test off, no change detection in the model; device exceptions are still contained) to show
     what each fault does to an unguarded loop.
 
-    Returns ``{"trials": [...], "summary": {fault: {controller: {...}}}, ...}`` (see :func:`summarize`).
+    Returns ``{"trials": [...], "summary": {scenario: {fault: {controller: {...}}}}, "steps": {...}, ...}``
+    (see :func:`summarize` and :func:`step_comparison`).
     """
     names = list(FAULT_CLASSES) if faults is None else list(faults)
     for n in names:
@@ -227,7 +229,7 @@ def run_fault_experiment(*, seeds=(0, 1), rig: str = "two-camera", targets: int 
                             progress()
     return {"rig": rig, "seeds": [int(s) for s in seeds], "targets": int(targets), "scenarios": list(scenarios),
             "checks": bool(checks),
-            "trials": trials, "summary": summarize(trials)}
+            "trials": trials, "summary": summarize(trials), "steps": step_comparison(trials)}
 
 
 def fault_targets(targets: int = 5) -> np.ndarray:
@@ -260,4 +262,40 @@ def summarize(trials) -> dict:
             d["max_steps"] = int(steps.max())
             d["mean_error_um"] = float(errs.mean())
             d["max_error_um"] = float(errs.max())
+    return out
+
+
+def step_comparison(trials) -> dict:
+    """Per scenario and fault class, the two step comparisons of finepose against the paper's loop.
+
+    ``{scenario: {fault: {"paper_steps", "finepose_steps", "steps_ok", "paper_extra", "finepose_extra",
+    "extra_ok", "pairs"}}}``: the mean correction steps of each controller, and the mean *fault-induced
+    extra* steps — a trial's steps minus the same controller's steps at the same seed, target and
+    scenario without a fault (class ``none``, which must be among the trials), averaged over the
+    ``pairs`` targets both have. ``*_ok``: finepose ≤ paper. Classes without a no-fault partner get
+    ``None`` extras."""
+    base: dict = {}
+    for r in trials:
+        if r["fault"] == "none":
+            base[(r["scenario"], r["controller"], r.get("seed"), r.get("target"))] = r["steps"]
+    acc: dict = {}
+    for r in trials:
+        a = acc.setdefault(r["scenario"], {}).setdefault(r["fault"], {"paper": [], "finepose": [],
+                                                                      "paper_x": [], "finepose_x": []})
+        c = r["controller"]
+        a[c].append(r["steps"])
+        b = base.get((r["scenario"], c, r.get("seed"), r.get("target")))
+        if b is not None:
+            a[c + "_x"].append(r["steps"] - b)
+    out: dict = {}
+    for sc, per in acc.items():
+        for fault, a in per.items():
+            ps, fs = float(np.mean(a["paper"])), float(np.mean(a["finepose"]))
+            paired = len(a["paper_x"]) == len(a["paper"]) and len(a["finepose_x"]) == len(a["finepose"])
+            px = float(np.mean(a["paper_x"])) if paired else None
+            fx = float(np.mean(a["finepose_x"])) if paired else None
+            out.setdefault(sc, {})[fault] = {
+                "paper_steps": ps, "finepose_steps": fs, "steps_ok": bool(fs <= ps),
+                "paper_extra": px, "finepose_extra": fx,
+                "extra_ok": None if px is None else bool(fx <= px), "pairs": len(a["finepose_x"]) if paired else 0}
     return out

@@ -866,7 +866,7 @@ def servo_to(
                     # Did the arm not move at all (rather than a bump, a lag)? Then the next move
                     # needs less evidence to show that it still does not (``stuck_z``).
                     f, _ = _covered_fraction(state["flag_ref"], obs, move_cfg())
-                    state["stuck"] = bool(f < cfg.stuck_fraction)
+                    state["stuck"] = bool(cfg.stuck_fraction > 0.0 and f < cfg.stuck_fraction)
                     history = []
                     note = f" (motion inconsistency confirmed: {state['flag']}; re-anchored"
                     if finepose:
