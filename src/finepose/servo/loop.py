@@ -217,6 +217,7 @@ _SERVO_RANGES = (
     ("suspect_k", 0.0, 10.0, False),
     ("stuck_fraction", 0.0, 1.0, False),
     ("stuck_z", 0.0, 100.0, True),
+    ("stuck_p_still", 0.0, 1.0, True),
 )
 _SERVO_OPTIONAL = ("approach_joint", "correction_approach_joint", "motion_slack_pos", "motion_slack_ang")
 #: ``(key, lo, hi)`` of every count.
@@ -325,6 +326,13 @@ class ServoConfig:
         conclusive, where the χ² test alone needs the commands to pile up to ≈ 150 µm. The
         re-measurement must confirm it; then the loop stops with ``inconsistent_motion`` instead
         of correcting again.
+    stuck_p_still : float
+        A stopped arm, at once: when the confirmed inconsistency itself shows that the sample did
+        not move at all — covered fraction below ``stuck_fraction`` and its measured motion (6 dof,
+        the motion test's covariance) consistent with none, χ² tail probability ≥ ``stuck_p_still``
+        (0.01: χ² ≤ 16.8) while "it followed" was rejected at ``motion_p_false`` (χ² > 33.1), a
+        likelihood ratio ≥ e⁸ for "not moving" — the loop stops with ``inconsistent_motion``
+        without re-anchoring. A bump or a lag moves the sample and is re-anchored as before.
         ``stuck_fraction`` 0 switches it off.
     """
 
@@ -360,6 +368,7 @@ class ServoConfig:
     suspect_k: float = 2.0
     stuck_fraction: float = 0.25
     stuck_z: float = 2.0
+    stuck_p_still: float = 0.01
 
     def __post_init__(self):
         choose("controller", self.controller, CONTROLLERS)
@@ -582,6 +591,19 @@ def _motion_chi2(a: _Obs, b: _Obs, cfg: ServoConfig, moves: int):
     Sa = a.Ca + b.Ca + va * np.eye(3)
     chi2 = float(rp @ np.linalg.solve(Sp, rp) + ra @ np.linalg.solve(Sa, ra))
     return chi2, float(np.linalg.norm(rp)), float(np.linalg.norm(ra))
+
+
+def _still_chi2(a: _Obs, b: _Obs, cfg: ServoConfig) -> float:
+    """χ² (6 dof) of the measured motion of the sample between ``a`` and ``b`` against *no motion*
+    (the motion test's covariance for measurements after different moves)."""
+    rp = (b.dp + b.p_cmd) - (a.dp + a.p_cmd)  # measured position change at the target point
+    Ma, Mb = a.m.T_rig_sample, b.m.T_rig_sample
+    ra = rotvec_from_matrix(Mb[:3, :3] @ Ma[:3, :3].T)
+    sp, sa = cfg.motion_slack()
+    d_cmd = float(np.linalg.norm(a.p_cmd - b.p_cmd))
+    Sp = a.Cp + b.Cp + (2 * cfg.motion_sigma_pos**2 + sp**2 + (cfg.motion_slack_rel * d_cmd) ** 2) * np.eye(3)
+    Sa = a.Ca + b.Ca + (2 * cfg.motion_sigma_ang**2 + sa**2) * np.eye(3)
+    return float(rp @ np.linalg.solve(Sp, rp) + ra @ np.linalg.solve(Sa, ra))
 
 
 def _covered_fraction(a: _Obs, b: _Obs, cfg: ServoConfig):
@@ -862,11 +884,19 @@ def servo_to(
                         return finish("inconsistent_motion",
                                       f"the measured motion disagreed with the commanded one {reanchored + 1} times "
                                       f"at this target (robot not following its commands?): {state['flag']}")
-                    reanchored += 1
-                    # Did the arm not move at all (rather than a bump, a lag)? Then the next move
-                    # needs less evidence to show that it still does not (``stuck_z``).
+                    # Did the arm not move at all (rather than a bump, a lag)? If the sample did not
+                    # move either, that is conclusive: stop. If it covered little of the command, the
+                    # next move needs less evidence to show that it still does not (``stuck_z``).
                     f, _ = _covered_fraction(state["flag_ref"], obs, move_cfg())
                     state["stuck"] = bool(cfg.stuck_fraction > 0.0 and f < cfg.stuck_fraction)
+                    if state["stuck"]:
+                        still = _still_chi2(state["flag_ref"], obs, move_cfg())
+                        if chi2_dist.sf(still, 6) >= cfg.stuck_p_still:
+                            why = (f"the arm did not move: it covered {f:.2f} of the commanded motion and the sample's "
+                                   f"measured motion is consistent with none (chi2 {still:.1f}; {state['flag']})")
+                            record(f"stop: {why}")
+                            return finish("inconsistent_motion", why)
+                    reanchored += 1
                     history = []
                     note = f" (motion inconsistency confirmed: {state['flag']}; re-anchored"
                     if finepose:
