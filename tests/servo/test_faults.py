@@ -174,12 +174,44 @@ def test_a_robot_that_does_not_move_stops_with_inconsistent_motion(controller):
     cell.stuck_after = 0  # the arm makes the initial move, then never moves again
     res = run(cell, controller)
     assert res.status == "inconsistent_motion" and not res.converged
-    # one correction flagged and confirmed (re-anchored, as for a bump), the second one stops
-    assert res.steps == 2 and len(cell.commands) == 3
+    # the first correction is flagged, and its re-measurement confirms that the sample did not move
+    # at all (not a bump, not a lag): conclusive, the loop stops without a second correction
+    assert res.steps == 1 and len(cell.commands) == 2
     flagged = [r for r in res.records if r.decision.startswith("flagged")]
-    assert len(flagged) == 2
+    assert len(flagged) == 1
     commanded = float(flagged[0].decision.split("commanded ")[1].split(" um")[0])
     assert commanded == pytest.approx(300.0, abs=5.0)  # the correction of the 300 um error (+ camera noise)
+    last = res.records[-1].decision
+    assert last.startswith("stop: the arm did not move: it covered ")
+    assert abs(float(last.split("covered ")[1].split(" ")[0])) <= 0.02  # 1 um camera noise on 300 um
+    # switched off (stuck_fraction 0): re-anchored as for a bump, the second correction stops it
+    cell = Cell(E=transform_from_rotvec([0, 0, 0], [3e-4, 0, 0]))
+    cell.stuck_after = 0
+    res = run(cell, controller, stuck_fraction=0.0)
+    assert res.status == "inconsistent_motion" and res.steps == 2 and len(cell.commands) == 3
+    assert len([r for r in res.records if r.decision.startswith("flagged")]) == 2
+
+
+@pytest.mark.parametrize("controller", ["paper", "finepose"])
+def test_an_arm_that_covers_half_of_each_move_is_not_taken_for_a_stopped_one(controller):
+    """A 50 % lag moves the sample (covered fraction ≈ 0.5): re-anchored, never the stopped-arm stop."""
+
+    class HalfCell(Cell):
+        def move_pose(self, T, near=None):
+            before = self.true
+            q = super().move_pose(T, near)
+            if before is not None:  # every move after the initial one covers half the commanded change
+                from finepose.geometry import matrix_from_rotvec, rotvec_from_matrix, transform_from
+
+                D = self.true @ invert(before)
+                self.true = transform_from(matrix_from_rotvec(0.5 * rotvec_from_matrix(D[:3, :3])),
+                                           0.5 * D[:3, 3]) @ before
+            return q
+
+    cell = HalfCell(E=transform_from_rotvec([0, 0, 0], [3e-4, 0, 0]))
+    res = run(cell, controller, max_steps=15)
+    assert not any("did not move" in r.decision for r in res.records)
+    assert any("re-anchored" in r.decision for r in res.records)
 
 
 @pytest.mark.parametrize("controller", ["paper", "finepose"])
@@ -596,13 +628,14 @@ def test_under_lag_an_optional_correction_costs_one_move_as_without_a_fault(lag_
         assert paper["status"] == "converged" and paper["steps"] <= 1
 
 
-def test_a_stopped_arm_in_the_twin_stops_after_one_more_move_that_does_not_move(lag_snapshot):
+def test_a_stopped_arm_in_the_twin_stops_as_soon_as_the_evidence_is_conclusive(lag_snapshot):
     """Seed 0, two-camera, ``fresh_model``, targets 1 and 2 of the fault experiment: the arm stops
-    after the first measurement. The first correction is flagged by the χ² test and confirmed
-    (the arm covered ≈ 0 of it); the re-anchored Eq. (3) correction again does not move the arm
-    but is too small for the 6-dof χ² test alone (it needs the commands to pile up over a third
-    correction). The 1-dof covered-fraction test flags it, the re-measurement confirms, and the
-    target stops after two corrections instead of three; the paper's loop meets the same rule."""
+    after the first measurement. The first correction is flagged by the χ² test and its
+    re-measurement confirms that the sample did not move at all: the loop stops there (1
+    correction). With that stop off, the re-anchored Eq. (3) correction again does not move the
+    arm but is too small for the 6-dof χ² test alone (it needs the commands to pile up over a
+    third correction); the 1-dof covered-fraction re-test flags it (2 corrections). With both off,
+    3, as before this change."""
     from finepose.experiments.faults import fault_targets, fault_trial
 
     scene, model = lag_snapshot
@@ -613,7 +646,11 @@ def test_a_stopped_arm_in_the_twin_stops_after_one_more_move_that_does_not_move(
         chi2_only = fault_trial(scene, model, "finepose", "robot_stuck", off,
                                 config=ServoConfig(stuck_fraction=0.0), **kw)
         assert chi2_only["status"] == "inconsistent_motion" and chi2_only["steps"] == 3
-        assert fine["status"] == "inconsistent_motion" and fine["steps"] == 2
+        assert fine["status"] == "inconsistent_motion" and fine["steps"] == 1
+        # only the 1-dof re-test of the next move (stuck_p_still 0: no stop at the confirmation)
+        retest = fault_trial(scene, model, "finepose", "robot_stuck", off,
+                             config=ServoConfig(stuck_p_still=1.0), **kw)
+        assert retest["status"] == "inconsistent_motion" and retest["steps"] == 2
         assert fine["commands"] < chi2_only["commands"]  # one correction (one or two joint moves) fewer
         assert fine["unsafe_commands"] == 0 and not fine["converged"]
         # the arm never moved after the initial move: both end where the initial move put it
