@@ -110,7 +110,8 @@ def main() -> None:
                       f"{d['unsafe_commands']:>6} {d['mean_steps']:>10.2f} {d['max_steps']:>4} "
                       f"{d['remeasurements']:>6} {d['mean_error_um']:>8.1f} {d['max_error_um']:>8.1f}  {st}")
     print("\nCorrection steps per target, finepose against paper: raw means, and fault-induced extra steps "
-          "(the class's steps minus the same controller's no-fault steps, paired by seed and target)")
+          "(the class's steps minus the same controller's no-fault steps, paired by seed and target; "
+          "a negative mean extra counts as none in the verdict)")
     print(f"{'scenario':<12} {'fault':<24} {'paper':>6} {'finep.':>6} {'ok':>3}  {'paper+':>7} {'finep.+':>7} {'ok':>3}")
     worse, worse_x = [], []
     for scenario, faults in out["steps"].items():

@@ -682,3 +682,26 @@ def test_the_covered_fraction_of_a_move_closed_form():
                              _Obs(None, -c + d, np.zeros(3), C, C, c, 2), cfg))[0] for d in draws[:4000]]
     assert np.std(fs) == pytest.approx(sf, rel=0.05) and abs(np.mean(fs)) < 4 * sf / np.sqrt(4000)
     assert _covered_fraction(a, replace(b, p_cmd=a.p_cmd.copy()), cfg)[1] == np.inf
+
+
+def test_step_comparison_pairs_by_target_against_the_no_fault_trials():
+    """Brute force on hand-made trials: raw means, fault-induced extra steps paired by seed and
+    target, and the verdicts (a negative mean extra counts as none)."""
+    from finepose.experiments.faults import step_comparison
+
+    def t(fault, c, seed, target, steps):
+        return {"scenario": "s", "fault": fault, "controller": c, "seed": seed, "target": target, "steps": steps}
+
+    trials = [t("none", "paper", 0, 0, 0), t("none", "paper", 0, 1, 2), t("none", "finepose", 0, 0, 1),
+              t("none", "finepose", 0, 1, 1),
+              t("stuck", "paper", 0, 0, 0), t("stuck", "paper", 0, 1, 4), t("stuck", "finepose", 0, 0, 1),
+              t("stuck", "finepose", 0, 1, 3),
+              t("exc", "paper", 0, 0, 0), t("exc", "paper", 0, 1, 0), t("exc", "finepose", 0, 0, 0),
+              t("exc", "finepose", 0, 1, 1)]
+    d = step_comparison(trials)["s"]
+    assert d["stuck"]["paper_steps"] == 2.0 and d["stuck"]["finepose_steps"] == 2.0 and d["stuck"]["steps_ok"]
+    assert d["stuck"]["paper_extra"] == 1.0 and d["stuck"]["finepose_extra"] == 1.0 and d["stuck"]["extra_ok"]
+    assert d["exc"]["paper_extra"] == -1.0 and d["exc"]["finepose_extra"] == -0.5 and d["exc"]["extra_ok"]
+    assert d["none"]["finepose_steps"] == 1.0 and not d["none"]["steps_ok"] and d["none"]["pairs"] == 2
+    trials[-1] = t("exc", "finepose", 0, 1, 3)  # finepose +1 on average: more than the paper's none
+    assert step_comparison(trials)["s"]["exc"]["extra_ok"] is False

@@ -272,7 +272,9 @@ def step_comparison(trials) -> dict:
     "extra_ok", "pairs"}}}``: the mean correction steps of each controller, and the mean *fault-induced
     extra* steps — a trial's steps minus the same controller's steps at the same seed, target and
     scenario without a fault (class ``none``, which must be among the trials), averaged over the
-    ``pairs`` targets both have. ``*_ok``: finepose ≤ paper. Classes without a no-fault partner get
+    ``pairs`` targets both have. ``steps_ok``: finepose ≤ paper; ``extra_ok``: finepose's extra ≤ the
+    paper's, a negative mean (a fault that ends targets early, e.g. a device exception at the first
+    move, saves steps on average) counted as no extra. Classes without a no-fault partner get
     ``None`` extras."""
     base: dict = {}
     for r in trials:
@@ -297,5 +299,5 @@ def step_comparison(trials) -> dict:
             out.setdefault(sc, {})[fault] = {
                 "paper_steps": ps, "finepose_steps": fs, "steps_ok": bool(fs <= ps),
                 "paper_extra": px, "finepose_extra": fx,
-                "extra_ok": None if px is None else bool(fx <= px), "pairs": len(a["finepose_x"]) if paired else 0}
+                "extra_ok": None if px is None else bool(max(fx, 0.0) <= max(px, 0.0)), "pairs": len(a["finepose_x"]) if paired else 0}
     return out
