@@ -702,6 +702,6 @@ def test_step_comparison_pairs_by_target_against_the_no_fault_trials():
     assert d["stuck"]["paper_steps"] == 2.0 and d["stuck"]["finepose_steps"] == 2.0 and d["stuck"]["steps_ok"]
     assert d["stuck"]["paper_extra"] == 1.0 and d["stuck"]["finepose_extra"] == 1.0 and d["stuck"]["extra_ok"]
     assert d["exc"]["paper_extra"] == -1.0 and d["exc"]["finepose_extra"] == -0.5 and d["exc"]["extra_ok"]
-    assert d["none"]["finepose_steps"] == 1.0 and not d["none"]["steps_ok"] and d["none"]["pairs"] == 2
+    assert d["none"]["finepose_steps"] == 1.0 and d["none"]["steps_ok"] and d["none"]["pairs"] == 2  # a tie is ok
     trials[-1] = t("exc", "finepose", 0, 1, 3)  # finepose +1 on average: more than the paper's none
     assert step_comparison(trials)["s"]["exc"]["extra_ok"] is False
