@@ -705,3 +705,18 @@ def test_step_comparison_pairs_by_target_against_the_no_fault_trials():
     assert d["none"]["finepose_steps"] == 1.0 and d["none"]["steps_ok"] and d["none"]["pairs"] == 2  # a tie is ok
     trials[-1] = t("exc", "finepose", 0, 1, 3)  # finepose +1 on average: more than the paper's none
     assert step_comparison(trials)["s"]["exc"]["extra_ok"] is False
+
+
+def test_a_frozen_camera_during_frame_averaging_is_caught_after_the_move(lag_snapshot):
+    """Seed 0, two-camera, ``learned``, target 4: the first measurement is inside the tolerance but
+    uncertain, so finepose averages 2, 4, 8 frames — of a camera that froze after the first one, so
+    every average repeats the first frame's pose to ~1e-16, and the correction is decided on it.
+    The measurement after the correction repeats that pose again: it must be refused as a frozen
+    camera (it matched the first measurement exactly but not the 8-frame one bit for bit, which a
+    comparison with the last measurement only let through to ``converged`` on a stale image)."""
+    from finepose.experiments.faults import FAULT_CLASSES, fault_targets, fault_trial
+
+    scene, model = lag_snapshot
+    fi = list(FAULT_CLASSES).index("frozen_camera")
+    r = fault_trial(scene, model, "finepose", "frozen_camera", fault_targets(5)[4], fault_seed=[0, 0, fi, 4])
+    assert r["status"] == "stale_measurement" and r["steps"] == 1 and r["remeasurements"] >= 5

@@ -750,6 +750,7 @@ def servo_to(
     t_still = None
     used_frames: dict[str, int] = {}  # camera -> newest frame id used
     history: list[_Obs] = []  # accepted measurements since the last re-anchoring
+    seen_poses: list[tuple[int, np.ndarray]] = []  # (moves before it, pose) of every fresh measurement
     reanchored = 0  # confirmed motion inconsistencies the loop re-anchored on
 
     def send(T_new, correction=False):
@@ -803,8 +804,13 @@ def servo_to(
             if t_still is not None and not (st.time_s > t_still):
                 return (f"frame {st.frame_id} of camera {st.camera} was taken at {st.time_s:.3f} s, before the "
                         f"robot reported still at {t_still:.3f} s (stale frame)")
-        if history and history[-1].move < moves and np.array_equal(history[-1].m.T_rig_sample, m.T_rig_sample):
-            return "the pose is bit-identical to the one measured before the move (frozen camera)"
+        # A frozen sensor repeats an earlier image: its pose repeats an earlier one to rounding (an
+        # average of 8 identical frames differs from the single frame by ~1e-16), where a fresh image
+        # after a move differs by the camera noise (~1e-6) at least.
+        for mv, T_seen in seen_poses:
+            if mv < moves and np.max(np.abs(T_seen - m.T_rig_sample)) <= 1e-12:
+                return (f"the pose is identical (to 1e-12) to one measured before move {moves} at this target "
+                        f"(frozen camera)")
         return None
 
     def retry() -> bool:
@@ -871,6 +877,7 @@ def servo_to(
             return finish("stale_measurement", why)
         for st in m.stamps:
             used_frames[st.camera] = max(used_frames.get(st.camera, -1), st.frame_id)
+        seen_poses.append((moves, np.array(m.T_rig_sample, dtype=float)))
         obs = _Obs(m, *_observed_error(m, T_cmd, T_base_rig, T_flange_sample, p_target), move=moves)
 
         # ------------------------------------------------------------ motion consistent?
