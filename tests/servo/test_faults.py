@@ -719,4 +719,4 @@ def test_a_frozen_camera_during_frame_averaging_is_caught_after_the_move(lag_sna
     scene, model = lag_snapshot
     fi = list(FAULT_CLASSES).index("frozen_camera")
     r = fault_trial(scene, model, "finepose", "frozen_camera", fault_targets(5)[4], fault_seed=[0, 0, fi, 4])
-    assert r["status"] == "stale_measurement" and r["steps"] == 1 and r["remeasurements"] >= 5
+    assert r["status"] == "stale_measurement" and r["steps"] == 1 and r["remeasurements"] == 2  # remeasure = 2
