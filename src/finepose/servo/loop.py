@@ -46,8 +46,8 @@ tracking (too few markers or a tracking error) stops the loop without moving.
 Fresh measurements only (both controllers). A measurement carries the identity and timestamp of
 every camera frame it used (:class:`FrameStamp`). It is refused when a frame was taken before
 the robot reported still for the current move (``robot.still_since_s``, or the ``clock`` passed
-to :func:`servo_to`), when a frame was already used, or when its pose is bit-identical to the
-one measured before the last move (a frozen camera). Then the *motion* must be consistent: the
+to :func:`servo_to`), when a frame was already used, or when its pose repeats (to 1e-12) one
+measured at this target before the last move (a frozen camera). Then the *motion* must be consistent: the
 observed error (measured pose against the pose the command should have produced) may change
 between two measurements only by the arm's repeatability, the measurements' uncertainty and a
 small allowance — equivalently, the measured change equals the commanded change within its
@@ -57,6 +57,10 @@ sample, a lagging arm): the loop re-anchors on it, the finepose model forgets, a
 to the paper's direct move and measured Eq. (3) correction for the rest of the target (the model and
 the one-sided approach assume an arm that does what it is told); a second confirmed flag at the
 same target (a robot that does not move, a camera that lies) stops with ``inconsistent_motion``.
+A confirmed flag whose sample did not move at all (an arm that stopped: it covered almost none of
+the commanded motion and the measured motion is consistent with none) stops at once; one whose arm
+covered little is re-tested on the next move with a 1-dof test along the command
+(``stuck_fraction``, ``stuck_z``, ``stuck_p_still``).
 A refused measurement makes the target suspect (see below). Refused measurements are retried ``remeasure`` times, then the loop stops
 with ``stale_measurement`` or ``lost_tracking``.
 
