@@ -133,7 +133,7 @@ STATUSES = (
     "robot_error",          # the robot raised a device error or any non-finepose exception
     "camera_error",         # the measurement raised a device error or any non-finepose exception
     "stale_measurement",    # frames not fresh after remeasure retries (stale buffer, frozen camera)
-    "inconsistent_motion",  # measured motion disagreed with the commanded one on two moves in a row
+    "inconsistent_motion",  # measured motion disagreed with the commanded one twice (once: the arm did not move)
 )
 
 
