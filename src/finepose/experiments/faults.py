@@ -57,7 +57,9 @@ FAULT_CLASSES = {
 #: Scenarios. ``learned``: the finepose model has learned the arm over the warm-up, as in the cube
 #: test (the acceptance scenario). ``fresh_model``: finepose starts every target with an empty model
 #: (so it too starts from the Eq. (2) command and most targets need corrections; with its 45 % goal
-#: window it then makes about one correction more than the paper's loop with no fault at all).
+#: window it then makes more corrections than the paper's loop with no fault at all: 1.00 against
+#: 0.40 per target on the pair, 0.50 against 0.20 on six cameras; compare fault classes there by
+#: their fault-induced extra steps, :func:`step_comparison`).
 SCENARIOS = ("learned", "fresh_model")
 
 _CONTROLLERS = ("paper", "finepose")
