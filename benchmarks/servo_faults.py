@@ -62,7 +62,8 @@ def steps_markdown(steps) -> str:
         for fault, d in faults.items():
             ok = "n/a" if d["extra_ok"] is None else ("yes" if d["extra_ok"] else "**no**")
             lines.append(f"| {fault} | {d['paper_steps']:.2f} | {d['finepose_steps']:.2f} | "
-                         f"{'yes' if d['steps_ok'] else '**no**'} | {_x(d['paper_extra'])} | {_x(d['finepose_extra'])} | {ok} |")
+                         f"{'yes' if d['steps_ok'] else '**no**'} | {_x(d['paper_extra'])} | "
+                         f"{_x(d['finepose_extra'])} | {ok} |")
     return "\n".join(lines)
 
 
@@ -112,13 +113,15 @@ def main() -> None:
     print("\nCorrection steps per target, finepose against paper: raw means, and fault-induced extra steps "
           "(the class's steps minus the same controller's no-fault steps, paired by seed and target; "
           "a negative mean extra counts as none in the verdict)")
-    print(f"{'scenario':<12} {'fault':<24} {'paper':>6} {'finep.':>6} {'ok':>3}  {'paper+':>7} {'finep.+':>7} {'ok':>3}")
+    print(f"{'scenario':<12} {'fault':<24} {'paper':>6} {'finep.':>6} {'ok':>3}  "
+          f"{'paper+':>7} {'finep.+':>7} {'ok':>3}")
     worse, worse_x = [], []
     for scenario, faults in out["steps"].items():
         for fault, d in faults.items():
             ok_x = "n/a" if d["extra_ok"] is None else ("yes" if d["extra_ok"] else "NO")
             print(f"{scenario:<12} {fault:<24} {d['paper_steps']:>6.2f} {d['finepose_steps']:>6.2f} "
-                  f"{'yes' if d['steps_ok'] else 'NO':>3}  {_x(d['paper_extra']):>7} {_x(d['finepose_extra']):>7} {ok_x:>3}")
+                  f"{'yes' if d['steps_ok'] else 'NO':>3}  {_x(d['paper_extra']):>7} {_x(d['finepose_extra']):>7} "
+                  f"{ok_x:>3}")
             if not d["steps_ok"]:
                 worse.append(f"{scenario}/{fault} ({d['finepose_steps']:.2f} > {d['paper_steps']:.2f})")
             if d["extra_ok"] is False:
@@ -136,8 +139,9 @@ def main() -> None:
     for (sc, f, _, _), v in steps.items():
         if sc == "learned" and v["finepose"] > v["paper"]:
             more[f] = more.get(f, 0) + 1
-    print("scenario learned, trials where finepose made more corrections than paper on the same target: "
-          + (", ".join(f"{f} {n}" for f, n in more.items()) or "none"))
+    if "learned" in out["steps"]:
+        print("scenario learned, trials where finepose made more corrections than paper on the same target: "
+              + (", ".join(f"{f} {n}" for f, n in more.items()) or "none"))
     for sc in out["steps"]:
         bad = [w for w in worse if w.startswith(sc + "/")]
         bad_x = [w for w in worse_x if w.startswith(sc + "/")]

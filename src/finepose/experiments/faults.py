@@ -301,5 +301,6 @@ def step_comparison(trials) -> dict:
             out.setdefault(sc, {})[fault] = {
                 "paper_steps": ps, "finepose_steps": fs, "steps_ok": bool(fs <= ps),
                 "paper_extra": px, "finepose_extra": fx,
-                "extra_ok": None if px is None else bool(max(fx, 0.0) <= max(px, 0.0)), "pairs": len(a["finepose_x"]) if paired else 0}
+                "extra_ok": None if px is None else bool(max(fx, 0.0) <= max(px, 0.0)),
+                "pairs": len(a["finepose_x"]) if paired else 0}
     return out
