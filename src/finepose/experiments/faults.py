@@ -219,8 +219,13 @@ def run_fault_experiment(*, seeds=(0, 1), rig: str = "two-camera", targets: int 
     trials = []
     for seed in seeds:
         scene, model = fault_snapshot(seed, rig)
-        for si, scenario in enumerate(scenarios):
-            for fi, fault in enumerate(names):
+        for scenario in scenarios:
+            # the fault's own random stream is named by the scenario's and the class's place in
+            # SCENARIOS and FAULT_CLASSES, not in this call's lists: a run of a subset
+            # (--scenarios fresh_model, --faults robot_stuck) repeats the full run's trials exactly
+            si = SCENARIOS.index(scenario) if scenario in SCENARIOS else len(SCENARIOS)
+            for fault in names:
+                fi = list(FAULT_CLASSES).index(fault)
                 for ti, off in enumerate(offsets):
                     for c in _CONTROLLERS:
                         r = fault_trial(scene, model, c, fault, off, scenario=scenario,
