@@ -490,6 +490,11 @@ def test_fault_experiment_full():
     assert sum(r["unsafe_commands"] for r in tr) == 0
     for fault, per in out["summary"]["learned"].items():
         assert per["finepose"]["mean_steps"] <= per["paper"]["mean_steps"], fault
+    # fresh_model: finepose's goal window costs steps without a fault, and no fault adds more to that
+    # than to the paper's loop (fault-induced extra steps, paired by target)
+    for fault, d in out["steps"]["fresh_model"].items():
+        assert d["extra_ok"], (fault, d)
+    assert out["steps"]["fresh_model"]["robot_stuck"]["finepose_extra"] <= 0.4
 
 
 @pytest.mark.parametrize("controller", ["paper", "finepose"])
