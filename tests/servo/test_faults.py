@@ -174,12 +174,44 @@ def test_a_robot_that_does_not_move_stops_with_inconsistent_motion(controller):
     cell.stuck_after = 0  # the arm makes the initial move, then never moves again
     res = run(cell, controller)
     assert res.status == "inconsistent_motion" and not res.converged
-    # one correction flagged and confirmed (re-anchored, as for a bump), the second one stops
-    assert res.steps == 2 and len(cell.commands) == 3
+    # the first correction is flagged, and its re-measurement confirms that the sample did not move
+    # at all (not a bump, not a lag): conclusive, the loop stops without a second correction
+    assert res.steps == 1 and len(cell.commands) == 2
     flagged = [r for r in res.records if r.decision.startswith("flagged")]
-    assert len(flagged) == 2
+    assert len(flagged) == 1
     commanded = float(flagged[0].decision.split("commanded ")[1].split(" um")[0])
     assert commanded == pytest.approx(300.0, abs=5.0)  # the correction of the 300 um error (+ camera noise)
+    last = res.records[-1].decision
+    assert last.startswith("stop: the arm did not move: it covered ")
+    assert abs(float(last.split("covered ")[1].split(" ")[0])) <= 0.02  # 1 um camera noise on 300 um
+    # switched off (stuck_fraction 0): re-anchored as for a bump, the second correction stops it
+    cell = Cell(E=transform_from_rotvec([0, 0, 0], [3e-4, 0, 0]))
+    cell.stuck_after = 0
+    res = run(cell, controller, stuck_fraction=0.0)
+    assert res.status == "inconsistent_motion" and res.steps == 2 and len(cell.commands) == 3
+    assert len([r for r in res.records if r.decision.startswith("flagged")]) == 2
+
+
+@pytest.mark.parametrize("controller", ["paper", "finepose"])
+def test_an_arm_that_covers_half_of_each_move_is_not_taken_for_a_stopped_one(controller):
+    """A 50 % lag moves the sample (covered fraction ≈ 0.5): re-anchored, never the stopped-arm stop."""
+
+    class HalfCell(Cell):
+        def move_pose(self, T, near=None):
+            before = self.true
+            q = super().move_pose(T, near)
+            if before is not None:  # every move after the initial one covers half the commanded change
+                from finepose.geometry import matrix_from_rotvec, rotvec_from_matrix, transform_from
+
+                D = self.true @ invert(before)
+                self.true = transform_from(matrix_from_rotvec(0.5 * rotvec_from_matrix(D[:3, :3])),
+                                           0.5 * D[:3, 3]) @ before
+            return q
+
+    cell = HalfCell(E=transform_from_rotvec([0, 0, 0], [3e-4, 0, 0]))
+    res = run(cell, controller, max_steps=15)
+    assert not any("did not move" in r.decision for r in res.records)
+    assert any("re-anchored" in r.decision for r in res.records)
 
 
 @pytest.mark.parametrize("controller", ["paper", "finepose"])
@@ -458,6 +490,11 @@ def test_fault_experiment_full():
     assert sum(r["unsafe_commands"] for r in tr) == 0
     for fault, per in out["summary"]["learned"].items():
         assert per["finepose"]["mean_steps"] <= per["paper"]["mean_steps"], fault
+    # fresh_model: finepose's goal window costs steps without a fault, and no fault adds more to that
+    # than to the paper's loop (fault-induced extra steps, paired by target)
+    for fault, d in out["steps"]["fresh_model"].items():
+        assert d["extra_ok"], (fault, d)
+    assert out["steps"]["fresh_model"]["robot_stuck"]["finepose_extra"] <= 0.4
 
 
 @pytest.mark.parametrize("controller", ["paper", "finepose"])
@@ -594,3 +631,97 @@ def test_under_lag_an_optional_correction_costs_one_move_as_without_a_fault(lag_
         assert fine["status"] == "converged" and fine["steps"] == 1 and not fine["false_converged"]
         assert fine["steps"] == none["steps"] and fine["error_um"] <= 50.0
         assert paper["status"] == "converged" and paper["steps"] <= 1
+
+
+def test_a_stopped_arm_in_the_twin_stops_as_soon_as_the_evidence_is_conclusive(lag_snapshot):
+    """Seed 0, two-camera, ``fresh_model``, targets 1 and 2 of the fault experiment: the arm stops
+    after the first measurement. The first correction is flagged by the χ² test and its
+    re-measurement confirms that the sample did not move at all: the loop stops there (1
+    correction). With that stop off, the re-anchored Eq. (3) correction again does not move the
+    arm but is too small for the 6-dof χ² test alone (it needs the commands to pile up over a
+    third correction); the 1-dof covered-fraction re-test flags it (2 corrections). With both off,
+    3, as before this change."""
+    from finepose.experiments.faults import fault_targets, fault_trial
+
+    scene, model = lag_snapshot
+    for ti in (1, 2):
+        off = fault_targets(5)[ti]
+        kw = dict(scenario="fresh_model", fault_seed=[0, 1, 9, ti])
+        fine = fault_trial(scene, model, "finepose", "robot_stuck", off, **kw)
+        chi2_only = fault_trial(scene, model, "finepose", "robot_stuck", off,
+                                config=ServoConfig(stuck_fraction=0.0), **kw)
+        assert chi2_only["status"] == "inconsistent_motion" and chi2_only["steps"] == 3
+        assert fine["status"] == "inconsistent_motion" and fine["steps"] == 1
+        # only the 1-dof re-test of the next move (stuck_p_still 0: no stop at the confirmation)
+        retest = fault_trial(scene, model, "finepose", "robot_stuck", off,
+                             config=ServoConfig(stuck_p_still=1.0), **kw)
+        assert retest["status"] == "inconsistent_motion" and retest["steps"] == 2
+        assert fine["commands"] < chi2_only["commands"]  # one correction (one or two joint moves) fewer
+        assert fine["unsafe_commands"] == 0 and not fine["converged"]
+        # the arm never moved after the initial move: both end where the initial move put it
+        assert fine["error_um"] == pytest.approx(chi2_only["error_um"], abs=1e-6)
+
+
+def test_the_covered_fraction_of_a_move_closed_form():
+    """``_covered_fraction``: an arm covering f of the commanded change c changes the observed
+    error (measured − commanded) by (f − 1) c; its σ is the motion test's variance along c."""
+    from finepose.servo.loop import _covered_fraction, _Obs
+
+    cfg = ServoConfig()
+    rng = np.random.default_rng(3)
+    c = np.array([40e-6, -50e-6, 20e-6])
+    C = np.diag([4e-11, 9e-11, 1e-10])
+    for f_true in (0.0, 0.5, 1.0):
+        dp0 = rng.normal(0, 20e-6, 3)
+        a = _Obs(None, dp0, np.zeros(3), C, C, np.zeros(3), 1)
+        b = _Obs(None, dp0 + (f_true - 1) * c, np.zeros(3), C, C, c, 2)
+        f, sf = _covered_fraction(a, b, cfg)
+        assert f == pytest.approx(f_true, abs=1e-12)
+        sp, _ = cfg.motion_slack()
+        S = 2 * C + (2 * cfg.motion_sigma_pos**2 + sp**2 + cfg.motion_slack_rel**2 * (c @ c)) * np.eye(3)
+        u = c / np.linalg.norm(c)
+        assert sf == pytest.approx(np.sqrt(u @ S @ u) / np.linalg.norm(c), rel=1e-12)
+    # Monte Carlo: with a stopped arm and Gaussian noise of covariance S, f ~ N(0, sf)
+    draws = rng.multivariate_normal(np.zeros(3), S, 20000)
+    fs = [(_covered_fraction(_Obs(None, np.zeros(3), np.zeros(3), C, C, np.zeros(3), 1),
+                             _Obs(None, -c + d, np.zeros(3), C, C, c, 2), cfg))[0] for d in draws[:4000]]
+    assert np.std(fs) == pytest.approx(sf, rel=0.05) and abs(np.mean(fs)) < 4 * sf / np.sqrt(4000)
+    assert _covered_fraction(a, replace(b, p_cmd=a.p_cmd.copy()), cfg)[1] == np.inf
+
+
+def test_step_comparison_pairs_by_target_against_the_no_fault_trials():
+    """Brute force on hand-made trials: raw means, fault-induced extra steps paired by seed and
+    target, and the verdicts (a negative mean extra counts as none)."""
+    from finepose.experiments.faults import step_comparison
+
+    def t(fault, c, seed, target, steps):
+        return {"scenario": "s", "fault": fault, "controller": c, "seed": seed, "target": target, "steps": steps}
+
+    trials = [t("none", "paper", 0, 0, 0), t("none", "paper", 0, 1, 2), t("none", "finepose", 0, 0, 1),
+              t("none", "finepose", 0, 1, 1),
+              t("stuck", "paper", 0, 0, 0), t("stuck", "paper", 0, 1, 4), t("stuck", "finepose", 0, 0, 1),
+              t("stuck", "finepose", 0, 1, 3),
+              t("exc", "paper", 0, 0, 0), t("exc", "paper", 0, 1, 0), t("exc", "finepose", 0, 0, 0),
+              t("exc", "finepose", 0, 1, 1)]
+    d = step_comparison(trials)["s"]
+    assert d["stuck"]["paper_steps"] == 2.0 and d["stuck"]["finepose_steps"] == 2.0 and d["stuck"]["steps_ok"]
+    assert d["stuck"]["paper_extra"] == 1.0 and d["stuck"]["finepose_extra"] == 1.0 and d["stuck"]["extra_ok"]
+    assert d["exc"]["paper_extra"] == -1.0 and d["exc"]["finepose_extra"] == -0.5 and d["exc"]["extra_ok"]
+    assert d["none"]["finepose_steps"] == 1.0 and d["none"]["steps_ok"] and d["none"]["pairs"] == 2  # a tie is ok
+    trials[-1] = t("exc", "finepose", 0, 1, 3)  # finepose +1 on average: more than the paper's none
+    assert step_comparison(trials)["s"]["exc"]["extra_ok"] is False
+
+
+def test_a_frozen_camera_during_frame_averaging_is_caught_after_the_move(lag_snapshot):
+    """Seed 0, two-camera, ``learned``, target 4: the first measurement is inside the tolerance but
+    uncertain, so finepose averages 2, 4, 8 frames — of a camera that froze after the first one, so
+    every average repeats the first frame's pose to ~1e-16, and the correction is decided on it.
+    The measurement after the correction repeats that pose again: it must be refused as a frozen
+    camera (it matched the first measurement exactly but not the 8-frame one bit for bit, which a
+    comparison with the last measurement only let through to ``converged`` on a stale image)."""
+    from finepose.experiments.faults import FAULT_CLASSES, fault_targets, fault_trial
+
+    scene, model = lag_snapshot
+    fi = list(FAULT_CLASSES).index("frozen_camera")
+    r = fault_trial(scene, model, "finepose", "frozen_camera", fault_targets(5)[4], fault_seed=[0, 0, fi, 4])
+    assert r["status"] == "stale_measurement" and r["steps"] == 1 and r["remeasurements"] == 2  # remeasure = 2

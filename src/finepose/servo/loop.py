@@ -46,8 +46,8 @@ tracking (too few markers or a tracking error) stops the loop without moving.
 Fresh measurements only (both controllers). A measurement carries the identity and timestamp of
 every camera frame it used (:class:`FrameStamp`). It is refused when a frame was taken before
 the robot reported still for the current move (``robot.still_since_s``, or the ``clock`` passed
-to :func:`servo_to`), when a frame was already used, or when its pose is bit-identical to the
-one measured before the last move (a frozen camera). Then the *motion* must be consistent: the
+to :func:`servo_to`), when a frame was already used, or when its pose repeats (to 1e-12) one
+measured at this target before the last move (a frozen camera). Then the *motion* must be consistent: the
 observed error (measured pose against the pose the command should have produced) may change
 between two measurements only by the arm's repeatability, the measurements' uncertainty and a
 small allowance — equivalently, the measured change equals the commanded change within its
@@ -57,6 +57,10 @@ sample, a lagging arm): the loop re-anchors on it, the finepose model forgets, a
 to the paper's direct move and measured Eq. (3) correction for the rest of the target (the model and
 the one-sided approach assume an arm that does what it is told); a second confirmed flag at the
 same target (a robot that does not move, a camera that lies) stops with ``inconsistent_motion``.
+A confirmed flag whose sample did not move at all (an arm that stopped: it covered almost none of
+the commanded motion and the measured motion is consistent with none) stops at once; one whose arm
+covered little is re-tested on the next move with a 1-dof test along the command
+(``stuck_fraction``, ``stuck_z``, ``stuck_p_still``).
 A refused measurement makes the target suspect (see below). Refused measurements are retried ``remeasure`` times, then the loop stops
 with ``stale_measurement`` or ``lost_tracking``.
 
@@ -129,7 +133,7 @@ STATUSES = (
     "robot_error",          # the robot raised a device error or any non-finepose exception
     "camera_error",         # the measurement raised a device error or any non-finepose exception
     "stale_measurement",    # frames not fresh after remeasure retries (stale buffer, frozen camera)
-    "inconsistent_motion",  # measured motion disagreed with the commanded one on two moves in a row
+    "inconsistent_motion",  # measured motion disagreed with the commanded one twice (once: the arm did not move)
 )
 
 
@@ -215,6 +219,9 @@ _SERVO_RANGES = (
     ("fit_p_false", 0.0, 1.0, True),
     ("fit_ratio_limit", 1.0, 1e6, False),
     ("suspect_k", 0.0, 10.0, False),
+    ("stuck_fraction", 0.0, 1.0, False),
+    ("stuck_z", 0.0, 100.0, True),
+    ("stuck_p_still", 0.0, 1.0, True),
 )
 _SERVO_OPTIONAL = ("approach_joint", "correction_approach_joint", "motion_slack_pos", "motion_slack_ang")
 #: ``(key, lo, hi)`` of every count.
@@ -313,6 +320,24 @@ class ServoConfig:
     suspect_k : float
         Once a target is suspect (an implausible fit, a flagged motion) every controller, the
         paper's included, accepts only when error + ``suspect_k`` σ is inside the tolerance.
+    stuck_fraction, stuck_z : float
+        A stopped arm. When a confirmed motion inconsistency at a target shows the arm covered less
+        than ``stuck_fraction`` (0.25: nearer a stopped arm than a 50 % lag) of the commanded motion
+        (measured along the commanded direction at the target point), the next move counts as
+        *not made* too when it again covers less than ``stuck_fraction`` and "the arm followed" is
+        rejected by ``stuck_z`` (2) standard deviations of that fraction (one-sided, 2.3 %): after
+        a 6-dof χ² rejection at p = 1e-5 and its confirmation, one more move that does not move is
+        conclusive, where the χ² test alone needs the commands to pile up to ≈ 150 µm. The
+        re-measurement must confirm it; then the loop stops with ``inconsistent_motion`` instead
+        of correcting again.
+    stuck_p_still : float
+        A stopped arm, at once: when the confirmed inconsistency itself shows that the sample did
+        not move at all — covered fraction below ``stuck_fraction`` and its measured motion (6 dof,
+        the motion test's covariance) consistent with none, χ² tail probability ≥ ``stuck_p_still``
+        (0.01: χ² ≤ 16.8) while "it followed" was rejected at ``motion_p_false`` (χ² > 33.1), a
+        likelihood ratio ≥ e⁸ for "not moving" — the loop stops with ``inconsistent_motion``
+        without re-anchoring. A bump or a lag moves the sample and is re-anchored as before.
+        ``stuck_fraction`` 0 switches it off.
     """
 
     controller: str = "finepose"
@@ -345,6 +370,9 @@ class ServoConfig:
     fit_p_false: float = 1e-6
     fit_ratio_limit: float = 4.0
     suspect_k: float = 2.0
+    stuck_fraction: float = 0.25
+    stuck_z: float = 2.0
+    stuck_p_still: float = 0.01
 
     def __post_init__(self):
         choose("controller", self.controller, CONTROLLERS)
@@ -569,6 +597,38 @@ def _motion_chi2(a: _Obs, b: _Obs, cfg: ServoConfig, moves: int):
     return chi2, float(np.linalg.norm(rp)), float(np.linalg.norm(ra))
 
 
+def _still_chi2(a: _Obs, b: _Obs, cfg: ServoConfig) -> float:
+    """χ² (6 dof) of the measured motion of the sample between ``a`` and ``b`` against *no motion*
+    (the motion test's covariance for measurements after different moves)."""
+    rp = (b.dp + b.p_cmd) - (a.dp + a.p_cmd)  # measured position change at the target point
+    Ma, Mb = a.m.T_rig_sample, b.m.T_rig_sample
+    ra = rotvec_from_matrix(Mb[:3, :3] @ Ma[:3, :3].T)
+    sp, sa = cfg.motion_slack()
+    d_cmd = float(np.linalg.norm(a.p_cmd - b.p_cmd))
+    Sp = a.Cp + b.Cp + (2 * cfg.motion_sigma_pos**2 + sp**2 + (cfg.motion_slack_rel * d_cmd) ** 2) * np.eye(3)
+    Sa = a.Ca + b.Ca + (2 * cfg.motion_sigma_ang**2 + sa**2) * np.eye(3)
+    return float(rp @ np.linalg.solve(Sp, rp) + ra @ np.linalg.solve(Sa, ra))
+
+
+def _covered_fraction(a: _Obs, b: _Obs, cfg: ServoConfig):
+    """``(f, σ_f)``: the fraction of the motion commanded between ``a`` and ``b`` (measured after
+    different moves) that the arm covered, along the commanded direction at the target point, and its
+    standard deviation; ``(nan, inf)`` when nothing was commanded.
+
+    The observed error is measured minus commanded position, so an arm that covers a fraction f
+    of the commanded change c changes it by (f − 1) c: f = 1 + (δp_b − δp_a)·c / |c|², with the
+    variance of the motion test (:func:`_motion_chi2`) projected on c."""
+    c = b.p_cmd - a.p_cmd
+    cc = float(c @ c)
+    if not cc > 0.0:
+        return float("nan"), float("inf")
+    sp, _ = cfg.motion_slack()
+    vp = 2 * cfg.motion_sigma_pos**2 + sp**2 + cfg.motion_slack_rel**2 * cc  # two draws of repeatability
+    S = a.Cp + b.Cp + vp * np.eye(3)
+    f = 1.0 + float((b.dp - a.dp) @ c) / cc
+    return f, float(np.sqrt(c @ S @ c)) / cc
+
+
 def _as_measurement(m) -> PoseMeasurement:
     """The measurement as a checked :class:`PoseMeasurement`, or :class:`CameraDeviceError` naming
     what is malformed. Anything with ``T_rig_sample``, ``covariance`` and ``n_markers`` is accepted
@@ -672,7 +732,7 @@ def servo_to(
     # "fallback": finepose after a confirmed motion inconsistency at this target — the arm (or the
     # world) does not do what the model and the one-sided approach assume, so the rest of the target
     # uses the paper's direct move and measured correction (Eq. 3), and the model stops learning.
-    state = {"remeasurements": 0, "suspect": False, "fallback": False}
+    state = {"remeasurements": 0, "suspect": False, "fallback": False, "stuck": False}
     direct_cfg = replace(cfg, approach_joint=None)
 
     def move_cfg():
@@ -694,6 +754,7 @@ def servo_to(
     t_still = None
     used_frames: dict[str, int] = {}  # camera -> newest frame id used
     history: list[_Obs] = []  # accepted measurements since the last re-anchoring
+    seen_poses: list[tuple[int, np.ndarray]] = []  # (moves before it, pose) of every fresh measurement
     reanchored = 0  # confirmed motion inconsistencies the loop re-anchored on
 
     def send(T_new, correction=False):
@@ -747,8 +808,13 @@ def servo_to(
             if t_still is not None and not (st.time_s > t_still):
                 return (f"frame {st.frame_id} of camera {st.camera} was taken at {st.time_s:.3f} s, before the "
                         f"robot reported still at {t_still:.3f} s (stale frame)")
-        if history and history[-1].move < moves and np.array_equal(history[-1].m.T_rig_sample, m.T_rig_sample):
-            return "the pose is bit-identical to the one measured before the move (frozen camera)"
+        # A frozen sensor repeats an earlier image: its pose repeats an earlier one to rounding (an
+        # average of 8 identical frames differs from the single frame by ~1e-16), where a fresh image
+        # after a move differs by the camera noise (~1e-6) at least.
+        for mv, T_seen in seen_poses:
+            if mv < moves and np.max(np.abs(T_seen - m.T_rig_sample)) <= 1e-12:
+                return (f"the pose is identical (to 1e-12) to one measured before move {moves} at this target "
+                        f"(frozen camera)")
         return None
 
     def retry() -> bool:
@@ -815,6 +881,7 @@ def servo_to(
             return finish("stale_measurement", why)
         for st in m.stamps:
             used_frames[st.camera] = max(used_frames.get(st.camera, -1), st.frame_id)
+        seen_poses.append((moves, np.array(m.T_rig_sample, dtype=float)))
         obs = _Obs(m, *_observed_error(m, T_cmd, T_base_rig, T_flange_sample, p_target), move=moves)
 
         # ------------------------------------------------------------ motion consistent?
@@ -828,6 +895,18 @@ def servo_to(
                         return finish("inconsistent_motion",
                                       f"the measured motion disagreed with the commanded one {reanchored + 1} times "
                                       f"at this target (robot not following its commands?): {state['flag']}")
+                    # Did the arm not move at all (rather than a bump, a lag)? If the sample did not
+                    # move either, that is conclusive: stop. If it covered little of the command, the
+                    # next move needs less evidence to show that it still does not (``stuck_z``).
+                    f, _ = _covered_fraction(state["flag_ref"], obs, move_cfg())
+                    state["stuck"] = bool(cfg.stuck_fraction > 0.0 and f < cfg.stuck_fraction)
+                    if state["stuck"]:
+                        still = _still_chi2(state["flag_ref"], obs, move_cfg())
+                        if chi2_dist.sf(still, 6) >= cfg.stuck_p_still:
+                            why = (f"the arm did not move: it covered {f:.2f} of the commanded motion and the sample's "
+                                   f"measured motion is consistent with none (chi2 {still:.1f}; {state['flag']})")
+                            record(f"stop: {why}")
+                            return finish("inconsistent_motion", why)
                     reanchored += 1
                     history = []
                     note = f" (motion inconsistency confirmed: {state['flag']}; re-anchored"
@@ -844,13 +923,19 @@ def servo_to(
                 refs = [h for h in (history[-1:] + history[:1]) if h.move < moves]
                 for h in refs:
                     chi2, dpos, dang = _motion_chi2(h, obs, move_cfg(), moves - h.move)
+                    c_pos = float(np.linalg.norm(obs.p_cmd - h.p_cmd))
                     if chi2 > chi2_limit:
-                        c_pos = float(np.linalg.norm(obs.p_cmd - h.p_cmd))
                         bad = (f"measured motion differs from the commanded {c_pos * 1e6:.1f} um by "
                                f"{dpos * 1e6:.1f} um / {np.degrees(dang):.4f} deg (chi2 {chi2:.1f} > {chi2_limit:.1f})")
                         break
+                    if state["stuck"]:  # the arm was confirmed not to move here: did it move this time?
+                        f, sf = _covered_fraction(h, obs, move_cfg())
+                        if f < cfg.stuck_fraction and (1.0 - f) > cfg.stuck_z * sf:
+                            bad = (f"the arm covered {f:.2f} (sd {sf:.2f}) of the commanded {c_pos * 1e6:.1f} um "
+                                   f"again (below {cfg.stuck_fraction:g}; following rejected at {cfg.stuck_z:g} sd)")
+                            break
                 if bad is not None:
-                    state["flag"] = bad
+                    state["flag"], state["flag_ref"] = bad, h
                     state["suspect"] = True
                     record(f"flagged: {bad}")
                     if retry():
