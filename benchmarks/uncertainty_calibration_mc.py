@@ -51,13 +51,7 @@ def main(argv=None) -> int:
         return _refined(args)
     sc = Scene(rig=args.rig, seed=args.seed)
     p = sc.p_target_sample
-    Tg = sc.desired_pose(np.zeros(3))
-    targets = [(f"40 mm corner {i + 1}", np.eye(3), sc.desired_pose(o))
-               for i, o in enumerate(seed000_cube_points(np.zeros(3), 40e-3)[1:5])]
-    for deg in (30.0, 60.0):
-        Rt = matrix_from_rotvec(np.radians(deg) * np.array([1.0, 0.0, 0.0]))
-        R = Rt @ Tg[:3, :3]
-        targets.append((f"turned {deg:.0f} deg", Rt, transform_from(R, apply(Tg, p) - R @ p)))
+    Tg, targets = _targets(sc)
     exact = DetectionNoise(noise=False, spurious_per_image=0.0, perspective_bias=False)
     poses = [Tg] + [t[2] for t in targets]
     dets = [simulate_detections(sc.rig_true, apply(T, sc.P_sample_true), sc.normals_sample @ T[:3, :3].T,

@@ -59,39 +59,7 @@ def blurred_edge_system(theta, x, y, intensity, na, nb, starts, counts, ok):
         for n0 in range(starts[s], starts[s] + counts[s], blk):
             m = min(blk, starts[s] + counts[s] - n0)
             for k in range(m):
-                n = n0 + k
-                xn, yn = x[n], y[n]
-                xx, xy2, yy = xn * xn, 2.0 * xn * yn, yn * yn
-                Q = A * xx + B * xy2 + C * yy + 2.0 * D * xn + 2.0 * E * yn - 1.0
-                Qx = 2.0 * (A * xn + B * yn + D)
-                Qy = 2.0 * (B * xn + C * yn + E)
-                g2 = Qx * Qx + Qy * Qy
-                # Q(q + t n) = Q + t |∇Q| + t² κ exactly; s = the root nearest the pixel
-                kap = (A * Qx * Qx + 2.0 * B * Qx * Qy + C * Qy * Qy) / max(g2, 1e-24)
-                rD = math.sqrt(max(g2 - 4.0 * Q * kap, 1e-24))
-                z = -2.0 * Q / ((math.sqrt(g2) + rD) * sig)
-                e = math.exp(-0.5 * z * z)
-                phi = e * _INV_SQRT_2PI
-                Phi = _ndtr_from_exp(z, e)
-                sh = 1.0 + u_ * xn + v_ * yn
-                base = a + b * Phi
-                f = base * sh
-                w = 1.0 / max(na[n] + nb[n] * max(f, 0.0), 1e-12)
-                dq = -b * phi / (rD * sig) * sh
-                J[0, k] = xx * dq
-                J[1, k] = xy2 * dq
-                J[2, k] = yy * dq
-                J[3, k] = 2.0 * xn * dq
-                J[4, k] = 2.0 * yn * dq
-                J[5, k] = sh
-                J[6, k] = Phi * sh
-                J[7, k] = -b * phi * z * sh
-                if shade:
-                    J[8, k] = base * xn
-                    J[9, k] = base * yn
-                J[P, k] = intensity[n] - f
-                for i in range(P + 1):
-                    Jw[i, k] = w * J[i, k]
+                _blurred_row(A, B, C, D, E, a, b, sig, u_, v_, shade, n0 + k, x, y, intensity, na, nb, J, Jw, k, P)
             for i in range(P + 1):
                 for j in range(i + 1):
                     acc = 0.0
