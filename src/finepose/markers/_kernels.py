@@ -60,12 +60,7 @@ def blurred_edge_system(theta, x, y, intensity, na, nb, starts, counts, ok):
             m = min(blk, starts[s] + counts[s] - n0)
             for k in range(m):
                 _blurred_row(A, B, C, D, E, a, b, sig, u_, v_, shade, n0 + k, x, y, intensity, na, nb, J, Jw, k, P)
-            for i in range(P + 1):
-                for j in range(i + 1):
-                    acc = 0.0
-                    for k in range(m):
-                        acc += Jw[i, k] * J[j, k]
-                    h[i, j] += acc
+            _add_block(h, J, Jw, m, P)
         for i in range(P):
             g[s, i] = h[P, i]
             for j in range(i + 1):
@@ -138,12 +133,7 @@ def blurred_edge_groups(theta, x, y, intensity, na, nb, starts, counts, ok, cent
                 m = min(blk, last - k0)
                 for k in range(m):
                     _blurred_row(A, B, C, D, E, a, b, sig, u_, v_, shade, order[k0 + k], x, y, intensity, na, nb, J, Jw, k, P)
-                for i in range(P + 1):
-                    for j in range(i + 1):
-                        acc = 0.0
-                        for k in range(m):
-                            acc += Jw[i, k] * J[j, k]
-                        h[i, j] += acc
+                _add_block(h, J, Jw, m, P)
             first = last
             for i in range(P):
                 g[s, q, i] = h[P, i]
@@ -152,6 +142,18 @@ def blurred_edge_groups(theta, x, y, intensity, na, nb, starts, counts, ok, cent
                     H[s, q, j, i] = h[i, j]
             cost[s] += h[P, P]
     return H, g, cost, npg
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _add_block(h, J, Jw, m, P):
+    """``h += Jw[:, :m] J[:, :m]ᵀ`` on the lower triangle (row/column ``P``: the residual), in
+    contiguous inner loops over the block's ``m`` pixels."""
+    for i in range(P + 1):
+        for j in range(i + 1):
+            acc = 0.0
+            for k in range(m):
+                acc += Jw[i, k] * J[j, k]
+            h[i, j] += acc
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -321,12 +323,7 @@ def textured_edge_system(theta, x, y, intensity, na, nb, starts, counts, ok, ref
                 J[P, k] = intensity[n] - f
                 for i in range(P + 1):
                     Jw[i, k] = w * J[i, k]
-            for i in range(P + 1):
-                for j in range(i + 1):
-                    acc = 0.0
-                    for k in range(m):
-                        acc += Jw[i, k] * J[j, k]
-                    h[i, j] += acc
+            _add_block(h, J, Jw, m, P)
         for i in range(P):
             g[s, i] = h[P, i]
             for j in range(i + 1):
