@@ -34,7 +34,7 @@ from dataclasses import asdict, dataclass, fields, replace
 import numpy as np
 
 from ..errors import FineposeError, InputError, JournalError, SafetyError, TrackingError
-from ..geometry import apply, chordal_mean, invert, rotation_angle_between, skew, transform_from
+from ..geometry import apply, chordal_mean, invert, rotation_angle_between, rotvec_from_matrix, skew, transform_from
 from ..servo import ServoConfig, initial_command, servo_to
 from ..servo.loop import approach_target
 from ..servo.error_model import LocalErrorModel
@@ -1031,10 +1031,7 @@ class _Run:
             age = self.reference_age(t)
             N = self._shift_noise(key, list(self.chain.items())) if age > 0 else None
             if N is not None:
-                from ..geometry import rotvec_from_matrix
-
-                S = T_ref @ invert(old)
-                self.drift_obs.append((age, np.concatenate([rotvec_from_matrix(S[:3, :3]), apply(S, g) - g]), N))
+                self.drift_obs.append((age, _shift6(T_ref @ invert(old), g), N))
             self.baselines.append({"R": R, "T_ref": T_ref, "T_at": old, "t": t, "key": key, "chain": dict(self.chain)})
             return {"action": "baseline", "shift_um": None, "shift_deg": None}
         D = T_ref @ invert(best["T_ref"])  # the drift since that reference
@@ -1043,9 +1040,7 @@ class _Run:
         if dt > 0:
             N = self._shift_noise(key, [(best["key"], 1.0)])
             if N is not None:
-                from ..geometry import rotvec_from_matrix
-
-                self.drift_obs.append((dt, np.concatenate([rotvec_from_matrix(D[:3, :3]), apply(D, g) - g]), N))
+                self.drift_obs.append((dt, _shift6(D, g), N))
         chain = dict(best["chain"])
         chain[key] = chain.get(key, 0.0) + 1.0
         chain[best["key"]] = chain.get(best["key"], 0.0) - 1.0
@@ -1074,6 +1069,12 @@ class _Run:
                      R_inst_sample=R, T_trk_inst_mm=_mm(self.w.T_trk_inst), **ref, **used)
         self.last_check_world = self.w.now()
         self.since_check = 0
+
+
+def _shift6(S, g) -> np.ndarray:
+    """A transform change ``S`` as the drift observation (6,): its rotation vector, then the shift it
+    gives the gauge-volume centre ``g``."""
+    return np.concatenate([rotvec_from_matrix(S[:3, :3]), apply(S, g) - g])
 
 
 def _record_arrays(d):

@@ -583,6 +583,16 @@ class _Obs:
 def _motion_chi2(a: _Obs, b: _Obs, cfg: ServoConfig, moves: int):
     """χ² (6 dof) of the change of the observed error between ``a`` and ``b``, and the change
     ``(position m, angle rad)``. ``moves``: moves between them (0: measurement noise only)."""
+    rp, ra = b.dp - a.dp, b.dth - a.dth
+    Sp, Sa = _motion_covariances(a, b, cfg, moves)
+    chi2 = float(rp @ np.linalg.solve(Sp, rp) + ra @ np.linalg.solve(Sa, ra))
+    return chi2, float(np.linalg.norm(rp)), float(np.linalg.norm(ra))
+
+
+def _motion_covariances(a: _Obs, b: _Obs, cfg: ServoConfig, moves: int = 1):
+    """Covariances (3, 3) of position (m) and angle (rad) of the difference between the
+    observations ``a`` and ``b``: both measurements' own, plus, with ``moves`` between them, two
+    draws of the arm's repeatability and the slack (growing with the commanded distance)."""
     sp, sa = cfg.motion_slack()
     if moves == 0:
         vp = va = 0.0
@@ -590,11 +600,7 @@ def _motion_chi2(a: _Obs, b: _Obs, cfg: ServoConfig, moves: int):
         d_cmd = float(np.linalg.norm(a.p_cmd - b.p_cmd))
         vp = 2 * cfg.motion_sigma_pos**2 + sp**2 + (cfg.motion_slack_rel * d_cmd) ** 2
         va = 2 * cfg.motion_sigma_ang**2 + sa**2
-    rp, ra = b.dp - a.dp, b.dth - a.dth
-    Sp = a.Cp + b.Cp + vp * np.eye(3)
-    Sa = a.Ca + b.Ca + va * np.eye(3)
-    chi2 = float(rp @ np.linalg.solve(Sp, rp) + ra @ np.linalg.solve(Sa, ra))
-    return chi2, float(np.linalg.norm(rp)), float(np.linalg.norm(ra))
+    return a.Cp + b.Cp + vp * np.eye(3), a.Ca + b.Ca + va * np.eye(3)
 
 
 def _still_chi2(a: _Obs, b: _Obs, cfg: ServoConfig) -> float:
@@ -603,10 +609,7 @@ def _still_chi2(a: _Obs, b: _Obs, cfg: ServoConfig) -> float:
     rp = (b.dp + b.p_cmd) - (a.dp + a.p_cmd)  # measured position change at the target point
     Ma, Mb = a.m.T_rig_sample, b.m.T_rig_sample
     ra = rotvec_from_matrix(Mb[:3, :3] @ Ma[:3, :3].T)
-    sp, sa = cfg.motion_slack()
-    d_cmd = float(np.linalg.norm(a.p_cmd - b.p_cmd))
-    Sp = a.Cp + b.Cp + (2 * cfg.motion_sigma_pos**2 + sp**2 + (cfg.motion_slack_rel * d_cmd) ** 2) * np.eye(3)
-    Sa = a.Ca + b.Ca + (2 * cfg.motion_sigma_ang**2 + sa**2) * np.eye(3)
+    Sp, Sa = _motion_covariances(a, b, cfg)
     return float(rp @ np.linalg.solve(Sp, rp) + ra @ np.linalg.solve(Sa, ra))
 
 
@@ -622,9 +625,7 @@ def _covered_fraction(a: _Obs, b: _Obs, cfg: ServoConfig):
     cc = float(c @ c)
     if not cc > 0.0:
         return float("nan"), float("inf")
-    sp, _ = cfg.motion_slack()
-    vp = 2 * cfg.motion_sigma_pos**2 + sp**2 + cfg.motion_slack_rel**2 * cc  # two draws of repeatability
-    S = a.Cp + b.Cp + vp * np.eye(3)
+    S, _ = _motion_covariances(a, b, cfg)
     f = 1.0 + float((b.dp - a.dp) @ c) / cc
     return f, float(np.sqrt(c @ S @ c)) / cc
 
