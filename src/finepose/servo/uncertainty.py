@@ -298,42 +298,18 @@ def target_budget(
         Cg = np.asarray(gauge_random_cov, dtype=float)
         parts["position/gauge_measurement_random"] = Jg @ Cg @ Jg.T
         parts["angle/gauge_measurement_random"] = Rturn @ Cg[:3, :3] @ Rturn.T
+    cal = scan = None
     if systematic_jacobian is not None and calibration_covariance is not None:
         Dt = np.asarray(systematic_jacobian, dtype=float)
         Dg = np.zeros_like(Dt) if gauge_systematic_jacobian is None else np.asarray(gauge_systematic_jacobian, float)
-        St = np.asarray(calibration_covariance, dtype=float)
-        Pd = Jt @ Dt - Jg @ Dg
-        Ad = Dt[:3] - Rturn @ Dg[:3]
-        parts["position/tracker_systematic"] = Pd @ St @ Pd.T
-        parts["angle/tracker_systematic"] = Ad @ St @ Ad.T
+        cal = (Jt @ Dt - Jg @ Dg, Dt[:3] - Rturn @ Dg[:3])
     if reference_jacobian is not None and (reference_sigma_m > 0 or reference_covariance is not None):
         Gt = np.asarray(reference_jacobian, dtype=float)
         Gg = np.zeros_like(Gt) if gauge_reference_jacobian is None else np.asarray(gauge_reference_jacobian, float)
-        Pr = Jt @ Gt - Jg @ Gg
-        Ar = Gt[:3] - Rturn @ Gg[:3]
-        if reference_covariance is None:
-            SP = float(reference_sigma_m) ** 2 * np.eye(Gt.shape[1])
-        else:
-            SP = np.asarray(reference_covariance, dtype=float)
-            if SP.shape != (Gt.shape[1], Gt.shape[1]):
-                raise ShapeError(f"reference_covariance: expected ({Gt.shape[1]}, {Gt.shape[1]}), got {SP.shape}")
-        parts["position/reference_scan"] = Pr @ SP @ Pr.T
-        parts["angle/reference_scan"] = Ar @ SP @ Ar.T
-        if (calibration_reference_covariance is not None and systematic_jacobian is not None
-                and calibration_covariance is not None):
-            X = np.asarray(calibration_reference_covariance, dtype=float)
-            if X.shape != (Dt.shape[1], Gt.shape[1]):
-                raise ShapeError(f"calibration_reference_covariance: expected ({Dt.shape[1]}, {Gt.shape[1]}), "
-                                 f"got {X.shape}")
-            Pc, Ac = (Jt @ Dt - Jg @ Dg) @ X @ Pr.T, (Dt[:3] - Rturn @ Dg[:3]) @ X @ Ar.T
-            parts["position/calibration_reference"] = Pc + Pc.T
-            parts["angle/calibration_reference"] = Ac + Ac.T
-    parts["position/gauge_alignment"] = float(gauge_alignment_sigma_m) ** 2 * np.eye(3)
-    parts["position/arm_after_acceptance"] = float(arm_sigma_m) ** 2 * np.eye(3)
-    parts["angle/arm_after_acceptance"] = float(arm_sigma_rad) ** 2 * np.eye(3)
-    P = sum(v for k, v in parts.items() if k.startswith("position/"))
-    A = sum(v for k, v in parts.items() if k.startswith("angle/"))
-    return TargetUncertainty(e_pos, P, e_ang, A, parts)
+        scan = (Jt @ Gt - Jg @ Gg, Gt[:3] - Rturn @ Gg[:3])
+    _systematic_parts(parts, cal, scan, calibration_covariance, reference_covariance, reference_sigma_m,
+                      calibration_reference_covariance)
+    return _total(parts, e_pos, e_ang, float(gauge_alignment_sigma_m) ** 2, arm_sigma_m, arm_sigma_rad)
 
 
 def _chain_budget(T_meas, p, Jt, e_pos, e_ang, Ct, parts, references, systematic_jacobian, calibration_covariance,
@@ -366,26 +342,43 @@ def _chain_budget(T_meas, p, Jt, e_pos, e_ang, Ct, parts, references, systematic
             Ag = Ag - w * Gk[:3]
     parts["position/gauge_measurement_random"] = Pr
     parts["angle/gauge_measurement_random"] = Ar
-    if Pd is not None:
+    _systematic_parts(parts, None if Pd is None else (Pd, Ad), None if Pg is None else (Pg, Ag), calibration_covariance,
+                      reference_covariance, reference_sigma_m, calibration_reference_covariance)
+    return _total(parts, e_pos, e_ang, align, arm_sigma_m, arm_sigma_rad)
+
+
+def _systematic_parts(parts, cal, scan, calibration_covariance, reference_covariance, reference_sigma_m,
+                      calibration_reference_covariance) -> None:
+    """The systematic shares into ``parts``: ``cal`` / ``scan`` the (position (3, n), angle (3, n))
+    Jacobians of the error against the gauge volume (target minus reference measurements) with
+    respect to the camera parameters / the reference markers (None: no such share); the markers'
+    covariance is ``reference_covariance`` or ``reference_sigma_m² I``, and their cross-covariance
+    with the cameras (joint refinement) adds ``calibration_reference``."""
+    if cal is not None:
         St = np.asarray(calibration_covariance, dtype=float)
-        parts["position/tracker_systematic"] = Pd @ St @ Pd.T
-        parts["angle/tracker_systematic"] = Ad @ St @ Ad.T
-    if Pg is not None:
-        n3 = Gt.shape[1]
-        SP = float(reference_sigma_m) ** 2 * np.eye(n3) if reference_covariance is None else \
-            np.asarray(reference_covariance, dtype=float)
-        if SP.shape != (n3, n3):
-            raise ShapeError(f"reference_covariance: expected ({n3}, {n3}), got {SP.shape}")
-        parts["position/reference_scan"] = Pg @ SP @ Pg.T
-        parts["angle/reference_scan"] = Ag @ SP @ Ag.T
-        if calibration_reference_covariance is not None and Pd is not None:
-            X = np.asarray(calibration_reference_covariance, dtype=float)
-            if X.shape != (Dt.shape[1], n3):
-                raise ShapeError(f"calibration_reference_covariance: expected ({Dt.shape[1]}, {n3}), got {X.shape}")
-            Pc, Ac = Pd @ X @ Pg.T, Ad @ X @ Ag.T
-            parts["position/calibration_reference"] = Pc + Pc.T
-            parts["angle/calibration_reference"] = Ac + Ac.T
-    parts["position/gauge_alignment"] = align * np.eye(3)
+        parts["position/tracker_systematic"] = cal[0] @ St @ cal[0].T
+        parts["angle/tracker_systematic"] = cal[1] @ St @ cal[1].T
+    if scan is None:
+        return
+    n3 = scan[0].shape[1]
+    SP = float(reference_sigma_m) ** 2 * np.eye(n3) if reference_covariance is None else \
+        np.asarray(reference_covariance, dtype=float)
+    if SP.shape != (n3, n3):
+        raise ShapeError(f"reference_covariance: expected ({n3}, {n3}), got {SP.shape}")
+    parts["position/reference_scan"] = scan[0] @ SP @ scan[0].T
+    parts["angle/reference_scan"] = scan[1] @ SP @ scan[1].T
+    if calibration_reference_covariance is not None and cal is not None:
+        X = np.asarray(calibration_reference_covariance, dtype=float)
+        if X.shape != (cal[0].shape[1], n3):
+            raise ShapeError(f"calibration_reference_covariance: expected ({cal[0].shape[1]}, {n3}), got {X.shape}")
+        Pc, Ac = cal[0] @ X @ scan[0].T, cal[1] @ X @ scan[1].T
+        parts["position/calibration_reference"] = Pc + Pc.T
+        parts["angle/calibration_reference"] = Ac + Ac.T
+
+
+def _total(parts, e_pos, e_ang, alignment_var, arm_sigma_m, arm_sigma_rad) -> TargetUncertainty:
+    """Add the alignment (variance per axis, m²) and the arm's shares, and sum every share."""
+    parts["position/gauge_alignment"] = float(alignment_var) * np.eye(3)
     parts["position/arm_after_acceptance"] = float(arm_sigma_m) ** 2 * np.eye(3)
     parts["angle/arm_after_acceptance"] = float(arm_sigma_rad) ** 2 * np.eye(3)
     P = sum(v for k, v in parts.items() if k.startswith("position/"))
