@@ -119,8 +119,10 @@ def test_refined_rig_covariance_against_monte_carlo_of_refinements():
     assert 1.6 < r["angle"].mean() < 4.6
     assert 0.65 < np.sqrt(np.mean(r["ratio"] ** 2)) < 1.5
     # this refinement (8 views, 20 markers, no holder) is weaker than the a-priori calibration in the
-    # turned target's angle: the a-priori model cannot explain its errors (the check can fail)
-    assert r["angle_prior"].mean() > 20.0
+    # turned target's angle: the a-priori model cannot explain its errors (the check can fail; 17.5
+    # with the datum on the lines of sight, above 20 with the datum on the camera axes, which turned
+    # the refined frame by the a-priori principal point's split)
+    assert r["angle_prior"].mean() > 10.0
 
 
 @pytest.mark.slow

@@ -711,15 +711,30 @@ class MarkerRigRefinement:
 
 def _align_datum(rig_from: CameraRig, rig_to: CameraRig) -> np.ndarray:
     """``T`` (4, 4) with ``rig_to`` ≈ ``rig_from`` moved by ``T`` (rig frame change ``p_old = T p_new``):
-    Kabsch on each camera's centre and points 1 m along its axes (its rays into the workspace)."""
+    Kabsch on each camera's centre and on points along its lines of sight (its rays into the
+    workspace) through five fixed pixels — the image centre and four points halfway to the
+    borders — at ``rig_to``'s distance of the camera from the rig origin.
+
+    The lines of sight, not the camera axes: a calibration fixes where a camera looks (the image
+    of the workspace) far better than how that splits into the principal point and the
+    orientation (a principal point 2 px off and the camera turned by 2 px / f, ~100 µrad, see the
+    same workspace; :func:`~finepose.camera.simulate.perturb_rig`'s boresight compensation). A
+    datum on the axes would turn the refined rig's measuring frame by that split of the starting
+    calibration (docs/uncertainty.md, "what limits the rig's share")."""
     from ..geometry import kabsch
+    from .model import rays_from_pixels
 
     def pts(rig):
         out = []
-        for cam in rig:
+        for cam, ref in zip(rig, rig_to):
+            k = ref.intrinsics
+            cx, cy, du, dv = 0.5 * (k.width - 1), 0.5 * (k.height - 1), 0.25 * k.width, 0.25 * k.height
+            uv = np.array([[cx, cy], [cx - du, cy], [cx + du, cy], [cx, cy - dv], [cx, cy + dv]])
+            depth = float(np.linalg.norm(ref.centre_rig))
             Ti = invert(cam.T_cam_rig)
-            for p in ([0, 0, 0], [0, 0, 1.0], [0.2, 0, 1.0], [0, 0.2, 1.0]):
-                out.append(Ti[:3, :3] @ np.array(p) + Ti[:3, 3])
+            d = rays_from_pixels(cam.intrinsics, uv, tol_px=1e-9) * depth
+            out.append(Ti[:3, 3])
+            out.extend(d @ Ti[:3, :3].T + Ti[:3, 3])
         return np.array(out)
 
     return kabsch(pts(rig_from), pts(rig_to)).T

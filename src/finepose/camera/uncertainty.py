@@ -212,7 +212,9 @@ def datum_projection(rig: CameraRig, *, step: float = 1e-6) -> np.ndarray:
     along their axes): ``M δ`` is the change ``δ`` followed by the rigid motion of the rig frame
     that moves the changed cameras back onto ``rig`` best. ``M`` is idempotent, ``I − M`` the
     projection onto rigid motions of the whole rig. Taken by central differences of ``step``
-    (rad, m) in the extrinsics; intrinsics do not move the datum (their columns are the identity).
+    (rad, m) in the extrinsics and the distortion coefficients, ``step · 10⁴`` px in the pixel
+    intrinsics: the datum is on the cameras' lines of sight, which the principal point and the
+    focal length move too (a principal point shift turns the frame by ``δc / f``).
     """
     from .calibrate import _align_datum
 
@@ -228,10 +230,11 @@ def datum_projection(rig: CameraRig, *, step: float = 1e-6) -> np.ndarray:
         return camera_deltas(rig, back).reshape(-1)
 
     for c in range(C):
-        for k in range(17, n):
+        for k in range(n):
+            h = step * 1e4 if k < 5 else step  # fx, fy, cx, cy, skew in px
             d = np.zeros((C, n))
-            d[c, k] = step
-            M[:, n * c + k] = (realigned(d) - realigned(-d)) / (2.0 * step)
+            d[c, k] = h
+            M[:, n * c + k] = (realigned(d) - realigned(-d)) / (2.0 * h)
     return M
 
 
