@@ -23,11 +23,13 @@ def test_turned_targets_carry_the_budget_with_the_truth_beside_it():
         # the estimate is the servo's measured error; the reported U95 is the budget's
         assert np.linalg.norm(u["position_estimate_um"]) == pytest.approx(r["measured_error_um"], rel=1e-6)
         assert u["position_U95_um"] > 0 and u["angle_U95_deg"] > 0
-        # a turned target's calibration share is the largest source of its angle budget (docs/servo.md, turned
-        # samples); its position share is small since the rig refinement calibrates with turned poses
-        # (docs/uncertainty.md, the refined rig's covariance)
+        # a turned target carries a calibration share in its angle budget (a few µrad for an untilted one: the
+        # gauge measurement's rig error nearly cancels), as large as the image noise's (26.7 µrad against 32 µrad
+        # at the first target; it dominated while the refined rig's frame was turned by the principal
+        # point's split, docs/uncertainty.md); its position share is small since the rig refinement
+        # calibrates with turned poses (docs/uncertainty.md, the refined rig's covariance)
         b = u["budget_sigma_deg"]
-        assert b["tracker_systematic"] > b["tracker_random"]
+        assert 0.3 < b["tracker_systematic"] / b["tracker_random"] < 3.0
     # with a multi-orientation gauge calibration the budget does not apply: no uncertainty is reported
     from finepose.experiments.directions import GaugeCalibration
 
