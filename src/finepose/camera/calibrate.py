@@ -717,10 +717,10 @@ def _align_datum(rig_from: CameraRig, rig_to: CameraRig) -> np.ndarray:
 
     The lines of sight, not the camera axes: a calibration fixes where a camera looks (the image
     of the workspace) far better than how that splits into the principal point and the
-    orientation (a principal point 2 px off and the camera turned by 2 px / f, ~100 µrad, see the
+    orientation (a principal point 2 px off with the camera turned by 2 px / f, ~100 µrad, sees the
     same workspace; :func:`~finepose.camera.simulate.perturb_rig`'s boresight compensation). A
-    datum on the axes would turn the refined rig's measuring frame by that split of the starting
-    calibration (docs/uncertainty.md, "what limits the rig's share")."""
+    datum on the axes turned the refined rig's measuring frame by that split of the starting
+    calibration (docs/uncertainty.md, "What limited the rig's share in the cube test")."""
     from ..geometry import kabsch
     from .model import rays_from_pixels
 

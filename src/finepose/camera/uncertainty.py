@@ -208,9 +208,9 @@ def datum_projection(rig: CameraRig, *, step: float = 1e-6) -> np.ndarray:
     """``M`` (23 C, 23 C): a change of the camera parameters with its rigid part removed.
 
     The rigid part is what the marker refinement's datum alignment takes out
-    (:func:`finepose.camera.calibrate._align_datum`: Kabsch on the cameras' centres and points 1 m
-    along their axes): ``M δ`` is the change ``δ`` followed by the rigid motion of the rig frame
-    that moves the changed cameras back onto ``rig`` best. ``M`` is idempotent, ``I − M`` the
+    (:func:`finepose.camera.calibrate._align_datum`: Kabsch on the cameras' centres and points on
+    their lines of sight through five fixed pixels): ``M δ`` is the change ``δ`` followed by the
+    rigid motion of the rig frame that moves the changed cameras back onto ``rig`` best. ``M`` is idempotent, ``I − M`` the
     projection onto rigid motions of the whole rig. Taken by central differences of ``step``
     (rad, m) in the extrinsics and the distortion coefficients, ``step · 10⁴`` px in the pixel
     intrinsics: the datum is on the cameras' lines of sight, which the principal point and the
