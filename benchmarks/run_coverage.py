@@ -24,7 +24,8 @@ measurements (the gauge-volume calibration's, the gauge re-checks': ``_Run.chain
 with ``e_k`` the tracker's error (rotation vector, shift of the gauge centre) at reference ``k``, ``a_k``
 its alignment error and ``ē_t`` the tracker's error at the point (mean over the hold samples). Each
 tracker error is split by re-running the tracker on the same detections with the true rig and true
-markers, perspective-corrected ("random": image noise), without the correction ("perspective"), with the
+markers, perspective-corrected ("random": image noise), with the run tracker's treatment of the
+perspective bias ("perspective": what it leaves of it; the run's twin corrects it, so ~0), with the
 true rig and the scanned markers ("reference_scan"), as the run did ("calibration"), and the stand's
 drift since the start ("rig_drift", ``Scene.rig_drift``). Each source is compared with its share of the
 budget: RMS, predicted RMS, mean d² (3 if right), share inside its own U95 ball; "closure" is what the
@@ -163,11 +164,13 @@ class _Split:
 
         key = (id(sc), id(sc.P_sample_ref))
         if key not in self._cache:
-            kw = dict(normals=sc.normals_sample, tolerance=sc.tolerance, reference_sigma_m=sc.tracker.reference_sigma_m)
-            self._cache[key] = (Tracker(sc.rig_true, sc.P_sample_true, diameters=sc.diameters, correct_perspective=True,
-                                        **kw),
-                                Tracker(sc.rig_true, sc.P_sample_true, **kw),
-                                Tracker(sc.rig_true, sc.P_sample_ref, **kw))
+            kw = dict(normals=sc.normals_sample, tolerance=sc.tolerance, reference_sigma_m=sc.tracker.reference_sigma_m,
+                      diameters=sc.diameters)
+            # "perspective": what the run's tracker leaves of the bias (0 when it corrects it)
+            cp = bool(getattr(sc.tracker, "correct_perspective", False))
+            self._cache[key] = (Tracker(sc.rig_true, sc.P_sample_true, correct_perspective=True, **kw),
+                                Tracker(sc.rig_true, sc.P_sample_true, correct_perspective=cp, **kw),
+                                Tracker(sc.rig_true, sc.P_sample_ref, correct_perspective=cp, **kw))
         return self._cache[key]
 
     @staticmethod

@@ -87,6 +87,9 @@ class TwinWorld:
         self.config = config
         self.seed = int(seed)
         self.scene = Scene(config, seed=self.seed)
+        # the simulated detections are raw ellipse centres: the run's tracker removes their perspective
+        # bias (it does not cancel against the gauge measurement at a turned orientation; docs/uncertainty.md)
+        self.scene.use_perspective_correction()
         self.state_path = None if state_path is None else Path(state_path)
         self.alignment_uncertainty_m = float(alignment_uncertainty_m)
         self.T_trk_inst: np.ndarray | None = None

@@ -391,6 +391,10 @@ class Scene:
 
         # --- tracker (servo side: estimated rig, scanned markers)
         t = cfg["tracker"]
+        # the tracker removes the perspective (ellipse-centre) bias of the simulated detections
+        # (raw ellipse centres) exactly; off by default (the demo's behaviour), on for a run's twin
+        # (run.twin.TwinWorld, :meth:`use_perspective_correction`)
+        self.correct_perspective = False
         self.tolerance = float(t["tolerance_um"]) * 1e-6
         self.frames = int(t["frames"])
         # The servo side knows the calibration's uncertainty (the error model's covariance,
@@ -449,7 +453,17 @@ class Scene:
             self.calibration_reference_covariance = None
         self.tracker = Tracker(rig, self.P_sample_ref, normals=self.normals_sample,
                                tolerance=self.tolerance, reference_sigma_m=self.reference_sigma_m,
-                               calibration_covariance=self.rig_covariance)
+                               calibration_covariance=self.rig_covariance,
+                               diameters=self.diameters if self.correct_perspective else None,
+                               correct_perspective=self.correct_perspective)
+
+    def use_perspective_correction(self, on: bool = True) -> None:
+        """Let the servo side's tracker remove the perspective bias of the simulated detections
+        (``Tracker(correct_perspective=True)``: each raw ellipse centre's bias computed exactly from
+        the fitted pose, the markers' normals and diameters). Simulated detections only: the image
+        detector corrects its centres itself (``images=True`` keeps the tracker as it is)."""
+        self.correct_perspective = bool(on) and not self.images
+        self._set_rig_est(self.rig_est, self.rig_covariance)
 
     # ------------------------------------------------------------------ poses
     def desired_pose(self, target_rig) -> np.ndarray:

@@ -1,0 +1,152 @@
+"""The refined markers' posterior against re-drawn refinements: the reference scan's share of a run's points.
+
+Each draw builds the twin of a seed afresh (new reference scan, new a-priori calibration, new
+noise), runs ``Scene.calibrate()`` (hand-eye poses and the marker refinement, the run's default) and
+compares the refined markers with the truth in two ways:
+
+* the markers themselves: ``δP = P_refined - P_true`` under ``Scene.reference_covariance`` (the
+  bundle's ``points_covariance``): mean d² per marker (3 if right), over the whole set (3 N), and
+  of its rigid part (the 6 motions of the whole set no pose difference sees: the scan's prior alone
+  fixes them; 6 if right);
+* the plan's points: each is measured on exact detections (no image noise, no perspective bias)
+  with the true rig, once with the refined markers and once with the true ones, and likewise the
+  gauge-volume pose; the point's error against the gauge measurement (position at the point at
+  the gauge centre, rotation vector; as ``run_coverage.py --decompose`` splits it, a chain of the
+  calibration's gauge measurement alone) is compared with the ``reference_scan`` share of
+  ``target_budget(references=...)``: RMS, predicted RMS, mean d² (3 if right), in its own U95.
+
+The points of one draw share its markers' error, so a few draws say little (a run of 5 seeds is 5
+draws); this draws many::
+
+    PYTHONPATH=src python benchmarks/reference_scan_mc.py --plan examples/weld/plan-stress-spec/plan.json --draws 20
+    PYTHONPATH=src python benchmarks/reference_scan_mc.py --plan examples/weld/plan-engin-x/plan.json --draws 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from finepose.geometry import apply, invert, rotvec_from_matrix
+
+
+def _rigid_basis(P) -> np.ndarray:
+    """(3 N, 6) orthonormal basis of the small rigid motions of the point set ``P`` (N, 3)."""
+    N = P.shape[0]
+    A = np.zeros((3 * N, 6))
+    for i, (x, y, z) in enumerate(P):
+        A[3 * i:3 * i + 3, :3] = -np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+        A[3 * i:3 * i + 3, 3:] = np.eye(3)
+    return np.linalg.qr(A)[0]
+
+
+def draw(scene_path, seed: int, poses, max_points: int) -> dict:
+    from finepose.camera.simulate import DetectionNoise, simulate_detections
+    from finepose.run.twin import twin_scene_config
+    from finepose.servo.uncertainty import target_budget, u95_radius
+    from finepose.sim.scene import Scene
+    from finepose.tracking import Tracker
+
+    sc = Scene(twin_scene_config(scene_path), seed=seed)
+    sc.calibrate()
+    S = np.asarray(sc.reference_covariance, float)
+    dP = (sc.P_sample_ref - sc.P_sample_true).ravel()
+    N = sc.P_sample_true.shape[0]
+    per = [dP[3 * i:3 * i + 3] @ np.linalg.solve(S[3 * i:3 * i + 3, 3 * i:3 * i + 3], dP[3 * i:3 * i + 3])
+           for i in range(N)]
+    Q = _rigid_basis(sc.P_sample_true)
+    c = Q.T @ dP
+    out = {"marker_d2": float(np.mean(per)), "set_d2_per_dof": float(dP @ np.linalg.solve(S, dP)) / (3 * N),
+           "rigid_d2": float(c @ np.linalg.solve(Q.T @ S @ Q, c)), "sigma0": sc.rig_refinement.sigma0,
+           "pos": [], "ang": []}
+    exact = DetectionNoise(noise=False, spurious_per_image=0.0, perspective_bias=False)
+    kw = dict(normals=sc.normals_sample, tolerance=sc.tolerance, reference_sigma_m=sc.tracker.reference_sigma_m)
+    t_ref, t_true = Tracker(sc.rig_true, sc.P_sample_ref, **kw), Tracker(sc.rig_true, sc.P_sample_true, **kw)
+    g = np.asarray(sc.gauge_volume_rig, float)
+
+    def both(T):
+        d = simulate_detections(sc.rig_true, apply(T, sc.P_sample_true), sc.normals_sample @ T[:3, :3].T,
+                                sc.diameters, rng=0, noise=exact).detections
+        m = t_ref.measure(d)
+        return m, t_true.measure(d).T_rig_sample
+
+    def d6(Ta, Tb, p):
+        return np.concatenate([rotvec_from_matrix(Ta[:3, :3] @ Tb[:3, :3].T), apply(Ta, p) - apply(Tb, p)])
+
+    Tg = sc.desired_pose(np.zeros(3))
+    mg, Tg_true = both(Tg)
+    pg = apply(invert(Tg), g)
+    eg = d6(mg.T_rig_sample, Tg_true, pg)
+    ref = {"T_meas": mg.T_rig_sample, "p_target_sample": pg, "random_cov": np.zeros((6, 6)),
+           "reference_jacobian": mg.reference_jacobian}
+    rng = np.random.default_rng(seed)
+    pick = poses if len(poses) <= max_points else [poses[i] for i in np.sort(rng.choice(len(poses), max_points, False))]
+    for T in pick:
+        try:
+            m, T_true = both(T)
+        except Exception:  # noqa: BLE001 - a pose the tracker cannot measure is left out
+            continue
+        p = apply(invert(T), g)
+        e = eg - d6(m.T_rig_sample, T_true, p)  # ε - ê of the chain {gauge: +1}: Σ w_k e_k - e_t
+        b = target_budget(m.T_rig_sample, T, p, random_cov=np.zeros((6, 6)), reference_jacobian=m.reference_jacobian,
+                          reference_sigma_m=sc.tracker.reference_sigma_m, references=[(1.0, ref)],
+                          reference_covariance=S)
+        for key, x, C in (("ang", e[:3], b.parts["angle/reference_scan"]), ("pos", e[3:], b.parts["position/reference_scan"])):
+            out[key].append((x, C, np.linalg.norm(x) <= u95_radius(C)))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--plan", default="examples/weld/plan-stress-spec/plan.json")
+    ap.add_argument("--scene", default=None, help="default: the plan's scene")
+    ap.add_argument("--draws", type=int, default=10)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--points", type=int, default=40, help="plan points measured per draw (a random subset)")
+    a = ap.parse_args(argv)
+    plan = json.loads(Path(a.plan).read_text())
+    scene = a.scene or plan.get("scene")
+    poses = []
+    for pt in plan["points"]:
+        if pt.get("T_rig_sample") is not None and pt.get("enabled", True):
+            T = np.array(pt["T_rig_sample"], float)
+            T[:3, 3] *= 1e-3
+            poses.append(T)
+    t0 = time.perf_counter()
+    rows = []
+    print(f"{'seed':>5} {'sigma0':>7} {'marker d2':>10} {'set d2/dof':>11} {'rigid d2':>9} "
+          f"{'pos rms':>8} {'pred':>6} {'d2':>5} {'ang rms':>8} {'pred':>6} {'d2':>5}")
+
+    def stats(items):
+        e = np.array([x for x, _, _ in items])
+        C = np.array([C for _, C, _ in items])
+        d2 = [x @ np.linalg.solve(S, x) for x, S, _ in items]
+        return (np.sqrt(np.mean(np.sum(e ** 2, 1))) * 1e6, np.sqrt(np.mean(np.trace(C, axis1=1, axis2=2))) * 1e6,
+                float(np.mean(d2)), 100 * float(np.mean([i for _, _, i in items])))
+
+    for s in range(a.first_seed, a.first_seed + a.draws):
+        r = draw(scene, s, poses, a.points)
+        rows.append(r)
+        ps, an = stats(r["pos"]), stats(r["ang"])
+        print(f"{s:5d} {r['sigma0']:7.3f} {r['marker_d2']:10.2f} {r['set_d2_per_dof']:11.3f} {r['rigid_d2']:9.2f} "
+              f"{ps[0]:8.2f} {ps[1]:6.2f} {ps[2]:5.2f} {an[0]:8.2f} {an[1]:6.2f} {an[2]:5.2f}", flush=True)
+    ps = stats([x for r in rows for x in r["pos"]])
+    an = stats([x for r in rows for x in r["ang"]])
+    print(f"\n{a.draws} draws, {len(rows[0]['pos'])} points each, {time.perf_counter() - t0:.0f} s ({Path(a.plan).name})")
+    print(f"markers: mean d2 per marker {np.mean([r['marker_d2'] for r in rows]):.2f} (3 if right), "
+          f"whole set per dof {np.mean([r['set_d2_per_dof'] for r in rows]):.3f} (1), "
+          f"rigid part {np.mean([r['rigid_d2'] for r in rows]):.2f} (6)")
+    print(f"points' reference_scan share, position: rms {ps[0]:.2f} um, predicted {ps[1]:.2f} um, mean d2 {ps[2]:.2f}, "
+          f"in own U95 {ps[3]:.1f} %")
+    print(f"points' reference_scan share, angle:    rms {an[0]:.2f} urad, predicted {an[1]:.2f} urad, mean d2 {an[2]:.2f}, "
+          f"in own U95 {an[3]:.1f} %")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
