@@ -20,6 +20,7 @@ draws); this draws many::
 
     PYTHONPATH=src python benchmarks/reference_scan_mc.py --plan examples/weld/plan-stress-spec/plan.json --draws 20
     PYTHONPATH=src python benchmarks/reference_scan_mc.py --plan examples/weld/plan-engin-x/plan.json --draws 10
+    PYTHONPATH=src python benchmarks/reference_scan_mc.py --scan-only --draws 40   # the scan's rigid part, per seed
 """
 
 from __future__ import annotations
@@ -108,9 +109,24 @@ def main(argv=None) -> int:
     ap.add_argument("--draws", type=int, default=10)
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--points", type=int, default=40, help="plan points measured per draw (a random subset)")
+    ap.add_argument("--scan-only", action="store_true",
+                    help="only the scan's rigid part per seed (no calibration; fast): d² under its prior σ² I (6 if right)")
     a = ap.parse_args(argv)
     plan = json.loads(Path(a.plan).read_text())
     scene = a.scene or plan.get("scene")
+    if a.scan_only:
+        from finepose.run.twin import twin_scene_config
+        from finepose.sim.scene import Scene
+
+        cfg = twin_scene_config(scene)
+        d2 = []
+        for s in range(a.first_seed, a.first_seed + a.draws):
+            sc = Scene(cfg, seed=s)
+            c = _rigid_basis(sc.P_sample_true).T @ (sc.P_sample_ref - sc.P_sample_true).ravel()
+            d2.append(float(c @ c) / sc.reference_sigma_m ** 2)
+            print(f"seed {s}: the scan's rigid part d2 {d2[-1]:.2f}", flush=True)
+        print(f"{a.draws} seeds: mean {np.mean(d2):.2f} (6 if right); first five {np.mean(d2[:5]):.2f}")
+        return 0
     poses = []
     for pt in plan["points"]:
         if pt.get("T_rig_sample") is not None and pt.get("enabled", True):
