@@ -199,49 +199,46 @@ class _Split:
             return
         e_t = [self.by_id.get(id(m)) for m in samples]
         g = self.by_id.get(id(self.scene.gauge_measurement))
-        refs = {k: (g if k == "g" else self.refs.get(k)) for k in run.chain}
+        # the corrected estimate's error is Σ_k W_k u_k - u_t with the budget's weights (the chain's
+        # w_k I plus the drift correction's Δt G_k over every reference the drift estimate used)
+        age = run.reference_age()
+        gains = run.drift_gains()
+        W = {k: w * np.eye(6) for k, w in run.chain.items()}
+        for k, G in gains.items():
+            W[k] = W.get(k, np.zeros((6, 6))) + age * G
+        refs = {k: (g if k == "g" else self.refs.get(k)) for k in W}
         if any(v is None for v in e_t) or any(v is None for v in refs.values()):
             return
         src = ("random", "perspective", "reference_scan", "calibration", "rig_drift", "alignment")
         split = {}
         for k in src:
-            x = sum(w * refs[r].get(k, np.zeros(6)) for r, w in run.chain.items())
+            x = sum(Wk @ refs[r].get(k, np.zeros(6)) for r, Wk in W.items())
             split[k] = x - np.mean([e.get(k, np.zeros(6)) for e in e_t], axis=0)
         b = run.budget(samples, T_des, p_target)
-        # the budget before this work (main): the calibration's measurement alone (turned by R_turn),
-        # and the drift at the fastest rate measured, over the time since the last re-reference
-        bo = run.w.budget(samples, T_des, p_target)
-        t_cal = run.ref_times["g"]
-        rate_p = max([np.linalg.norm(sh[3:]) / dt for dt, sh, _ in run.drift_obs] + [0.0])
-        rate_a = max([np.linalg.norm(sh[:3]) / dt for dt, sh, _ in run.drift_obs] + [0.0])
-        age_old = max(run.w.now() - (self.last_reref if self.last_reref is not None else t_cal), 0.0)
-        parts_old = {**bo.parts, "position/rig_drift": (rate_p * age_old) ** 2 / 3 * np.eye(3),
-                     "angle/rig_drift": (rate_a * age_old) ** 2 / 3 * np.eye(3)}
         ev = np.mean([t[0] for t in truth], axis=0)
         av = np.mean([t[1] for t in truth], axis=0)
-        dev = np.concatenate([av - b.angle_estimate, ev - b.position_estimate])  # against the measured error
-        alt = {}  # the same point with another drift term: (centre shift, position cov, angle cov)
-        for name, cfg in self.alternatives.items():  # another prior
+        dev = np.concatenate([av - b.angle_estimate, ev - b.position_estimate])  # against the corrected estimate
+        c = np.concatenate(run.drift_correction()[::-1])
+        alt = {}  # the same point with another drift term: (estimate shift, position cov, angle cov)
+        for name, cfg in self.alternatives.items():  # another prior: the whole budget again
             cfg0, run.cfg = run.cfg, cfg
             try:
-                Sp2, Sa2 = run.drift_covariance()
+                b2 = run.budget(samples, T_des, p_target)
+                c2 = np.concatenate(run.drift_correction()[::-1])
             finally:
                 run.cfg = cfg0
-            alt[name] = (np.zeros(6), b.position_covariance - b.parts["position/rig_drift"] + Sp2,
-                         b.angle_covariance - b.parts["angle/rig_drift"] + Sa2)
-        # the predicted drift corrected in the estimate instead (ê - v̂ Δt, covariance with Δt² Σ_v̂ only)
+            alt[name] = (c2 - c, b2.position_covariance, b2.angle_covariance)
+        # main's way: the estimate uncorrected, the chain with scalar weights and the drift's mean
+        # square Δt² (v̂ v̂ᵀ + Σ_v̂) (a flat-prior posterior of the bias)
         (vp, Svp), (va, Sva) = run.drift_rate()
-        age = run.reference_age()
-        alt["corrected, ê - v̂ Δt"] = (
-            np.concatenate(run.drift_correction()[::-1]),
-            b.position_covariance - b.parts["position/rig_drift"] + age ** 2 * Svp,
-            b.angle_covariance - b.parts["angle/rig_drift"] + age ** 2 * Sva)
+        refs0 = run.references()
+        b0 = run.w.budget(samples, T_des, p_target, **({} if refs0 is None else {"references": refs0}))
+        alt["uncorrected, mean square (main)"] = (
+            -c, b0.position_covariance + age ** 2 * (np.outer(vp, vp) + Svp),
+            b0.angle_covariance + age ** 2 * (np.outer(va, va) + Sva))
         self.points.append({"seed": self.scene.seed, "alternatives": alt, "index": out["index"], "split": split,
-                            "split_old": split, "deviation": dev, "deviation_old": dev,
-                            "parts": b.parts, "chain": dict(run.chain), "age_s": age,
-                            "P": b.position_covariance, "A": b.angle_covariance, "parts_old": parts_old,
-                            "P_old": sum(v for k, v in parts_old.items() if k.startswith("position/")),
-                            "A_old": sum(v for k, v in parts_old.items() if k.startswith("angle/"))})
+                            "deviation": dev, "parts": b.parts, "chain": dict(run.chain), "age_s": age,
+                            "P": b.position_covariance, "A": b.angle_covariance})
 
 
 _BUDGET_OF = {"random": ("tracker_random", "gauge_measurement_random"), "perspective": (),
@@ -249,25 +246,23 @@ _BUDGET_OF = {"random": ("tracker_random", "gauge_measurement_random"), "perspec
               "rig_drift": ("rig_drift",), "alignment": ("gauge_alignment",)}
 
 
-def decomposition(points, old: bool = False) -> str:
-    """The per-source table of --decompose (position in µm, angle in µrad); ``old``: against the
-    budget before the reference chain (the calibration's measurement alone, the fastest drift rate)."""
+def decomposition(points) -> str:
+    """The per-source table of --decompose (position in µm, angle in µrad)."""
     from finepose.servo.uncertainty import u95_radius
 
-    sfx = "_old" if old else ""
     lines = [f"{'kind':<9}{'source':<16}{'rms':>8}{'pred rms':>9}{'mean d2':>9}{'in own U95':>11}"]
     for kind, sl in (("position", slice(3, 6)), ("angle", slice(0, 3))):
         rows = list(_BUDGET_OF.items()) + [("closure", None), ("total", None)]
         for key, parts in rows:
             if key == "closure":
-                e = np.array([p["deviation" + sfx][sl] - sum(v[sl] for v in p["split" + sfx].values()) for p in points])
+                e = np.array([p["deviation"][sl] - sum(v[sl] for v in p["split"].values()) for p in points])
                 C = None
             elif key == "total":
-                e = np.array([p["deviation" + sfx][sl] for p in points])
-                C = np.array([p[("P" if kind == "position" else "A") + sfx] for p in points])
+                e = np.array([p["deviation"][sl] for p in points])
+                C = np.array([p[("P" if kind == "position" else "A")] for p in points])
             else:
-                e = np.array([p["split" + sfx][key][sl] for p in points])
-                C = np.array([sum((p["parts" + sfx].get(f"{kind}/{q}", np.zeros((3, 3))) for q in parts),
+                e = np.array([p["split"][key][sl] for p in points])
+                C = np.array([sum((p["parts"].get(f"{kind}/{q}", np.zeros((3, 3))) for q in parts),
                                   np.zeros((3, 3))) for p in points])
             rms = float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))) * 1e6
             if C is None:
@@ -351,9 +346,6 @@ def main(argv=None) -> int:
         print(f"\nsplit of the true error's deviation from the measured one, {len(split.points)} points "
               "(position um, angle urad):")
         print(decomposition(split.points))
-        print("\nthe same against the budget before the reference chain (calibration measurement alone, fastest "
-              "drift rate):")
-        print(decomposition(split.points, old=True))
         for name, sel in (("transform as calibrated", lambda p: p["chain"] == {"g": 1.0}),
                           ("re-referenced", lambda p: p["chain"] != {"g": 1.0})):
             pts = [p for p in split.points if sel(p)]
@@ -370,7 +362,7 @@ def main(argv=None) -> int:
                 ins = []
                 for p in pts:
                     c, P, A = p["alternatives"][name]
-                    d = p["deviation_old"] - c
+                    d = p["deviation"] - c
                     ins.append((np.linalg.norm(d[3:]) <= u95_radius(P), np.linalg.norm(d[:3]) <= u95_radius(A)))
                 ins = np.array(ins, float)
                 label = "pooled" if seed is None else f"seed {seed}"

@@ -475,7 +475,9 @@ class _Run:
         self.ref_records, self.ref_times, self.chain = {"g": cal_ref}, {"g": t_cal}, {"g": 1.0}
         self.baselines = [{"R": np.asarray(cal["R_inst_sample_reference"], float), "T_ref": T0, "T_at": T0,
                            "t": t_cal, "key": "g", "chain": {"g": 1.0}}]
-        self.drift_obs: list = []  # (Δt s, shift (6,) rotation vector and gauge-centre shift, its noise (6, 6))
+        # (Δt s, shift (6,) rotation vector and gauge-centre shift, its noise (6, 6), the shift as the
+        # signed sum of the references' errors: {key: coefficient})
+        self.drift_obs: list = []
         refs = self.j.events("gauge_check")
         for e in refs:
             d = e["data"]
@@ -847,33 +849,44 @@ class _Run:
         the world's own (the twin: tracker random and systematic parts against the reference
         measurements the tracker-to-instrument transform in force rests on, :meth:`references`, and
         their alignments), or, for a world that gives none, the tracker's reported covariance of the
-        hold mean; both with the arm's repeatability after acceptance (:class:`RunConfig`) and the
-        rig drift left in the transform (:meth:`drift_covariance`)."""
+        hold mean; both with the arm's repeatability after acceptance (:class:`RunConfig`). The
+        estimate is the measured error corrected by the predicted rig drift (:meth:`drift_correction`);
+        the correction's error enters through the references' matrix weights (its estimate is a
+        weighted sum of their errors) and the ``rig_drift`` share is what neither the checks nor the
+        correction know (:meth:`drift_covariance`)."""
         from ..servo.uncertainty import TargetUncertainty, target_budget
 
         arm = {"arm_sigma_m": self.cfg.arm_sigma_um * 1e-6, "arm_sigma_rad": float(np.radians(self.cfg.arm_sigma_deg))}
+        refs = self.references(corrected=True) if hasattr(self.w, "budget") else None
         if hasattr(self.w, "budget"):
-            refs = self.references()
             b = self.w.budget(samples, T_des, p_target, **arm, **({} if refs is None else {"references": refs}))
         else:
             T = np.stack([m.T_rig_sample for m in samples])
             T_ach = transform_from(chordal_mean(T[:, :3, :3]), T[:, :3, 3].mean(axis=0))
             C = np.mean([m.covariance for m in samples], axis=0)
             b = target_budget(T_ach, T_des, p_target, random_cov=C, **arm)
-        Sp, Sa = self.drift_covariance()
-        return TargetUncertainty(b.position_estimate, b.position_covariance + Sp, b.angle_estimate,
+        Sp, Sa = self.drift_covariance(exact=refs is not None)
+        cp, ca = self.drift_correction()
+        return TargetUncertainty(b.position_estimate + cp, b.position_covariance + Sp, b.angle_estimate + ca,
                                  b.angle_covariance + Sa, {**b.parts, "position/rig_drift": Sp, "angle/rig_drift": Sa})
 
-    def references(self):
+    def references(self, corrected: bool = False):
         """The transform in force as ``[(weight, reference measurement)]`` for the budget
         (``target_budget(references=)``), or None if one of them is not known (a journal of an
-        earlier version: the calibration's measurement alone is used then)."""
+        earlier version: the calibration's measurement alone is used then). ``corrected``: with the
+        drift correction's share, the weights ``W_k = w_k I + Δt G_k`` (6, 6) of every reference the
+        transform or the drift estimate rests on (:meth:`drift_gains`); scalar weights if the drift
+        is not estimated from the checks."""
+        gains = self.drift_gains() if corrected else {}
+        keys = list(self.chain) + [k for k in gains if k not in self.chain]
+        dt = self.reference_age()
         out = []
-        for k, w in self.chain.items():
+        for k in keys:
             rec = self.ref_records.get(k)
             if rec is None:
                 return None
-            out.append((w, rec))
+            w = self.chain.get(k, 0.0)
+            out.append((w * np.eye(6) + dt * gains[k], rec) if gains else (w, rec))
         return out
 
     def reference_age(self, t=None) -> float:
@@ -884,49 +897,93 @@ class _Run:
         t = self.w.now() if t is None else float(t)
         return max(t - sum(w * self.ref_times[k] for k, w in self.chain.items()), 0.0)
 
+    def _prior(self):
+        """The drift prior's covariance per block (rotation (3, 3) rad²/s², shift (3, 3) m²/s²), None
+        where none is stated: ``v ~ N(0, rate²/3 I)``, ``rate`` the stand's stated stability."""
+        out = []
+        for rate in (np.radians(self.cfg.rig_drift_deg_per_h) / 3600.0, self.cfg.rig_drift_um_per_h * 1e-6 / 3600.0):
+            out.append(rate ** 2 / 3.0 * np.eye(3) if rate > 0 else None)
+        return out
+
+    def _drift_normal(self):
+        """Per block (rotation, shift): ``H = Σ Δt_j² N_j⁻¹`` (+ the prior's inverse), its inverse
+        ``S`` (None if nothing is known), ``b = Σ Δt_j N_j⁻¹ s_j`` and the gain of each observation,
+        ``Δt_j N_j⁻¹``."""
+        out = []
+        for sl, P0 in zip((slice(0, 3), slice(3, 6)), self._prior()):
+            H = np.linalg.inv(P0) if P0 is not None else np.zeros((3, 3))
+            b = np.zeros(3)
+            gains = []
+            for dt, shift, N, *coef in self.drift_obs:
+                Ni = np.linalg.inv(N[sl, sl])
+                H = H + dt * dt * Ni
+                b = b + dt * Ni @ shift[sl]
+                gains.append((dt * Ni, coef[0] if coef else None))
+            S = np.linalg.inv(H) if np.any(H) else None
+            out.append((S, b, gains, P0))
+        return out
+
     def drift_rate(self):
         """The rig's drift rate as estimated from the re-references: ``(v̂, Σ_v̂)`` for the gauge-centre
         shift (m/s, (3,), (3, 3)) and for the rotation (rad/s). Each check measured a shift
         ``s = v Δt + n`` with the noise covariance ``N`` of the references it compares (their image
         noise, calibration and scan differences, alignments: the budget of one against the other; a
         baseline at a new orientation against the transform in force, see :meth:`_use_reference`);
-        generalised least squares over them (treated as independent), with ``RunConfig.rig_drift_um_per_h`` /
-        ``_deg_per_h`` as a prior ``v ~ N(0, rate²/3 I)`` if given. Without either: zero (nothing is
-        known of the stand)."""
-        out = []
-        for sl, prior in ((slice(3, 6), self.cfg.rig_drift_um_per_h * 1e-6 / 3600.0),
-                          (slice(0, 3), np.radians(self.cfg.rig_drift_deg_per_h) / 3600.0)):
-            H = (3.0 / prior ** 2) * np.eye(3) if prior > 0 else np.zeros((3, 3))
-            b = np.zeros(3)
-            for dt, shift, N in self.drift_obs:
-                Ni = np.linalg.inv(N[sl, sl])
-                H += dt * dt * Ni
-                b += dt * Ni @ shift[sl]
-            if not np.any(H):
-                out.append((np.zeros(3), np.zeros((3, 3))))
+        generalised least squares over them (weighted as independent: consecutive checks at one
+        orientation share a reference, which the budget's matrix weights carry exactly, see
+        :meth:`drift_gains`), with ``RunConfig.rig_drift_um_per_h`` / ``_deg_per_h`` as a prior
+        ``v ~ N(0, rate²/3 I)`` if given. Without either: zero (nothing is known of the stand)."""
+        rot, pos = [(np.zeros(3), np.zeros((3, 3))) if S is None else (S @ b, S)
+                    for S, b, _, _ in self._drift_normal()]
+        return pos, rot
+
+    def drift_gains(self) -> dict:
+        """``{key: G_k (6, 6)}``: the drift estimate as a weighted sum of the references' errors,
+        ``v̂ = Σ_k G_k u_k + (I - S P₀⁻¹) v`` (``u_k`` the reference's error as (rotation vector,
+        gauge-centre shift); block-diagonal, rotation first, as :func:`_shift6`). Empty if no drift
+        observation carries its coefficients (a journal of an earlier version) or none was made."""
+        blocks = self._drift_normal()
+        if not self.drift_obs or any(len(o) < 4 for o in self.drift_obs):
+            return {}
+        out: dict = {}
+        for i, (S, _, gains, _) in enumerate(blocks):
+            if S is None:
                 continue
-            S = np.linalg.inv(H)
-            out.append((S @ b, S))
-        return out[0], out[1]
+            sl = slice(3 * i, 3 * i + 3)
+            for g, coef in gains:
+                for k, c in coef.items():
+                    out.setdefault(k, np.zeros((6, 6)))[sl, sl] += c * S @ g
+        return out
 
     def drift_correction(self):
-        """The correction the drift estimate would make to the measured error (position m, rotation
-        vector rad; (3,) each): ``-v̂ Δt`` (``Δt`` the :meth:`reference_age`). **Not applied**: ``v̂``
-        comes from the same reference measurements the transform in force rests on, so a corrected
-        estimate is correlated with the chain's noise in a way the budget's independent shares do not
-        hold (measured: docs/uncertainty.md, "Per-point U95 coverage in the run")."""
+        """The correction of the measured error by the predicted rig drift (position m, rotation
+        vector rad; (3,) each): ``-v̂ Δt`` (``Δt`` the :meth:`reference_age`), applied in the budget's
+        estimate (not to the robot). Its error ``(v - v̂) Δt`` is a weighted sum of the references'
+        errors, carried by the budget's matrix weights (:meth:`references`), plus what the prior
+        leaves (:meth:`drift_covariance`)."""
         dt = self.reference_age()
         (vp, _), (va, _) = self.drift_rate()
         return -vp * dt, -va * dt
 
-    def drift_covariance(self):
-        """The rig-drift term of the budget, position and angle (3, 3) each: the drift left in the
-        transform in force, ``v Δt`` with ``Δt`` the :meth:`reference_age`, as its mean square over
-        the estimated rate, ``Δt² (v̂ v̂ᵀ + Σ_v̂)`` (the run does not correct the drift it predicts,
-        so the estimate stays the measured error and the drift is an uncorrected bias)."""
+    def drift_covariance(self, exact: bool = True):
+        """The rig-drift term of the budget, position and angle (3, 3) each: what the corrected
+        estimate still misses of the drift ``v Δt`` (``Δt`` the :meth:`reference_age`) beyond the
+        references' errors. ``v - v̂ = -Σ_k G_k u_k + S P₀⁻¹ v``: with the references in the budget
+        (``exact``) the first part is there, and this term is the prior's share ``Δt² S P₀⁻¹ S``
+        (GUM Type B, ``v ~ N(0, P₀)``: ``Δt² P₀`` before any check; 0 without a stated stability,
+        the checks alone); otherwise the whole ``Δt² Σ_v̂``."""
         dt = self.reference_age()
-        (vp, Sp), (va, Sa) = self.drift_rate()
-        return dt * dt * (np.outer(vp, vp) + Sp), dt * dt * (np.outer(va, va) + Sa)
+        out = []
+        for S, _, _, P0 in self._drift_normal():
+            if S is None:
+                out.append(np.zeros((3, 3)))
+            elif exact and P0 is not None:
+                out.append(dt * dt * S @ np.linalg.solve(P0, S))
+            elif exact and self.drift_gains():
+                out.append(np.zeros((3, 3)))
+            else:
+                out.append(dt * dt * S)
+        return out[1], out[0]
 
     def _shift_noise(self, k_new, against):
         """(6, 6) covariance (rotation, gauge-centre shift) of the difference between a reference
@@ -969,9 +1026,11 @@ class _Run:
             "uncertainty": u,
             "position_U95_um": u["position_U95_um"], "angle_U95_deg": u["angle_U95_deg"],
             "position_bound95_um": u["position_bound95_um"], "angle_bound95_deg": u["angle_bound95_deg"],
-            # the stand's drift predicted since the transform in force was made (tracker axes): neither
-            # applied to the robot nor to the estimate; its mean square is the budget's rig_drift share
+            # the stand's drift predicted since the transform in force was made (tracker axes), and the
+            # correction it makes to the measured error in the budget's estimate (not applied to the robot)
             "rig_drift_predicted_um": (-self.drift_correction()[0] * 1e6).tolist(),
+            "rig_drift_correction_um": (self.drift_correction()[0] * 1e6).tolist(),
+            "rig_drift_correction_deg": np.degrees(self.drift_correction()[1]).tolist(),
             "marker_ids": ids,
             "servo_steps": int(res.steps), "servo_restarts": int(res.restarts),
             "initial_error_um": (rec0.error_pos * 1e6) if rec0 is not None else None,
@@ -1031,7 +1090,9 @@ class _Run:
             age = self.reference_age(t)
             N = self._shift_noise(key, list(self.chain.items())) if age > 0 else None
             if N is not None:
-                self.drift_obs.append((age, _shift6(T_ref @ invert(old), g), N))
+                coef = {k: -w for k, w in self.chain.items()}
+                coef[key] = coef.get(key, 0.0) + 1.0
+                self.drift_obs.append((age, _shift6(T_ref @ invert(old), g), N, coef))
             self.baselines.append({"R": R, "T_ref": T_ref, "T_at": old, "t": t, "key": key, "chain": dict(self.chain)})
             return {"action": "baseline", "shift_um": None, "shift_deg": None}
         D = T_ref @ invert(best["T_ref"])  # the drift since that reference
@@ -1040,7 +1101,7 @@ class _Run:
         if dt > 0:
             N = self._shift_noise(key, [(best["key"], 1.0)])
             if N is not None:
-                self.drift_obs.append((dt, _shift6(D, g), N))
+                self.drift_obs.append((dt, _shift6(D, g), N, {key: 1.0, best["key"]: -1.0}))
         chain = dict(best["chain"])
         chain[key] = chain.get(key, 0.0) + 1.0
         chain[best["key"]] = chain.get(best["key"], 0.0) - 1.0

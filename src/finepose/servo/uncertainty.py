@@ -315,7 +315,13 @@ def target_budget(
 def _chain_budget(T_meas, p, Jt, e_pos, e_ang, Ct, parts, references, systematic_jacobian, calibration_covariance,
                   reference_jacobian, reference_sigma_m, arm_sigma_m, arm_sigma_rad, reference_covariance=None,
                   calibration_reference_covariance=None) -> TargetUncertainty:
-    """:func:`target_budget` with ``references``: ``ε = ê + Σ w_k e_k - e_t + r`` (see there)."""
+    """:func:`target_budget` with ``references``: ``ε = ê + Σ w_k e_k - e_t + r`` (see there).
+
+    A weight is a scalar ``w_k`` or a (6, 6) matrix ``W_k`` acting on the reference's error as the
+    6-vector ``u_k = (δθ_k, J_k δ_k)`` (rotation vector, then the shift of its point, the gauge
+    centre: the run's drift observations, ``run.runner._shift6``): a drift rate estimated from the
+    same references and corrected in the estimate makes ``W_k = w_k I + Δt G_k`` (docs/run.md). The
+    scalar path is the matrix path with ``W_k = w_k I`` and no angle-position cross terms."""
     Dt = None if systematic_jacobian is None else np.asarray(systematic_jacobian, dtype=float)
     Gt = None if reference_jacobian is None else np.asarray(reference_jacobian, dtype=float)
     Pd = None if Dt is None or calibration_covariance is None else Jt @ Dt
@@ -323,28 +329,47 @@ def _chain_budget(T_meas, p, Jt, e_pos, e_ang, Ct, parts, references, systematic
     Pg = None if Gt is None or (reference_sigma_m <= 0 and reference_covariance is None) else Jt @ Gt
     Ag = None if Pg is None else Gt[:3].copy()
     Pr, Ar, align = np.zeros((3, 3)), np.zeros((3, 3)), 0.0
+    align_p, align_a = np.zeros((3, 3)), np.zeros((3, 3))  # alignments through matrix weights
     for w, ref in references:
-        w = float(w)
         Jk = _point_jacobian(np.asarray(ref["T_meas"], float), np.asarray(ref["p_target_sample"], float).reshape(3))
         Ck = np.asarray(ref["random_cov"], dtype=float)
-        Pr += w * w * Jk @ Ck @ Jk.T
-        Ar += w * w * Ck[:3, :3]
-        align += w * w * float(ref.get("alignment_sigma_m") or 0.0) ** 2
+        sa = float(ref.get("alignment_sigma_m") or 0.0)
+        if np.ndim(w) == 0:
+            w = float(w)
+            Lp, La = w * Jk, w * np.eye(3, 6)  # the reference's pose error into position, angle
+            Pr += w * w * Jk @ Ck @ Jk.T
+            Ar += w * w * Ck[:3, :3]
+            align += w * w * sa ** 2
+        else:
+            W = np.asarray(w, dtype=float)
+            if W.shape != (6, 6) or not np.all(np.isfinite(W)):
+                raise ShapeError(f"references: a weight is a number or a finite (6, 6) matrix, got shape {W.shape}")
+            L = W @ np.vstack([np.eye(3, 6), Jk])  # pose error δ_k -> (angle, position) through u_k
+            Lp, La = L[3:], L[:3]
+            Pr += Lp @ Ck @ Lp.T
+            Ar += La @ Ck @ La.T
+            align_p += sa ** 2 * W[3:, 3:] @ W[3:, 3:].T  # the alignment moves the shift of u_k only
+            align_a += sa ** 2 * W[:3, 3:] @ W[:3, 3:].T
         Dk = ref.get("systematic_jacobian")
         if Pd is not None and Dk is not None:
             Dk = np.asarray(Dk, dtype=float)
-            Pd = Pd - w * Jk @ Dk
-            Ad = Ad - w * Dk[:3]
+            Pd = Pd - Lp @ Dk
+            Ad = Ad - La @ Dk
         Gk = ref.get("reference_jacobian")
         if Pg is not None and Gk is not None:
             Gk = np.asarray(Gk, dtype=float)
-            Pg = Pg - w * Jk @ Gk
-            Ag = Ag - w * Gk[:3]
+            Pg = Pg - Lp @ Gk
+            Ag = Ag - La @ Gk
     parts["position/gauge_measurement_random"] = Pr
     parts["angle/gauge_measurement_random"] = Ar
     _systematic_parts(parts, None if Pd is None else (Pd, Ad), None if Pg is None else (Pg, Ag), calibration_covariance,
                       reference_covariance, reference_sigma_m, calibration_reference_covariance)
-    return _total(parts, e_pos, e_ang, align, arm_sigma_m, arm_sigma_rad)
+    b = _total(parts, e_pos, e_ang, align, arm_sigma_m, arm_sigma_rad)
+    if not (np.any(align_p) or np.any(align_a)):
+        return b
+    parts["position/gauge_alignment"] = parts["position/gauge_alignment"] + align_p
+    parts["angle/gauge_alignment"] = align_a
+    return TargetUncertainty(e_pos, b.position_covariance + align_p, e_ang, b.angle_covariance + align_a, parts)
 
 
 def _systematic_parts(parts, cal, scan, calibration_covariance, reference_covariance, reference_sigma_m,
