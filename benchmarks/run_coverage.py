@@ -12,8 +12,9 @@ examples::
 Within one run every point shares one calibration draw, so one run's coverage moves by several
 points from seed to seed; quote the pooled number over many seeds.
 
-``--rig-drift-um-per-h`` / ``--rig-drift-deg-per-h`` give the runs a drift prior (``RunConfig``);
-``--keep DIR`` keeps their journals.
+``--rig-drift-um-per-h`` / ``--rig-drift-deg-per-h`` give the runs another drift prior than
+``RunConfig``'s default (the stand's stated stability); ``--twin-drift-scale F`` makes the twin's stand
+drift F times ``RUN_TWIN_DRIFT`` (a stand less stable than stated); ``--keep DIR`` keeps their journals.
 
 ``--decompose`` splits every done point's deviation of the true error from the measured one with the
 twin's truth. The run's tracker-to-instrument transform in force is a signed sum of reference
@@ -220,13 +221,14 @@ class _Split:
         dev = np.concatenate([av - b.angle_estimate, ev - b.position_estimate])  # against the corrected estimate
         c = np.concatenate(run.drift_correction()[::-1])
         alt = {}  # the same point with another drift term: (estimate shift, position cov, angle cov)
-        for name, cfg in self.alternatives.items():  # another prior: the whole budget again
-            cfg0, run.cfg = run.cfg, cfg
+        for name, (cfg, keep) in self.alternatives.items():  # another prior: the whole budget again
+            cfg0, run.cfg, run.PRIOR_AFTER_CHECKS = run.cfg, cfg, keep
             try:
                 b2 = run.budget(samples, T_des, p_target)
                 c2 = np.concatenate(run.drift_correction()[::-1])
             finally:
                 run.cfg = cfg0
+                del run.PRIOR_AFTER_CHECKS
             alt[name] = (c2 - c, b2.position_covariance, b2.angle_covariance)
         # main's way: the estimate uncorrected, the chain with scalar weights and the drift's mean
         # square Δt² (v̂ v̂ᵀ + Σ_v̂) (a flat-prior posterior of the bias)
@@ -296,20 +298,29 @@ def main(argv=None) -> int:
     ap.add_argument("--journals", nargs="*", default=None, help="only read these journals")
     ap.add_argument("--decompose", action="store_true", help="split every point's true error by source (twin)")
     ap.add_argument("--keep", default=None, help="keep the runs' journals in this folder")
-    ap.add_argument("--rig-drift-um-per-h", type=float, default=0.0, help="the runs' drift prior (RunConfig)")
-    ap.add_argument("--rig-drift-deg-per-h", type=float, default=0.0)
+    ap.add_argument("--rig-drift-um-per-h", type=float, default=None,
+                    help="the runs' drift prior (RunConfig; default its default)")
+    ap.add_argument("--rig-drift-deg-per-h", type=float, default=None)
+    ap.add_argument("--twin-drift-scale", type=float, default=1.0, help="the twin's stand drift (RUN_TWIN_DRIFT, "
+                    "where the scene sets none) times this: a stand drifting faster than its stated stability")
     ap.add_argument("--alt-prior", type=float, nargs=2, default=None, metavar=("UM_PER_H", "DEG_PER_H"),
                     help="with --decompose: also the coverage with this drift prior instead (offline, same runs)")
     a = ap.parse_args(argv)
     split = _Split() if a.decompose and not a.journals else None
+    if a.twin_drift_scale != 1.0:
+        from finepose.run import twin
+
+        twin.RUN_TWIN_DRIFT = {k: [a.twin_drift_scale * x for x in v] for k, v in twin.RUN_TWIN_DRIFT.items()}
     from finepose.run import RunConfig
 
-    config = RunConfig(rig_drift_um_per_h=a.rig_drift_um_per_h, rig_drift_deg_per_h=a.rig_drift_deg_per_h)
+    config = RunConfig(**{k: v for k, v in (("rig_drift_um_per_h", a.rig_drift_um_per_h),
+                                            ("rig_drift_deg_per_h", a.rig_drift_deg_per_h)) if v is not None})
     if split is not None:
-        split.alternatives["no prior"] = RunConfig()
+        split.alternatives["no prior"] = (RunConfig(rig_drift_um_per_h=0.0, rig_drift_deg_per_h=0.0), False)
+        split.alternatives["the prior kept after the checks (Bayesian)"] = (config, True)
         if a.alt_prior:
-            split.alternatives[f"prior {a.alt_prior[0]:g} um/h, {a.alt_prior[1]:g} deg/h"] = RunConfig(
-                rig_drift_um_per_h=a.alt_prior[0], rig_drift_deg_per_h=a.alt_prior[1])
+            split.alternatives[f"prior {a.alt_prior[0]:g} um/h, {a.alt_prior[1]:g} deg/h"] = (RunConfig(
+                rig_drift_um_per_h=a.alt_prior[0], rig_drift_deg_per_h=a.alt_prior[1]), False)
     print(HEADER)
     pooled = []
     if a.journals:

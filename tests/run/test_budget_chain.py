@@ -114,7 +114,7 @@ class _World:
 
 def _bare_run(cfg=None):
     run = object.__new__(_Run)
-    run.cfg, run.w = cfg or RunConfig(), _World()
+    run.cfg, run.w = cfg or RunConfig(rig_drift_um_per_h=0.0, rig_drift_deg_per_h=0.0), _World()
     run.ref_records, run.ref_times, run.chain = {"g": None}, {"g": 0.0}, {"g": 1.0}
     run.baselines = [{"R": np.eye(3), "T_ref": np.eye(4), "T_at": np.eye(4), "t": 0.0, "key": "g", "chain": {"g": 1.0}}]
     run.drift_obs = []
@@ -147,7 +147,7 @@ def test_reference_age_follows_the_chain_through_a_baseline_at_a_new_orientation
 def test_drift_rate_is_the_generalised_least_squares_estimate_and_covers_the_truth():
     """The rate from shifts ``s_i = v Δt_i + n_i``, ``n_i ~ N(0, N_i)``: equal to the whitened
     least-squares solution (a second implementation), its covariance ``(Σ Δt² N⁻¹)⁻¹`` right over a
-    Monte Carlo of the noise (mean d² 3), the term the drift's mean square ``Δt² (v̂ v̂ᵀ + Σ_v̂)``; the
+    Monte Carlo of the noise (mean d² 3), the term after the correction ``Δt² Σ_v̂``; the
     prior of ``RunConfig.rig_drift_um_per_h`` alone when nothing was measured,
     and zero without either."""
     g = np.random.default_rng(4)
@@ -172,11 +172,12 @@ def test_drift_rate_is_the_generalised_least_squares_estimate_and_covers_the_tru
             np.testing.assert_allclose(Sv, np.linalg.inv(A.T @ A), rtol=1e-8)
         d2.append(float((vh - v) @ np.linalg.solve(Sv, vh - v)))
     assert 2.6 < np.mean(d2) < 3.4
-    # the drift left after the reference age: its mean square is the term (the correction is not applied)
+    # the drift left after the reference age: corrected; without the references' coefficients (the
+    # observations here are bare shifts) the correction's error is the whole Δt² Σ_v̂
     run.w.t = 1800.0
     Sp, _ = run.drift_covariance()
     (vh, Sv), _ = run.drift_rate()
-    np.testing.assert_allclose(Sp, 1800.0 ** 2 * (np.outer(vh, vh) + Sv), rtol=1e-12)
+    np.testing.assert_allclose(Sp, 1800.0 ** 2 * Sv, rtol=1e-12)
     np.testing.assert_allclose(run.drift_correction()[0], -vh * 1800.0, rtol=1e-12)
     # a prior alone: v ~ N(0, rate²/3 I)
     run = _bare_run(RunConfig(rig_drift_um_per_h=6.0))
@@ -233,3 +234,170 @@ def test_a_resumed_run_rebuilds_the_reference_chain_and_the_drift_rate(tmp_path,
     for (v1, S1), (v2, S2) in zip(rate, rebuilt.setup_drift_rate):
         np.testing.assert_allclose(v2, v1, rtol=1e-9, atol=1e-18)
         np.testing.assert_allclose(S2, S1, rtol=1e-9, atol=1e-30)
+
+
+class _LinearWorld(_World):
+    """A world whose reference measurements are first-order linear in their errors: the budget is
+    :func:`target_budget` of one measurement (image covariance, calibration Jacobian) with the
+    rig calibration's covariance ``S``, the gauge centre at the tracker's origin."""
+
+    def __init__(self, S):
+        super().__init__()
+        self.S = S
+
+    def budget(self, samples, T_des, p, *, arm_sigma_m=0.0, arm_sigma_rad=0.0, references=None):
+        m = samples[0]
+        return target_budget(m.T_rig_sample, T_des, p, random_cov=m.covariance_image,
+                             systematic_jacobian=m.calibration_jacobian, calibration_covariance=self.S,
+                             arm_sigma_m=arm_sigma_m, arm_sigma_rad=arm_sigma_rad, references=references)
+
+
+def _drift_scenario(seed=0):
+    """Calibration g (0 s), its re-reference (900 s), a baseline at a 30° orientation (1200 s), its
+    re-reference (2100 s), a point at 2700 s: the transform in force is ``e_3 - e_2 + e_1``, the
+    reference age 900 s, and the three drift observations share references (check1 in two, check2 in
+    two). Each measurement: pose (the point at the gauge centre, the origin), image covariance,
+    calibration Jacobian (4 camera parameters), alignment σ 0.3 µm for the references."""
+    from finepose.geometry import matrix_from_rotvec, transform_from
+
+    g = np.random.default_rng(seed)
+    S = np.diag([4.0, 1.0, 2.0, 0.5]) * 1e-8
+
+    def meas(R, p, scale):
+        A = g.normal(size=(6, 6))
+        C = A @ A.T / 6 * scale ** 2
+        C[:3, :3] *= (20e-6 / 1e-6) ** 2  # rotation: ~20 µrad where the shift is ~1 µm
+        D = g.normal(size=(6, 4)) * 1e-3
+        D[:3] *= 10.0
+        return {"T_meas": transform_from(R, -R @ p), "p_target_sample": p, "random_cov": C,
+                "systematic_jacobian": D, "alignment_sigma_m": 3e-7}
+
+    R30 = matrix_from_rotvec(np.radians([30.0, 0.0, 0.0]))
+    refs = [("g", 0.0, np.eye(3), meas(np.eye(3), np.array([0.01, 0.02, 0.0]), 0.5e-6)),
+            ("check1", 900.0, np.eye(3), meas(np.eye(3), np.array([0.012, 0.018, 0.0]), 0.7e-6)),
+            ("check2", 1200.0, R30, meas(R30, np.array([-0.01, 0.015, 0.005]), 0.7e-6)),
+            ("check3", 2100.0, R30, meas(R30, np.array([-0.008, 0.016, 0.004]), 0.7e-6))]
+    point = meas(R30, np.array([-0.009, 0.014, 0.006]), 0.6e-6)
+    point.pop("alignment_sigma_m")
+    return S, refs, point, 2700.0
+
+
+def _pose_error(rec, theta, g):
+    """A measurement's pose error δ (6,) and its error at the gauge centre u = (δθ, J δ) (+ alignment)."""
+    from finepose.servo.uncertainty import _point_jacobian
+
+    d = g.multivariate_normal(np.zeros(6), rec["random_cov"]) + rec["systematic_jacobian"] @ theta
+    J = _point_jacobian(rec["T_meas"], rec["p_target_sample"])
+    u = np.concatenate([d[:3], J @ d])
+    if rec.get("alignment_sigma_m"):
+        u[3:] += g.normal(scale=rec["alignment_sigma_m"], size=3)
+    return u
+
+
+def _run_drift_scenario(cfg, v, theta, g, scenario, prior_after_checks=False):
+    """The scenario through :meth:`_Run._use_reference` with drawn errors; returns the run and the
+    corrected estimate's error ``ε - ê_corr`` (6,) at the point, from the transform the run composed
+    against the true one (independent of the budget's chain formula)."""
+    from finepose.geometry import invert, matrix_from_rotvec, transform_from
+    from finepose.run.runner import _shift6
+
+    S, refs, point, t_pt = scenario
+
+    def X_true(t):  # the stand's drift: rotation v[:3] t, shift v[3:] t of the gauge centre
+        return transform_from(matrix_from_rotvec(v[:3] * t), v[3:] * t)
+
+    run = _bare_run(cfg)
+    run.PRIOR_AFTER_CHECKS = prior_after_checks
+    run.w = _LinearWorld(S)
+    run.ref_records = {"g": refs[0][3]}
+    for key, t, R, rec in refs:
+        u = _pose_error(rec, theta, g)
+        T_ref = transform_from(matrix_from_rotvec(u[:3]), u[3:]) @ X_true(t)
+        run.w.t = t
+        if key == "g":
+            run.w.T_trk_inst = T_ref
+            run.baselines[0].update(T_ref=T_ref, T_at=T_ref)
+        else:
+            run._use_reference(R, T_ref, t, measurement=rec)
+    run.w.t = t_pt
+    u_t = _pose_error(point, theta, g)
+    c = np.concatenate(run.drift_correction()[::-1])
+    dev = _shift6(run.w.T_trk_inst @ invert(X_true(t_pt)), np.zeros(3)) - u_t - c
+    return run, dev
+
+
+@pytest.mark.parametrize("prior", [False, True])
+def test_drift_corrected_estimate_against_monte_carlo_of_the_references_errors(prior):
+    """The drift rate v̂ is estimated from the same reference measurements the transform in force
+    rests on, and corrected in the estimate: ``ε - ê_corr = Σ_k (w_k I + Δt G_k) u_k - u_t + Δt S P₀⁻¹ v``.
+    Once the checks measure the drift they take over (``P₀⁻¹`` out: the default), or, with
+    ``_Run.PRIOR_AFTER_CHECKS``, the stated stability stays a prior (Bayesian). Over 1000 draws of
+    image noise, rig calibration, alignments (and, with the prior kept, the drift rate drawn from that
+    prior), the spread of the run's own corrected estimate (its transform and correction,
+    not the chain formula) matches the budget with matrix weights (mean d² 3, position and angle);
+    the independent-shares budget (scalar chain, correction's ``Δt² Σ_v̂``) does not."""
+    from types import SimpleNamespace
+
+    scenario = _drift_scenario()
+    S, refs, point, _ = scenario
+    cfg = RunConfig(rig_drift_um_per_h=2.3, rig_drift_deg_per_h=0.002)
+    P0 = np.diag(np.r_[np.full(3, np.radians(0.002) / 3600.0), np.full(3, 2.3e-6 / 3600.0)] ** 2 / 3)
+    g = np.random.default_rng(11)
+    devs = []
+    for trial in range(1000):
+        v = g.multivariate_normal(np.zeros(6), P0) if prior else np.r_[0.0, 0.0, 3e-9, 1.1e-9, -0.8e-9, 0.6e-9]
+        run, dev = _run_drift_scenario(cfg, v, g.multivariate_normal(np.zeros(4), S), g, scenario, prior)
+        devs.append(dev)
+    devs = np.array(devs)
+    assert run.reference_age() == pytest.approx(900.0)
+    assert set(run.drift_gains()) == {"g", "check1", "check2", "check3"}
+    m = SimpleNamespace(T_rig_sample=point["T_meas"], covariance_image=point["random_cov"],
+                        calibration_jacobian=point["systematic_jacobian"])
+    b = run.budget([m], point["T_meas"], point["p_target_sample"])
+    d2_ang, d2_pos = _mean_d2(devs[:, :3], b.angle_covariance), _mean_d2(devs[:, 3:], b.position_covariance)
+    assert 2.75 < d2_pos < 3.25, d2_pos
+    assert 2.75 < d2_ang < 3.25, d2_ang
+    # the prior's share is its closed form, else none (the checks alone)
+    Sp = b.parts["position/rig_drift"]
+    if prior:
+        H = np.linalg.inv(P0[3:, 3:]) + sum(dt * dt * np.linalg.inv(N[3:, 3:]) for dt, _, N, _ in run.drift_obs)
+        Sv = np.linalg.inv(H)
+        np.testing.assert_allclose(Sp, 900.0 ** 2 * Sv @ np.linalg.inv(P0[3:, 3:]) @ Sv, rtol=1e-10)
+    else:
+        assert np.all(Sp == 0.0)
+    # independent shares (the chain's scalar weights, the correction's error as Δt² Σ_v̂) do not hold
+    b0 = run.w.budget([m], point["T_meas"], point["p_target_sample"], references=run.references())
+    (_, Svp), (_, Sva) = run.drift_rate()
+    d2_ind = _mean_d2(devs[:, 3:], b0.position_covariance + 900.0 ** 2 * Svp)
+    assert abs(d2_ind - 3.0) > (0.15 if prior else 0.6), d2_ind
+
+
+def test_matrix_weights_equal_to_scalar_weights_give_the_scalar_budget():
+    """``W_k = w_k I`` (6, 6) is the scalar path: the same covariance, every share (alignment too)."""
+    S, refs, point, _ = _drift_scenario(seed=2)
+    chain = [(1.0, refs[3][3]), (-1.0, refs[2][3]), (1.0, refs[1][3])]
+    kw = dict(random_cov=point["random_cov"], systematic_jacobian=point["systematic_jacobian"],
+              calibration_covariance=S)
+    a = target_budget(point["T_meas"], point["T_meas"], point["p_target_sample"], references=chain, **kw)
+    m = target_budget(point["T_meas"], point["T_meas"], point["p_target_sample"],
+                      references=[(w * np.eye(6), r) for w, r in chain], **kw)
+    np.testing.assert_allclose(m.position_covariance, a.position_covariance, rtol=1e-12, atol=1e-30)
+    np.testing.assert_allclose(m.angle_covariance, a.angle_covariance, rtol=1e-12, atol=1e-30)
+    for k, v in a.parts.items():
+        np.testing.assert_allclose(m.parts[k], v, rtol=1e-12, atol=1e-30, err_msg=k)
+    with pytest.raises(Exception, match="weight"):
+        target_budget(point["T_meas"], point["T_meas"], point["p_target_sample"],
+                      references=[(np.eye(3), refs[1][3])], **kw)
+
+
+def test_the_stated_stability_alone_before_the_first_check():
+    """Before any gauge check the drift term is the prior, ``Δt² rate²/3 I`` (GUM Type B), no
+    correction; the default prior is the stated stand (1 m aluminium, 23 µm/m/K, 0.1 K/h)."""
+    run = _bare_run(RunConfig())
+    assert RunConfig().rig_drift_um_per_h == pytest.approx(23e-6 * 1.0 * 0.1 * 1e6)
+    run.w.t = 1800.0
+    Sp, Sa = run.drift_covariance()
+    np.testing.assert_allclose(Sp, (2.3e-6 * 0.5) ** 2 / 3 * np.eye(3), rtol=1e-10)
+    np.testing.assert_allclose(Sa, (np.radians(RunConfig().rig_drift_deg_per_h) * 0.5) ** 2 / 3 * np.eye(3),
+                               rtol=1e-10)
+    assert np.all(run.drift_correction()[0] == 0.0) and run.drift_gains() == {}

@@ -43,9 +43,11 @@ def add_parser(sub) -> None:
     p.add_argument("--max-attempts", type=int, default=None, help="positioning attempts per point (3)")
     p.add_argument("--recheck-points", type=int, default=None, help="gauge-volume re-check every N points (10; 0 off)")
     p.add_argument("--recheck-minutes", type=float, default=None, help="... or every M minutes (30; 0 off)")
-    p.add_argument("--rig-drift-um-per-h", type=float, default=None, help="the camera stand's drift rate as known "
-                   "beforehand (its stability), a prior of the budget's drift term (0: none, the re-checks alone)")
-    p.add_argument("--rig-drift-deg-per-h", type=float, default=None, help="... and of its rotation (0)")
+    p.add_argument("--rig-drift-um-per-h", type=float, default=None, help="the camera stand's stated stability (RMS "
+                   "drift rate), the prior of the budget's drift term (default 2.3: a 1 m aluminium stand, a hall "
+                   "changing 0.1 K/h; 0: none, the re-checks alone; docs/run.md)")
+    p.add_argument("--rig-drift-deg-per-h", type=float, default=None, help="... and of its rotation (default "
+                   "5.3e-5)")
     p.add_argument("--no-uncertainty-gate", action="store_true", help="accept a point on its measured error alone, "
                    "not on the 95 %% bound of its full uncertainty budget (docs/run.md)")
     p.add_argument("--no-report", action="store_true", help="do not write the HTML report")

@@ -54,6 +54,16 @@ class RunHalted(FineposeError, RuntimeError):
     ``on_lost_tracking="stop"``, a robot that is not where the plan is)."""
 
 
+# The default stated stability of the camera stand against the gauge volume (RunConfig's drift prior,
+# an RMS rate; GUM Type B): thermal expansion of a 1 m aluminium stand (23 µm/m/K) in a hall whose
+# temperature changes at 0.1 K/h (a climate-controlled hall, ±0.5 K about its set point over a
+# shift) gives 2.3 µm/h; a tilt from the two sides of the stand (0.5 m apart) warming at rates 0.02
+# K/h apart, 23e-6 × 1 m × 0.02 K/h / 0.5 m = 0.92 µrad/h = 5.3e-5 °/h. Not the twin's drift (5.4 µm/h,
+# 0.001 °/h: faster than this, docs/run.md measures what that costs before the first check).
+STAND_DRIFT_UM_PER_H = round(23e-6 * 1.0 * 0.1 * 1e6, 12)
+STAND_DRIFT_DEG_PER_H = round(float(np.degrees(23e-6 * 1.0 * 0.02 / 0.5)), 12)
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """Settings of a run (units in the names). Stored in the journal; a resumed run uses them.
@@ -89,9 +99,12 @@ class RunConfig:
         The arm's repeatability after the accepting measurement (σ per axis), in the per-point
         uncertainty budget; 0 in the twin (the arm holds still), the robot's datasheet on hardware.
     rig_drift_um_per_h, rig_drift_deg_per_h : float
-        The camera stand's drift rate as far as known beforehand (its stability): the prior
-        ``v ~ N(0, rate²/3 I)`` of the drift rate the budget's rig-drift term estimates from the
-        gauge re-checks (:meth:`_Run.drift_rate`); 0: no prior (the re-checks alone).
+        The camera stand's drift rate as far as known beforehand (its stated stability, RMS): the
+        prior ``v ~ N(0, rate²/3 I)`` of the drift rate the budget estimates from the gauge re-checks
+        (:meth:`_Run.drift_rate`), and before the first check the whole drift term (GUM Type B);
+        0: no prior (the re-checks alone, nothing before them). Default: :data:`STAND_DRIFT_UM_PER_H`,
+        :data:`STAND_DRIFT_DEG_PER_H` (a 1 m aluminium stand in a hall whose temperature changes
+        0.1 K/h; docs/run.md) — state your stand's own.
     accept_on_bound95 : bool
         Uncertainty gate before the count: a point whose 95 % bound on the error (full budget) is
         beyond the tolerance is servoed again to the tolerance less its U95 (once per point).
@@ -115,8 +128,8 @@ class RunConfig:
     arm_sigma_um: float = 0.0
     arm_sigma_deg: float = 0.0
     accept_on_bound95: bool = True
-    rig_drift_um_per_h: float = 0.0
-    rig_drift_deg_per_h: float = 0.0
+    rig_drift_um_per_h: float = STAND_DRIFT_UM_PER_H
+    rig_drift_deg_per_h: float = STAND_DRIFT_DEG_PER_H
 
     def __post_init__(self):
         choose("on_lost_tracking policy", self.on_lost_tracking, ("skip", "stop"))
@@ -897,9 +910,17 @@ class _Run:
         t = self.w.now() if t is None else float(t)
         return max(t - sum(w * self.ref_times[k] for k, w in self.chain.items()), 0.0)
 
+    #: Keep the stated stability as a prior once the gauge checks measure the drift (a Bayesian
+    #: posterior). Off: the checks take over (docs/run.md) — a stand that drifts faster than stated
+    #: would otherwise have its measured drift shrunk towards the statement, a bias nothing covers.
+    PRIOR_AFTER_CHECKS = False
+
     def _prior(self):
         """The drift prior's covariance per block (rotation (3, 3) rad²/s², shift (3, 3) m²/s²), None
-        where none is stated: ``v ~ N(0, rate²/3 I)``, ``rate`` the stand's stated stability."""
+        where none is stated: ``v ~ N(0, rate²/3 I)``, ``rate`` the stand's stated stability; used
+        until the first drift observation (:attr:`PRIOR_AFTER_CHECKS`)."""
+        if self.drift_obs and not self.PRIOR_AFTER_CHECKS:
+            return [None, None]
         out = []
         for rate in (np.radians(self.cfg.rig_drift_deg_per_h) / 3600.0, self.cfg.rig_drift_um_per_h * 1e-6 / 3600.0):
             out.append(rate ** 2 / 3.0 * np.eye(3) if rate > 0 else None)
