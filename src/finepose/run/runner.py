@@ -491,6 +491,7 @@ class _Run:
         # (Δt s, shift (6,) rotation vector and gauge-centre shift, its noise (6, 6), the shift as the
         # signed sum of the references' errors: {key: coefficient})
         self.drift_obs: list = []
+        self.drift_cross: dict = {}  # (i, j), i < j: the cross-covariance (6, 6) of two observations' noise
         refs = self.j.events("gauge_check")
         for e in refs:
             d = e["data"]
@@ -927,22 +928,67 @@ class _Run:
         return out
 
     def _drift_normal(self):
-        """Per block (rotation, shift): ``H = Σ Δt_j² N_j⁻¹`` (+ the prior's inverse), its inverse
-        ``S`` (None if nothing is known), ``b = Σ Δt_j N_j⁻¹ s_j`` and the gain of each observation,
-        ``Δt_j N_j⁻¹``."""
+        """Per block (rotation, shift): the generalised least squares of the drift observations
+        ``s_j = v Δt_j + n_j`` with their joint noise covariance ``Σ_s`` (blocks ``N_j``, and between
+        two observations that share a reference the cross-covariance of :attr:`drift_cross`; zero where
+        it is not known): ``H = Σ_ij Δt_i Δt_j (Σ_s⁻¹)_ij`` (+ the prior's inverse), its inverse ``S``
+        (None if nothing is known), ``b = Σ_ij Δt_i (Σ_s⁻¹)_ij s_j`` and each observation's gain
+        ``Σ_i Δt_i (Σ_s⁻¹)_ij`` (so ``v̂ = S Σ_j gain_j s_j``) with its coefficients over the references."""
         out = []
+        obs = self.drift_obs
+        cross = getattr(self, "drift_cross", None) or {}
+        m = len(obs)
         for sl, P0 in zip((slice(0, 3), slice(3, 6)), self._prior()):
             H = np.linalg.inv(P0) if P0 is not None else np.zeros((3, 3))
             b = np.zeros(3)
             gains = []
-            for dt, shift, N, *coef in self.drift_obs:
-                Ni = np.linalg.inv(N[sl, sl])
-                H = H + dt * dt * Ni
-                b = b + dt * Ni @ shift[sl]
-                gains.append((dt * Ni, coef[0] if coef else None))
+            if m:
+                Ss = np.zeros((3 * m, 3 * m))
+                for j, o in enumerate(obs):
+                    Ss[3 * j:3 * j + 3, 3 * j:3 * j + 3] = o[2][sl, sl]
+                    for i in range(j):
+                        X = cross.get((i, j))
+                        if X is not None:
+                            Ss[3 * i:3 * i + 3, 3 * j:3 * j + 3] = X[sl, sl]
+                            Ss[3 * j:3 * j + 3, 3 * i:3 * i + 3] = X[sl, sl].T
+                T = np.vstack([o[0] * np.eye(3) for o in obs])  # (3 m, 3)
+                K = np.linalg.solve(Ss, T).T  # Tᵀ Σ_s⁻¹ (3, 3 m)
+                H = H + K @ T
+                y = np.concatenate([o[1][sl] for o in obs])
+                b = b + K @ y
+                gains = [(K[:, 3 * j:3 * j + 3], o[3] if len(o) > 3 else None) for j, o in enumerate(obs)]
             S = np.linalg.inv(H) if np.any(H) else None
             out.append((S, b, gains, P0))
         return out
+
+    def _combination_noise(self, coef):
+        """(6, 6) covariance (rotation, gauge-centre shift blocks) of ``Σ_k c_k u_k`` over the
+        references' errors (``coef``: {key: c_k}), from :meth:`_shift_noise` (None if unknown)."""
+        coef = {k: c for k, c in coef.items() if abs(c) > 1e-12}
+        if not coef:
+            return np.zeros((6, 6))
+        t = max(coef, key=lambda k: abs(coef[k]))
+        N = self._shift_noise(t, [(k, -c / coef[t]) for k, c in coef.items() if k != t])
+        return None if N is None else coef[t] ** 2 * N
+
+    def _add_drift_obs(self, dt, shift, N, coef):
+        """Append a drift observation, with its noise's cross-covariance with every earlier one
+        (:attr:`drift_cross`, by polarisation: ``(Q(c_i + c_j) - N_i - N_j) / 2``, ``Q`` the noise of
+        a combination of the references): consecutive checks at one orientation share a reference, and
+        every check shares the rig calibration's and the scan's errors, as far as they do not cancel."""
+        if not hasattr(self, "drift_cross"):
+            self.drift_cross = {}
+        j = len(self.drift_obs)
+        for i, o in enumerate(self.drift_obs):
+            if len(o) < 4:
+                continue
+            both = dict(o[3])
+            for k, c in coef.items():
+                both[k] = both.get(k, 0.0) + c
+            Q = self._combination_noise(both)
+            if Q is not None:
+                self.drift_cross[(i, j)] = 0.5 * (Q - o[2] - N)
+        self.drift_obs.append((dt, shift, N, coef))
 
     def drift_rate(self):
         """The rig's drift rate as estimated from the re-references: ``(v̂, Σ_v̂)`` for the gauge-centre
@@ -950,10 +996,11 @@ class _Run:
         ``s = v Δt + n`` with the noise covariance ``N`` of the references it compares (their image
         noise, calibration and scan differences, alignments: the budget of one against the other; a
         baseline at a new orientation against the transform in force, see :meth:`_use_reference`);
-        generalised least squares over them (weighted as independent: consecutive checks at one
-        orientation share a reference, which the budget's matrix weights carry exactly, see
-        :meth:`drift_gains`), with ``RunConfig.rig_drift_um_per_h`` / ``_deg_per_h`` as a prior
-        ``v ~ N(0, rate²/3 I)`` if given. Without either: zero (nothing is known of the stand)."""
+        generalised least squares over them with their joint noise covariance (consecutive checks at
+        one orientation share a reference: :meth:`_add_drift_obs`; the budget's matrix weights carry
+        the estimate's error exactly whatever the weighting, :meth:`drift_gains`), with
+        ``RunConfig.rig_drift_um_per_h`` / ``_deg_per_h`` as the prior ``v ~ N(0, rate²/3 I)`` until
+        the checks measure the drift (:attr:`PRIOR_AFTER_CHECKS`). Without either: zero."""
         rot, pos = [(np.zeros(3), np.zeros((3, 3))) if S is None else (S @ b, S)
                     for S, b, _, _ in self._drift_normal()]
         return pos, rot
@@ -1113,7 +1160,7 @@ class _Run:
             if N is not None:
                 coef = {k: -w for k, w in self.chain.items()}
                 coef[key] = coef.get(key, 0.0) + 1.0
-                self.drift_obs.append((age, _shift6(T_ref @ invert(old), g), N, coef))
+                self._add_drift_obs(age, _shift6(T_ref @ invert(old), g), N, coef)
             self.baselines.append({"R": R, "T_ref": T_ref, "T_at": old, "t": t, "key": key, "chain": dict(self.chain)})
             return {"action": "baseline", "shift_um": None, "shift_deg": None}
         D = T_ref @ invert(best["T_ref"])  # the drift since that reference
@@ -1122,7 +1169,7 @@ class _Run:
         if dt > 0:
             N = self._shift_noise(key, [(best["key"], 1.0)])
             if N is not None:
-                self.drift_obs.append((dt, _shift6(D, g), N, {key: 1.0, best["key"]: -1.0}))
+                self._add_drift_obs(dt, _shift6(D, g), N, {key: 1.0, best["key"]: -1.0})
         chain = dict(best["chain"])
         chain[key] = chain.get(key, 0.0) + 1.0
         chain[best["key"]] = chain.get(best["key"], 0.0) - 1.0
