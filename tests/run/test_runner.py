@@ -81,8 +81,9 @@ def test_run_measures_every_point_within_tolerance_and_rechecks_the_drifting_rig
         prev = c["world"]
     # the budget's drift: the drift rate the re-references measured, over the time since the last one
     # (one orientation cluster: the reference age), predicted (v Δt, the stand's velocity seen at the
-    # gauge centre) and as the mean square in rig_drift; nothing before the first check (nothing was
-    # known of the stand then)
+    # gauge centre) and corrected in the estimate, its error in the chain's matrix weights (no
+    # rig_drift share left once the checks measure it); before the first check the stated stability
+    # alone (RunConfig's default prior, rate × reference age), nothing predicted
     for p in pts:
         if p["status"] != "done":
             continue
@@ -91,11 +92,13 @@ def test_run_measures_every_point_within_tolerance_and_rechecks_the_drifting_rig
         drift = r["uncertainty"]["budget_sigma_um"]["rig_drift"]
         pred = np.asarray(r["rig_drift_predicted_um"])
         if not before:
-            assert drift == 0.0 and np.all(pred == 0.0)
+            age_h = (r["world_time_s"] - cal_t) / 3600.0
+            assert drift == pytest.approx(RunConfig().rig_drift_um_per_h * age_h, rel=1e-6) and np.all(pred == 0.0)
         else:
             expected = np.array([36.0, -30.0, 36.0]) * (r["world_time_s"] - before[-1]) / 3600.0
             np.testing.assert_allclose(pred, expected, atol=0.3 * np.linalg.norm(expected) + 2.0)
-            assert drift == pytest.approx(np.linalg.norm(expected), rel=0.5, abs=2.0)
+            np.testing.assert_allclose(r["rig_drift_correction_um"], -pred, rtol=1e-12)
+            assert drift == 0.0
 
 
 def test_without_gauge_checks_the_rig_drift_escapes_the_tracker(tmp_path, plan_file):
