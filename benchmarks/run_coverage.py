@@ -18,21 +18,25 @@ drift F times ``RUN_TWIN_DRIFT`` (a stand less stable than stated); ``--keep DIR
 
 ``--decompose`` splits every done point's deviation of the true error from the measured one with the
 twin's truth. The run's tracker-to-instrument transform in force is a signed sum of reference
-measurements (the gauge-volume calibration's, the gauge re-checks': ``_Run.chain``), so
+measurements (the gauge-volume calibration's, the gauge re-checks': ``_Run.chain``), and the estimate
+is corrected by the drift predicted from the checks, itself a weighted sum of the same references
+(``_Run.drift_gains``), so
 
-    ε - ê = Σ_k w_k (e_k + a_k) - ē_t
+    ε - ê_corr = Σ_k W_k (e_k + a_k) - ē_t,   W_k = w_k I + Δt G_k
 
 with ``e_k`` the tracker's error (rotation vector, shift of the gauge centre) at reference ``k``, ``a_k``
 its alignment error and ``ē_t`` the tracker's error at the point (mean over the hold samples). Each
 tracker error is split by re-running the tracker on the same detections with the true rig and true
 markers, perspective-corrected ("random": image noise), without the correction ("perspective"), with the
 true rig and the scanned markers ("reference_scan"), as the run did ("calibration"), and the stand's
-drift since the start ("rig_drift", ``Scene.rig_drift``). Each source is compared with its share of the
-budget: RMS, predicted RMS, mean d² (3 if right), share inside its own U95 ball; "closure" is what the
-linear split leaves of ε - ê (the arm moving during the hold, second-order terms). It also prints
-the coverage of the same points with the drift term recomputed offline: without a prior, with the
-prior of ``--alt-prior UM_PER_H DEG_PER_H``, and with the predicted drift corrected in the estimate
-(``ê - v̂ Δt``, covariance with ``Δt² Σ_v̂``), the variant the run does not use (docs/uncertainty.md).
+drift since the start ("rig_drift", ``Scene.rig_drift``: through the weights, what the correction
+leaves of it). Each source is compared with its share of the budget: RMS, predicted RMS, mean d² (3 if
+right), share inside its own U95 ball; "closure" is what the linear split leaves of ε - ê_corr (the arm
+moving during the hold, second-order terms). It also prints the coverage of the same points with the
+drift term recomputed offline: without a prior, with the stated stability kept as a prior after the
+checks (Bayesian, ``_Run.PRIOR_AFTER_CHECKS``), with the prior of ``--alt-prior UM_PER_H DEG_PER_H``,
+and main's way before this (the estimate uncorrected, the chain's scalar weights, the drift's mean
+square ``Δt² (v̂ v̂ᵀ + Σ_v̂)``).
 """
 
 from __future__ import annotations
