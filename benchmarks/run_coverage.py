@@ -34,7 +34,7 @@ leaves of it). Each source is compared with its share of the budget: RMS, predic
 right), share inside its own U95 ball; "closure" is what the linear split leaves of ε - ê_corr (the arm
 moving during the hold, second-order terms). It also prints the coverage of the same points with the
 drift term recomputed offline: without a prior, with the stated stability kept as a prior after the
-checks (Bayesian, ``_Run.PRIOR_AFTER_CHECKS``), with the prior of ``--alt-prior UM_PER_H DEG_PER_H``,
+checks (Bayesian) and dropped at the first check (``_Run.PRIOR_AFTER_CHECKS``), with the prior of ``--alt-prior UM_PER_H DEG_PER_H``,
 and main's way before this (the estimate uncorrected, the chain's scalar weights, the drift's mean
 square ``Δt² (v̂ v̂ᵀ + Σ_v̂)``).
 """
@@ -320,11 +320,12 @@ def main(argv=None) -> int:
     config = RunConfig(**{k: v for k, v in (("rig_drift_um_per_h", a.rig_drift_um_per_h),
                                             ("rig_drift_deg_per_h", a.rig_drift_deg_per_h)) if v is not None})
     if split is not None:
-        split.alternatives["no prior"] = (RunConfig(rig_drift_um_per_h=0.0, rig_drift_deg_per_h=0.0), False)
-        split.alternatives["the prior kept after the checks (Bayesian)"] = (config, True)
+        split.alternatives["no prior"] = (RunConfig(rig_drift_um_per_h=0.0, rig_drift_deg_per_h=0.0), "drop")
+        split.alternatives["the prior kept after the checks (Bayesian)"] = (config, "keep")
+        split.alternatives["the prior dropped at the first check"] = (config, "drop")
         if a.alt_prior:
             split.alternatives[f"prior {a.alt_prior[0]:g} um/h, {a.alt_prior[1]:g} deg/h"] = (RunConfig(
-                rig_drift_um_per_h=a.alt_prior[0], rig_drift_deg_per_h=a.alt_prior[1]), False)
+                rig_drift_um_per_h=a.alt_prior[0], rig_drift_deg_per_h=a.alt_prior[1]), "refuted")
     print(HEADER)
     pooled = []
     if a.journals:

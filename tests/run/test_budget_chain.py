@@ -403,12 +403,20 @@ def test_the_stated_stability_alone_before_the_first_check():
     np.testing.assert_allclose(Sa, (np.radians(RunConfig().rig_drift_deg_per_h) * 0.5) ** 2 / 3 * np.eye(3),
                                rtol=1e-10)
     assert np.all(run.drift_correction()[0] == 0.0) and run.drift_gains() == {}
-    # one check, noise σ² I, Δt_1: kept as a prior (Bayesian) the share is Δt² S P₀⁻¹ S with
-    # S = (3 / r² + Δt_1² / σ²)⁻¹ per axis; by default the check takes over and the share is 0
+    # one check, noise σ² I, Δt_1: as a prior the share is Δt² S P₀⁻¹ S with S = (3 / r² + Δt_1² / σ²)⁻¹
+    # per axis — by default while the check does not refute it (its shift s: d² = |s / Δt_1|² /
+    # (σ²/Δt_1² + r²/3) ≤ χ²₃(0.95) = 7.81), always with "keep"; refuted or "drop": the check alone, 0
     r, sig, dt1 = 2.3e-6 / 3600.0, 0.8e-6, 900.0
-    run.drift_obs = [(dt1, np.zeros(6), sig ** 2 * np.eye(6), {"g": -1.0, "check1": 1.0})]
-    assert np.all(run.drift_covariance()[0] == 0.0)
-    run.PRIOR_AFTER_CHECKS = True
     s_ax = 1.0 / (3.0 / r ** 2 + dt1 ** 2 / sig ** 2)
-    np.testing.assert_allclose(run.drift_covariance()[0], 1800.0 ** 2 * s_ax ** 2 * 3.0 / r ** 2 * np.eye(3),
-                               rtol=1e-10)
+    prior_share = 1800.0 ** 2 * s_ax ** 2 * 3.0 / r ** 2 * np.eye(3)
+    spread = np.sqrt(sig ** 2 / dt1 ** 2 + r ** 2 / 3)  # per axis, of the check's rate estimate
+    for shift_rate, mode, kept in ((2.0, "refuted", True), (2.0, "keep", True), (2.0, "drop", False),
+                                   (2.9, "refuted", False), (2.9, "keep", True)):
+        run.PRIOR_AFTER_CHECKS = mode
+        # |s / Δt_1| = shift_rate · spread: d² = shift_rate² (4.0 or 8.41 against 7.81)
+        shift = np.r_[np.zeros(3), shift_rate * spread * dt1 * np.ones(3) / np.sqrt(3)]
+        run.drift_obs = [(dt1, shift, sig ** 2 * np.eye(6), {"g": -1.0, "check1": 1.0})]
+        np.testing.assert_allclose(run.drift_covariance()[0], prior_share if kept else np.zeros((3, 3)),
+                                   rtol=1e-10, atol=0.0, err_msg=f"{shift_rate} {mode}")
+        assert run.drift_prior_state()["position"] == ("stated" if kept else ("refuted" if mode == "refuted"
+                                                                              else "none"))

@@ -911,17 +911,19 @@ class _Run:
         t = self.w.now() if t is None else float(t)
         return max(t - sum(w * self.ref_times[k] for k, w in self.chain.items()), 0.0)
 
-    #: Keep the stated stability as a prior once the gauge checks measure the drift (a Bayesian
-    #: posterior). Off: the checks take over (docs/run.md) — a stand that drifts faster than stated
-    #: would otherwise have its measured drift shrunk towards the statement, a bias nothing covers.
-    PRIOR_AFTER_CHECKS = False
+    #: The stated stability once the gauge checks measure the drift: ``"refuted"`` (default) a prior
+    #: until the checks' own estimate contradicts it at 95 % (``v̂_fᵀ (S_f + P₀)⁻¹ v̂_f > χ²₃(0.95)``,
+    #: the flat-prior estimate against the prior's predictive spread), then the checks alone;
+    #: ``"keep"`` always a prior (Bayesian: a stand drifting faster than stated keeps its measured
+    #: drift shrunk towards the statement, a bias nothing covers); ``"drop"`` the checks alone from
+    #: the first one (a weakly measured drift, the angle's, then adds its noise; docs/run.md).
+    PRIOR_AFTER_CHECKS = "refuted"
+    PRIOR_REFUTED_D2 = 7.814727903251178  # χ²₃ at 0.95
 
     def _prior(self):
-        """The drift prior's covariance per block (rotation (3, 3) rad²/s², shift (3, 3) m²/s²), None
-        where none is stated: ``v ~ N(0, rate²/3 I)``, ``rate`` the stand's stated stability; used
-        until the first drift observation (:attr:`PRIOR_AFTER_CHECKS`)."""
-        if self.drift_obs and not self.PRIOR_AFTER_CHECKS:
-            return [None, None]
+        """The stated drift prior's covariance per block (rotation (3, 3) rad²/s², shift (3, 3)
+        m²/s²), None where none is stated: ``v ~ N(0, rate²/3 I)``, ``rate`` the stand's stated
+        stability (whether it is still in force: :meth:`_drift_normal`)."""
         out = []
         for rate in (np.radians(self.cfg.rig_drift_deg_per_h) / 3600.0, self.cfg.rig_drift_um_per_h * 1e-6 / 3600.0):
             out.append(rate ** 2 / 3.0 * np.eye(3) if rate > 0 else None)
@@ -938,8 +940,9 @@ class _Run:
         obs = self.drift_obs
         cross = getattr(self, "drift_cross", None) or {}
         m = len(obs)
+        mode = {True: "keep", False: "drop"}.get(self.PRIOR_AFTER_CHECKS, self.PRIOR_AFTER_CHECKS)
         for sl, P0 in zip((slice(0, 3), slice(3, 6)), self._prior()):
-            H = np.linalg.inv(P0) if P0 is not None else np.zeros((3, 3))
+            H = np.zeros((3, 3))
             b = np.zeros(3)
             gains = []
             if m:
@@ -953,12 +956,31 @@ class _Run:
                             Ss[3 * j:3 * j + 3, 3 * i:3 * i + 3] = X[sl, sl].T
                 T = np.vstack([o[0] * np.eye(3) for o in obs])  # (3 m, 3)
                 K = np.linalg.solve(Ss, T).T  # Tᵀ Σ_s⁻¹ (3, 3 m)
-                H = H + K @ T
+                H = K @ T
                 y = np.concatenate([o[1][sl] for o in obs])
-                b = b + K @ y
+                b = K @ y
                 gains = [(K[:, 3 * j:3 * j + 3], o[3] if len(o) > 3 else None) for j, o in enumerate(obs)]
+                if P0 is not None and mode == "drop":
+                    P0 = None
+                elif P0 is not None and mode == "refuted":
+                    Sf = np.linalg.inv(H)
+                    vf = Sf @ b
+                    if float(vf @ np.linalg.solve(Sf + P0, vf)) > self.PRIOR_REFUTED_D2:
+                        P0 = None
+            if P0 is not None:
+                H = H + np.linalg.inv(P0)
             S = np.linalg.inv(H) if np.any(H) else None
             out.append((S, b, gains, P0))
+        return out
+
+    def drift_prior_state(self) -> dict:
+        """Per kind (``"position"``, ``"angle"``): ``"stated"`` (the stated stability is in force as a
+        prior), ``"refuted"`` (the checks contradict it: their estimate alone) or ``"none"`` (none
+        stated, or dropped after the checks)."""
+        out = {}
+        refuted = self.PRIOR_AFTER_CHECKS == "refuted"
+        for kind, stated, (_, _, _, P0) in zip(("angle", "position"), self._prior(), self._drift_normal()):
+            out[kind] = "stated" if P0 is not None else ("refuted" if stated is not None and refuted else "none")
         return out
 
     def _combination_noise(self, coef):
@@ -1000,7 +1022,7 @@ class _Run:
         one orientation share a reference: :meth:`_add_drift_obs`; the budget's matrix weights carry
         the estimate's error exactly whatever the weighting, :meth:`drift_gains`), with
         ``RunConfig.rig_drift_um_per_h`` / ``_deg_per_h`` as the prior ``v ~ N(0, rate²/3 I)`` until
-        the checks measure the drift (:attr:`PRIOR_AFTER_CHECKS`). Without either: zero."""
+        the checks refute it (:attr:`PRIOR_AFTER_CHECKS`). Without either: zero."""
         rot, pos = [(np.zeros(3), np.zeros((3, 3))) if S is None else (S @ b, S)
                     for S, b, _, _ in self._drift_normal()]
         return pos, rot
@@ -1099,6 +1121,7 @@ class _Run:
             "rig_drift_predicted_um": (-self.drift_correction()[0] * 1e6).tolist(),
             "rig_drift_correction_um": (self.drift_correction()[0] * 1e6).tolist(),
             "rig_drift_correction_deg": np.degrees(self.drift_correction()[1]).tolist(),
+            "rig_drift_prior": self.drift_prior_state(),
             "marker_ids": ids,
             "servo_steps": int(res.steps), "servo_restarts": int(res.restarts),
             "initial_error_um": (rec0.error_pos * 1e6) if rec0 is not None else None,
