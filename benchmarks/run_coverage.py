@@ -379,10 +379,17 @@ def main(argv=None) -> int:
                 for p in pts:
                     c, P, A = p["alternatives"][name]
                     d = p["deviation"] - c
-                    ins.append((np.linalg.norm(d[3:]) <= u95_radius(P), np.linalg.norm(d[:3]) <= u95_radius(A)))
+                    try:
+                        ins.append((np.linalg.norm(d[3:]) <= u95_radius(P), np.linalg.norm(d[:3]) <= u95_radius(A)))
+                    except Exception as exc:  # noqa: BLE001 - report, do not lose the other numbers
+                        ev = [np.linalg.eigvalsh(0.5 * (X + X.T)) for X in (P, A)]
+                        print(f"  {name}: seed {p['seed']} point {p['index']}: {exc}; eigenvalues position "
+                              f"{ev[0]}, angle {ev[1]}; parts " + ", ".join(
+                                  f"{k} {np.linalg.eigvalsh(0.5 * (v + v.T))[0]:.3g}" for k, v in p["parts"].items()))
+                        ins.append((np.nan, np.nan))
                 ins = np.array(ins, float)
                 label = "pooled" if seed is None else f"seed {seed}"
-                print(f"  {label:<10} {len(pts):5d} {100 * ins[:, 0].mean():7.1f}% {100 * ins[:, 1].mean():7.1f}%")
+                print(f"  {label:<10} {len(pts):5d} {100 * np.nanmean(ins[:, 0]):7.1f}% {100 * np.nanmean(ins[:, 1]):7.1f}%")
     print("in: true error vector (hold mean) within U95 of the measured one (goal 93-97 %); z rms: (true - measured) "
           "/ σ per tracker axis")
     return 0
