@@ -167,8 +167,9 @@ def test_the_per_point_budget_holds_the_true_error(watched_run):
         est = np.asarray(u["position_estimate_um"])
         assert p["true_position_in_U95"] == bool(np.linalg.norm(ev - est) <= p["position_U95_um"])
         inside += p["true_position_in_U95"]
-        # the estimate is the measured error the table reports
-        assert np.linalg.norm(est) == pytest.approx(p["position_error_um"], rel=1e-6)
+        # the estimate is the measured error the table reports, corrected by the predicted rig drift
+        c = np.asarray(p["rig_drift_correction_um"])
+        assert np.linalg.norm(est - c) == pytest.approx(p["position_error_um"], rel=1e-6)
     assert inside >= len(done) - 1
 
 
