@@ -90,7 +90,8 @@ def _flat(p: dict) -> dict:
             out[key] = r.get(key)
     out["T_rig_sample_mm"] = r.get("T_rig_sample_mm")
     out["uncertainty"] = u or None
-    for key in ("true_error_vector_um", "true_angle_vector_deg", "rig_drift_predicted_um"):
+    for key in ("true_error_vector_um", "true_angle_vector_deg", "rig_drift_predicted_um", "rig_drift_correction_um",
+                "rig_drift_correction_deg", "rig_drift_prior"):
         if key in r:
             out[key] = r[key]
     return out
