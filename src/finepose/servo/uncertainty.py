@@ -265,7 +265,10 @@ def target_budget(
         ``T_meas`` (4, 4), ``p_target_sample`` (3,) (the sample point at the gauge centre then),
         ``random_cov`` (6, 6), and optionally ``systematic_jacobian``, ``reference_jacobian`` and
         ``alignment_sigma_m`` (that reference's independent alignment). The turn of the target is
-        inside ``X``'s argument, so no ``R_turn`` applies. Replaces every ``gauge_*`` argument.
+        inside ``X``'s argument, so no ``R_turn`` applies. Replaces every ``gauge_*`` argument. A
+        weight may also be a (6, 6) matrix ``W_k`` on the reference's error as (rotation vector,
+        shift of its point), e.g. ``w_k I + Δt G_k`` when a drift rate estimated from the same
+        references is corrected in the estimate (``finepose.run.runner._Run.references``).
 
     Returns
     -------
