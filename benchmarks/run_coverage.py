@@ -12,14 +12,17 @@ examples::
 Within one run every point shares one calibration draw, so one run's coverage moves by several
 points from seed to seed; quote the pooled number over many seeds.
 
-``--rig-drift-um-per-h`` / ``--rig-drift-deg-per-h`` give the runs a drift prior (``RunConfig``);
-``--keep DIR`` keeps their journals.
+``--rig-drift-um-per-h`` / ``--rig-drift-deg-per-h`` give the runs another drift prior than
+``RunConfig``'s default (the stand's stated stability); ``--twin-drift-scale F`` makes the twin's stand
+drift F times ``RUN_TWIN_DRIFT`` (a stand less stable than stated); ``--keep DIR`` keeps their journals.
 
 ``--decompose`` splits every done point's deviation of the true error from the measured one with the
 twin's truth. The run's tracker-to-instrument transform in force is a signed sum of reference
-measurements (the gauge-volume calibration's, the gauge re-checks': ``_Run.chain``), so
+measurements (the gauge-volume calibration's, the gauge re-checks': ``_Run.chain``), and the estimate
+is corrected by the drift predicted from the checks, itself a weighted sum of the same references
+(``_Run.drift_gains``), so
 
-    ε - ê = Σ_k w_k (e_k + a_k) - ē_t
+    ε - ê_corr = Σ_k W_k (e_k + a_k) - ē_t,   W_k = w_k I + Δt G_k
 
 with ``e_k`` the tracker's error (rotation vector, shift of the gauge centre) at reference ``k``, ``a_k``
 its alignment error and ``ē_t`` the tracker's error at the point (mean over the hold samples). Each
@@ -27,12 +30,14 @@ tracker error is split by re-running the tracker on the same detections with the
 markers, perspective-corrected ("random": image noise), with the run tracker's treatment of the
 perspective bias ("perspective": what it leaves of it; the run's twin corrects it, so ~0), with the
 true rig and the scanned markers ("reference_scan"), as the run did ("calibration"), and the stand's
-drift since the start ("rig_drift", ``Scene.rig_drift``). Each source is compared with its share of the
-budget: RMS, predicted RMS, mean d² (3 if right), share inside its own U95 ball; "closure" is what the
-linear split leaves of ε - ê (the arm moving during the hold, second-order terms). It also prints
-the coverage of the same points with the drift term recomputed offline: without a prior, with the
-prior of ``--alt-prior UM_PER_H DEG_PER_H``, and with the predicted drift corrected in the estimate
-(``ê - v̂ Δt``, covariance with ``Δt² Σ_v̂``), the variant the run does not use (docs/uncertainty.md).
+drift since the start ("rig_drift", ``Scene.rig_drift``: through the weights, what the correction
+leaves of it). Each source is compared with its share of the budget: RMS, predicted RMS, mean d² (3 if
+right), share inside its own U95 ball; "closure" is what the linear split leaves of ε - ê_corr (the arm
+moving during the hold, second-order terms). It also prints the coverage of the same points with the
+drift term recomputed offline: without a prior, with the stated stability kept as a prior after the
+checks (Bayesian) and dropped at the first check (``_Run.PRIOR_AFTER_CHECKS``), with the prior of ``--alt-prior UM_PER_H DEG_PER_H``,
+and main's way before this (the estimate uncorrected, the chain's scalar weights, the drift's mean
+square ``Δt² (v̂ v̂ᵀ + Σ_v̂)``).
 """
 
 from __future__ import annotations
@@ -202,49 +207,47 @@ class _Split:
             return
         e_t = [self.by_id.get(id(m)) for m in samples]
         g = self.by_id.get(id(self.scene.gauge_measurement))
-        refs = {k: (g if k == "g" else self.refs.get(k)) for k in run.chain}
+        # the corrected estimate's error is Σ_k W_k u_k - u_t with the budget's weights (the chain's
+        # w_k I plus the drift correction's Δt G_k over every reference the drift estimate used)
+        age = run.reference_age()
+        gains = run.drift_gains()
+        W = {k: w * np.eye(6) for k, w in run.chain.items()}
+        for k, G in gains.items():
+            W[k] = W.get(k, np.zeros((6, 6))) + age * G
+        refs = {k: (g if k == "g" else self.refs.get(k)) for k in W}
         if any(v is None for v in e_t) or any(v is None for v in refs.values()):
             return
         src = ("random", "perspective", "reference_scan", "calibration", "rig_drift", "alignment")
         split = {}
         for k in src:
-            x = sum(w * refs[r].get(k, np.zeros(6)) for r, w in run.chain.items())
+            x = sum(Wk @ refs[r].get(k, np.zeros(6)) for r, Wk in W.items())
             split[k] = x - np.mean([e.get(k, np.zeros(6)) for e in e_t], axis=0)
         b = run.budget(samples, T_des, p_target)
-        # the budget before this work (main): the calibration's measurement alone (turned by R_turn),
-        # and the drift at the fastest rate measured, over the time since the last re-reference
-        bo = run.w.budget(samples, T_des, p_target)
-        t_cal = run.ref_times["g"]
-        rate_p = max([np.linalg.norm(sh[3:]) / dt for dt, sh, _ in run.drift_obs] + [0.0])
-        rate_a = max([np.linalg.norm(sh[:3]) / dt for dt, sh, _ in run.drift_obs] + [0.0])
-        age_old = max(run.w.now() - (self.last_reref if self.last_reref is not None else t_cal), 0.0)
-        parts_old = {**bo.parts, "position/rig_drift": (rate_p * age_old) ** 2 / 3 * np.eye(3),
-                     "angle/rig_drift": (rate_a * age_old) ** 2 / 3 * np.eye(3)}
         ev = np.mean([t[0] for t in truth], axis=0)
         av = np.mean([t[1] for t in truth], axis=0)
-        dev = np.concatenate([av - b.angle_estimate, ev - b.position_estimate])  # against the measured error
-        alt = {}  # the same point with another drift term: (centre shift, position cov, angle cov)
-        for name, cfg in self.alternatives.items():  # another prior
-            cfg0, run.cfg = run.cfg, cfg
+        dev = np.concatenate([av - b.angle_estimate, ev - b.position_estimate])  # against the corrected estimate
+        c = np.concatenate(run.drift_correction()[::-1])
+        alt = {}  # the same point with another drift term: (estimate shift, position cov, angle cov)
+        for name, (cfg, keep) in self.alternatives.items():  # another prior: the whole budget again
+            cfg0, run.cfg, run.PRIOR_AFTER_CHECKS = run.cfg, cfg, keep
             try:
-                Sp2, Sa2 = run.drift_covariance()
+                b2 = run.budget(samples, T_des, p_target)
+                c2 = np.concatenate(run.drift_correction()[::-1])
             finally:
                 run.cfg = cfg0
-            alt[name] = (np.zeros(6), b.position_covariance - b.parts["position/rig_drift"] + Sp2,
-                         b.angle_covariance - b.parts["angle/rig_drift"] + Sa2)
-        # the predicted drift corrected in the estimate instead (ê - v̂ Δt, covariance with Δt² Σ_v̂ only)
+                del run.PRIOR_AFTER_CHECKS
+            alt[name] = (c2 - c, b2.position_covariance, b2.angle_covariance)
+        # main's way: the estimate uncorrected, the chain with scalar weights and the drift's mean
+        # square Δt² (v̂ v̂ᵀ + Σ_v̂) (a flat-prior posterior of the bias)
         (vp, Svp), (va, Sva) = run.drift_rate()
-        age = run.reference_age()
-        alt["corrected, ê - v̂ Δt"] = (
-            np.concatenate(run.drift_correction()[::-1]),
-            b.position_covariance - b.parts["position/rig_drift"] + age ** 2 * Svp,
-            b.angle_covariance - b.parts["angle/rig_drift"] + age ** 2 * Sva)
+        refs0 = run.references()
+        b0 = run.w.budget(samples, T_des, p_target, **({} if refs0 is None else {"references": refs0}))
+        alt["uncorrected, mean square (main)"] = (
+            -c, b0.position_covariance + age ** 2 * (np.outer(vp, vp) + Svp),
+            b0.angle_covariance + age ** 2 * (np.outer(va, va) + Sva))
         self.points.append({"seed": self.scene.seed, "alternatives": alt, "index": out["index"], "split": split,
-                            "split_old": split, "deviation": dev, "deviation_old": dev,
-                            "parts": b.parts, "chain": dict(run.chain), "age_s": age,
-                            "P": b.position_covariance, "A": b.angle_covariance, "parts_old": parts_old,
-                            "P_old": sum(v for k, v in parts_old.items() if k.startswith("position/")),
-                            "A_old": sum(v for k, v in parts_old.items() if k.startswith("angle/"))})
+                            "deviation": dev, "parts": b.parts, "chain": dict(run.chain), "age_s": age,
+                            "P": b.position_covariance, "A": b.angle_covariance})
 
 
 _BUDGET_OF = {"random": ("tracker_random", "gauge_measurement_random"), "perspective": (),
@@ -252,25 +255,23 @@ _BUDGET_OF = {"random": ("tracker_random", "gauge_measurement_random"), "perspec
               "rig_drift": ("rig_drift",), "alignment": ("gauge_alignment",)}
 
 
-def decomposition(points, old: bool = False) -> str:
-    """The per-source table of --decompose (position in µm, angle in µrad); ``old``: against the
-    budget before the reference chain (the calibration's measurement alone, the fastest drift rate)."""
+def decomposition(points) -> str:
+    """The per-source table of --decompose (position in µm, angle in µrad)."""
     from finepose.servo.uncertainty import u95_radius
 
-    sfx = "_old" if old else ""
     lines = [f"{'kind':<9}{'source':<16}{'rms':>8}{'pred rms':>9}{'mean d2':>9}{'in own U95':>11}"]
     for kind, sl in (("position", slice(3, 6)), ("angle", slice(0, 3))):
         rows = list(_BUDGET_OF.items()) + [("closure", None), ("total", None)]
         for key, parts in rows:
             if key == "closure":
-                e = np.array([p["deviation" + sfx][sl] - sum(v[sl] for v in p["split" + sfx].values()) for p in points])
+                e = np.array([p["deviation"][sl] - sum(v[sl] for v in p["split"].values()) for p in points])
                 C = None
             elif key == "total":
-                e = np.array([p["deviation" + sfx][sl] for p in points])
-                C = np.array([p[("P" if kind == "position" else "A") + sfx] for p in points])
+                e = np.array([p["deviation"][sl] for p in points])
+                C = np.array([p[("P" if kind == "position" else "A")] for p in points])
             else:
-                e = np.array([p["split" + sfx][key][sl] for p in points])
-                C = np.array([sum((p["parts" + sfx].get(f"{kind}/{q}", np.zeros((3, 3))) for q in parts),
+                e = np.array([p["split"][key][sl] for p in points])
+                C = np.array([sum((p["parts"].get(f"{kind}/{q}", np.zeros((3, 3))) for q in parts),
                                   np.zeros((3, 3))) for p in points])
             rms = float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))) * 1e6
             if C is None:
@@ -304,20 +305,30 @@ def main(argv=None) -> int:
     ap.add_argument("--journals", nargs="*", default=None, help="only read these journals")
     ap.add_argument("--decompose", action="store_true", help="split every point's true error by source (twin)")
     ap.add_argument("--keep", default=None, help="keep the runs' journals in this folder")
-    ap.add_argument("--rig-drift-um-per-h", type=float, default=0.0, help="the runs' drift prior (RunConfig)")
-    ap.add_argument("--rig-drift-deg-per-h", type=float, default=0.0)
+    ap.add_argument("--rig-drift-um-per-h", type=float, default=None,
+                    help="the runs' drift prior (RunConfig; default its default)")
+    ap.add_argument("--rig-drift-deg-per-h", type=float, default=None)
+    ap.add_argument("--twin-drift-scale", type=float, default=1.0, help="the twin's stand drift (RUN_TWIN_DRIFT, "
+                    "where the scene sets none) times this: a stand drifting faster than its stated stability")
     ap.add_argument("--alt-prior", type=float, nargs=2, default=None, metavar=("UM_PER_H", "DEG_PER_H"),
                     help="with --decompose: also the coverage with this drift prior instead (offline, same runs)")
     a = ap.parse_args(argv)
     split = _Split() if a.decompose and not a.journals else None
+    if a.twin_drift_scale != 1.0:
+        from finepose.run import twin
+
+        twin.RUN_TWIN_DRIFT = {k: [a.twin_drift_scale * x for x in v] for k, v in twin.RUN_TWIN_DRIFT.items()}
     from finepose.run import RunConfig
 
-    config = RunConfig(rig_drift_um_per_h=a.rig_drift_um_per_h, rig_drift_deg_per_h=a.rig_drift_deg_per_h)
+    config = RunConfig(**{k: v for k, v in (("rig_drift_um_per_h", a.rig_drift_um_per_h),
+                                            ("rig_drift_deg_per_h", a.rig_drift_deg_per_h)) if v is not None})
     if split is not None:
-        split.alternatives["no prior"] = RunConfig()
+        split.alternatives["no prior"] = (RunConfig(rig_drift_um_per_h=0.0, rig_drift_deg_per_h=0.0), "drop")
+        split.alternatives["the prior kept after the checks (Bayesian)"] = (config, "keep")
+        split.alternatives["the prior dropped at the first check"] = (config, "drop")
         if a.alt_prior:
-            split.alternatives[f"prior {a.alt_prior[0]:g} um/h, {a.alt_prior[1]:g} deg/h"] = RunConfig(
-                rig_drift_um_per_h=a.alt_prior[0], rig_drift_deg_per_h=a.alt_prior[1])
+            split.alternatives[f"prior {a.alt_prior[0]:g} um/h, {a.alt_prior[1]:g} deg/h"] = (RunConfig(
+                rig_drift_um_per_h=a.alt_prior[0], rig_drift_deg_per_h=a.alt_prior[1]), "refuted")
     print(HEADER)
     pooled = []
     if a.journals:
@@ -354,9 +365,6 @@ def main(argv=None) -> int:
         print(f"\nsplit of the true error's deviation from the measured one, {len(split.points)} points "
               "(position um, angle urad):")
         print(decomposition(split.points))
-        print("\nthe same against the budget before the reference chain (calibration measurement alone, fastest "
-              "drift rate):")
-        print(decomposition(split.points, old=True))
         for name, sel in (("transform as calibrated", lambda p: p["chain"] == {"g": 1.0}),
                           ("re-referenced", lambda p: p["chain"] != {"g": 1.0})):
             pts = [p for p in split.points if sel(p)]
@@ -373,11 +381,18 @@ def main(argv=None) -> int:
                 ins = []
                 for p in pts:
                     c, P, A = p["alternatives"][name]
-                    d = p["deviation_old"] - c
-                    ins.append((np.linalg.norm(d[3:]) <= u95_radius(P), np.linalg.norm(d[:3]) <= u95_radius(A)))
+                    d = p["deviation"] - c
+                    try:
+                        ins.append((np.linalg.norm(d[3:]) <= u95_radius(P), np.linalg.norm(d[:3]) <= u95_radius(A)))
+                    except Exception as exc:  # noqa: BLE001 - report, do not lose the other numbers
+                        ev = [np.linalg.eigvalsh(0.5 * (X + X.T)) for X in (P, A)]
+                        print(f"  {name}: seed {p['seed']} point {p['index']}: {exc}; eigenvalues position "
+                              f"{ev[0]}, angle {ev[1]}; parts " + ", ".join(
+                                  f"{k} {np.linalg.eigvalsh(0.5 * (v + v.T))[0]:.3g}" for k, v in p["parts"].items()))
+                        ins.append((np.nan, np.nan))
                 ins = np.array(ins, float)
                 label = "pooled" if seed is None else f"seed {seed}"
-                print(f"  {label:<10} {len(pts):5d} {100 * ins[:, 0].mean():7.1f}% {100 * ins[:, 1].mean():7.1f}%")
+                print(f"  {label:<10} {len(pts):5d} {100 * np.nanmean(ins[:, 0]):7.1f}% {100 * np.nanmean(ins[:, 1]):7.1f}%")
     print("in: true error vector (hold mean) within U95 of the measured one (goal 93-97 %); z rms: (true - measured) "
           "/ σ per tracker axis")
     return 0
