@@ -117,7 +117,7 @@ def _bare_run(cfg=None):
     run.cfg, run.w = cfg or RunConfig(rig_drift_um_per_h=0.0, rig_drift_deg_per_h=0.0), _World()
     run.ref_records, run.ref_times, run.chain = {"g": None}, {"g": 0.0}, {"g": 1.0}
     run.baselines = [{"R": np.eye(3), "T_ref": np.eye(4), "T_at": np.eye(4), "t": 0.0, "key": "g", "chain": {"g": 1.0}}]
-    run.drift_obs = []
+    run.drift_obs, run.drift_cross = [], {}
     return run
 
 
@@ -294,7 +294,7 @@ def _pose_error(rec, theta, g):
     return u
 
 
-def _run_drift_scenario(cfg, v, theta, g, scenario, prior_after_checks=False):
+def _run_drift_scenario(cfg, v, theta, g, scenario, prior_after_checks="drop"):
     """The scenario through :meth:`_Run._use_reference` with drawn errors; returns the run and the
     corrected estimate's error ``ε - ê_corr`` (6,) at the point, from the transform the run composed
     against the true one (independent of the budget's chain formula)."""
@@ -346,7 +346,7 @@ def test_drift_corrected_estimate_against_monte_carlo_of_the_references_errors(p
     devs = []
     for trial in range(1000):
         v = g.multivariate_normal(np.zeros(6), P0) if prior else np.r_[0.0, 0.0, 3e-9, 1.1e-9, -0.8e-9, 0.6e-9]
-        run, dev = _run_drift_scenario(cfg, v, g.multivariate_normal(np.zeros(4), S), g, scenario, prior)
+        run, dev = _run_drift_scenario(cfg, v, g.multivariate_normal(np.zeros(4), S), g, scenario, "keep" if prior else "drop")
         devs.append(dev)
     devs = np.array(devs)
     assert run.reference_age() == pytest.approx(900.0)

@@ -938,9 +938,9 @@ class _Run:
         ``Σ_i Δt_i (Σ_s⁻¹)_ij`` (so ``v̂ = S Σ_j gain_j s_j``) with its coefficients over the references."""
         out = []
         obs = self.drift_obs
-        cross = getattr(self, "drift_cross", None) or {}
+        cross = self.drift_cross
         m = len(obs)
-        mode = {True: "keep", False: "drop"}.get(self.PRIOR_AFTER_CHECKS, self.PRIOR_AFTER_CHECKS)
+        mode = self.PRIOR_AFTER_CHECKS
         for sl, P0 in zip((slice(0, 3), slice(3, 6)), self._prior()):
             H = np.zeros((3, 3))
             b = np.zeros(3)
@@ -998,8 +998,6 @@ class _Run:
         (:attr:`drift_cross`, by polarisation: ``(Q(c_i + c_j) - N_i - N_j) / 2``, ``Q`` the noise of
         a combination of the references): consecutive checks at one orientation share a reference, and
         every check shares the rig calibration's and the scan's errors, as far as they do not cancel."""
-        if not hasattr(self, "drift_cross"):
-            self.drift_cross = {}
         j = len(self.drift_obs)
         for i, o in enumerate(self.drift_obs):
             if len(o) < 4:
@@ -1069,8 +1067,8 @@ class _Run:
                 out.append(np.zeros((3, 3)))
             elif exact and P0 is not None:
                 out.append(dt * dt * S @ np.linalg.solve(P0, S))
-            elif exact and self.drift_gains():
-                out.append(np.zeros((3, 3)))
+            elif exact and all(len(o) >= 4 for o in self.drift_obs):
+                out.append(np.zeros((3, 3)))  # the checks' share is in the references' weights (drift_gains)
             else:
                 out.append(dt * dt * S)
         return out[1], out[0]
@@ -1102,6 +1100,7 @@ class _Run:
         e_pos, e_ang = _pose_stats(T_ach, np.zeros((6, 6)), T_des, p_target)[:2]
         b = self.budget(samples, T_des, p_target)
         u = b.to_dict()
+        corr_pos, corr_ang = self.drift_correction()
         s_pos = float(np.sqrt(max(np.linalg.eigvalsh(b.position_covariance)[-1], 0.0)))
         s_ang = float(np.sqrt(max(np.linalg.eigvalsh(b.angle_covariance)[-1], 0.0)))
         T_plan = invert(self.T_inst_plan) @ invert(self.w.T_trk_inst) @ T_ach
@@ -1118,9 +1117,9 @@ class _Run:
             "position_bound95_um": u["position_bound95_um"], "angle_bound95_deg": u["angle_bound95_deg"],
             # the stand's drift predicted since the transform in force was made (tracker axes), and the
             # correction it makes to the measured error in the budget's estimate (not applied to the robot)
-            "rig_drift_predicted_um": (-self.drift_correction()[0] * 1e6).tolist(),
-            "rig_drift_correction_um": (self.drift_correction()[0] * 1e6).tolist(),
-            "rig_drift_correction_deg": np.degrees(self.drift_correction()[1]).tolist(),
+            "rig_drift_predicted_um": (-corr_pos * 1e6).tolist(),
+            "rig_drift_correction_um": (corr_pos * 1e6).tolist(),
+            "rig_drift_correction_deg": np.degrees(corr_ang).tolist(),
             "rig_drift_prior": self.drift_prior_state(),
             "marker_ids": ids,
             "servo_steps": int(res.steps), "servo_restarts": int(res.restarts),
