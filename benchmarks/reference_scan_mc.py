@@ -64,32 +64,39 @@ def draw(scene_path, seed: int, poses, max_points: int) -> dict:
     c = Q.T @ dP
     out = {"marker_d2": float(np.mean(per)), "set_d2_per_dof": float(dP @ np.linalg.solve(S, dP)) / (3 * N),
            "rigid_d2": float(c @ np.linalg.solve(Q.T @ S @ Q, c)), "sigma0": sc.rig_refinement.sigma0,
-           "pos": [], "ang": []}
+           "pos": [], "ang": [], "sys_pos": [], "sys_ang": []}
     exact = DetectionNoise(noise=False, spurious_per_image=0.0, perspective_bias=False)
     kw = dict(normals=sc.normals_sample, tolerance=sc.tolerance, reference_sigma_m=sc.tracker.reference_sigma_m)
     t_ref, t_true = Tracker(sc.rig_true, sc.P_sample_ref, **kw), Tracker(sc.rig_true, sc.P_sample_true, **kw)
+    # the run's tracker (refined rig, refined markers) on the same exact detections: the whole
+    # systematic error (calibration and scan, estimated together), against the budget's two shares
+    # and their cross-covariance
+    t_run = Tracker(sc.rig_est, sc.P_sample_ref, calibration_covariance=sc.rig_covariance, **kw)
     g = np.asarray(sc.gauge_volume_rig, float)
 
     def both(T):
         d = simulate_detections(sc.rig_true, apply(T, sc.P_sample_true), sc.normals_sample @ T[:3, :3].T,
                                 sc.diameters, rng=0, noise=exact).detections
         m = t_ref.measure(d)
-        return m, t_true.measure(d).T_rig_sample
+        return m, t_true.measure(d).T_rig_sample, t_run.measure(d)
 
     def d6(Ta, Tb, p):
         return np.concatenate([rotvec_from_matrix(Ta[:3, :3] @ Tb[:3, :3].T), apply(Ta, p) - apply(Tb, p)])
 
     Tg = sc.desired_pose(np.zeros(3))
-    mg, Tg_true = both(Tg)
+    mg, Tg_true, rg = both(Tg)
     pg = apply(invert(Tg), g)
     eg = d6(mg.T_rig_sample, Tg_true, pg)
     ref = {"T_meas": mg.T_rig_sample, "p_target_sample": pg, "random_cov": np.zeros((6, 6)),
            "reference_jacobian": mg.reference_jacobian}
+    eg_sys = d6(rg.T_rig_sample, Tg_true, pg)
+    ref_sys = {"T_meas": rg.T_rig_sample, "p_target_sample": pg, "random_cov": np.zeros((6, 6)),
+               "systematic_jacobian": rg.calibration_jacobian, "reference_jacobian": rg.reference_jacobian}
     rng = np.random.default_rng(seed)
     pick = poses if len(poses) <= max_points else [poses[i] for i in np.sort(rng.choice(len(poses), max_points, False))]
     for T in pick:
         try:
-            m, T_true = both(T)
+            m, T_true, mr = both(T)
         except Exception:  # noqa: BLE001 - a pose the tracker cannot measure is left out
             continue
         p = apply(invert(T), g)
@@ -98,6 +105,13 @@ def draw(scene_path, seed: int, poses, max_points: int) -> dict:
                           reference_sigma_m=sc.tracker.reference_sigma_m, references=[(1.0, ref)],
                           reference_covariance=S)
         for key, x, C in (("ang", e[:3], b.parts["angle/reference_scan"]), ("pos", e[3:], b.parts["position/reference_scan"])):
+            out[key].append((x, C, np.linalg.norm(x) <= u95_radius(C)))
+        e = eg_sys - d6(mr.T_rig_sample, T_true, p)
+        b = target_budget(mr.T_rig_sample, T, p, random_cov=np.zeros((6, 6)), systematic_jacobian=mr.calibration_jacobian,
+                          calibration_covariance=sc.rig_covariance.covariance, reference_jacobian=mr.reference_jacobian,
+                          reference_sigma_m=sc.tracker.reference_sigma_m, references=[(1.0, ref_sys)],
+                          reference_covariance=S, calibration_reference_covariance=sc.calibration_reference_covariance)
+        for key, x, C in (("sys_ang", e[:3], b.angle_covariance), ("sys_pos", e[3:], b.position_covariance)):
             out[key].append((x, C, np.linalg.norm(x) <= u95_radius(C)))
     return out
 
@@ -149,8 +163,10 @@ def main(argv=None) -> int:
         r = draw(scene, s, poses, a.points)
         rows.append(r)
         ps, an = stats(r["pos"]), stats(r["ang"])
+        sp, sa = stats(r["sys_pos"]), stats(r["sys_ang"])
         print(f"{s:5d} {r['sigma0']:7.3f} {r['marker_d2']:10.2f} {r['set_d2_per_dof']:11.3f} {r['rigid_d2']:9.2f} "
-              f"{ps[0]:8.2f} {ps[1]:6.2f} {ps[2]:5.2f} {an[0]:8.2f} {an[1]:6.2f} {an[2]:5.2f}", flush=True)
+              f"{ps[0]:8.2f} {ps[1]:6.2f} {ps[2]:5.2f} {an[0]:8.2f} {an[1]:6.2f} {an[2]:5.2f}   "
+              f"systematic {sp[0]:6.2f} {sp[1]:6.2f} {sp[2]:5.2f} {sa[0]:7.2f} {sa[1]:7.2f} {sa[2]:5.2f}", flush=True)
     ps = stats([x for r in rows for x in r["pos"]])
     an = stats([x for r in rows for x in r["ang"]])
     print(f"\n{a.draws} draws, {len(rows[0]['pos'])} points each, {time.perf_counter() - t0:.0f} s ({Path(a.plan).name})")
@@ -161,6 +177,12 @@ def main(argv=None) -> int:
           f"in own U95 {ps[3]:.1f} %")
     print(f"points' reference_scan share, angle:    rms {an[0]:.2f} urad, predicted {an[1]:.2f} urad, mean d2 {an[2]:.2f}, "
           f"in own U95 {an[3]:.1f} %")
+    sp = stats([x for r in rows for x in r["sys_pos"]])
+    sa = stats([x for r in rows for x in r["sys_ang"]])
+    print(f"points' whole systematic error (calibration + scan + their cross-covariance), position: rms {sp[0]:.2f} um, "
+          f"predicted {sp[1]:.2f} um, mean d2 {sp[2]:.2f}, in own U95 {sp[3]:.1f} %")
+    print(f"points' whole systematic error, angle: rms {sa[0]:.2f} urad, predicted {sa[1]:.2f} urad, mean d2 {sa[2]:.2f}, "
+          f"in own U95 {sa[3]:.1f} %")
     return 0
 
 

@@ -96,6 +96,7 @@ class _Split:
         split = self
         o_track, o_scene, o_init = Tracker.measure, Scene.measure, twin.TwinWorld.__init__
         o_ref, o_use, o_result = twin.TwinWorld.reference, runner._Run._use_reference, runner._Run.result
+        o_revise = runner._Run.revise_results
 
         def tracker_measure(tr, det, *a, **k):
             m = o_track(tr, det, *a, **k)
@@ -147,11 +148,21 @@ class _Split:
 
         def result(run, pp, attempt, res, samples, truth, T_des, p_target, *a, **k):
             out = o_result(run, pp, attempt, res, samples, truth, T_des, p_target, *a, **k)
-            split._point(run, samples, truth, T_des, p_target, out)
+            split._pending.append((samples, truth, T_des, p_target, out, dict(run.chain), run.reference_age()))
             return out
+
+        def revise_results(run):
+            n = o_revise(run)
+            # every point of the run with the budget of its revised result (all the checks)
+            for args in split._pending:
+                split._point(run, *args)
+            split._pending = []
+            return n
 
         Tracker.measure, Scene.measure, twin.TwinWorld.__init__ = tracker_measure, scene_measure, init
         twin.TwinWorld.reference, runner._Run._use_reference, runner._Run.result = reference, use_reference, result
+        runner._Run.revise_results = revise_results
+        self._pending = []
         self._last_id = None
         self.last_reref = None
         self.alternatives = {}  # name -> RunConfig: the drift term recomputed with it (offline)
@@ -202,16 +213,17 @@ class _Split:
             out["calibration"].append(d6(T_m, T_s, p))
         return {k: np.mean(v, axis=0) for k, v in out.items()}
 
-    def _point(self, run, samples, truth, T_des, p_target, out):
+    def _point(self, run, samples, truth, T_des, p_target, out, chain, age):
+        """A done point's split at the end of its run (``chain``, ``age``: its transform in force and
+        reference age; the drift estimate of every check, as the revised result)."""
         if not truth:
             return
         e_t = [self.by_id.get(id(m)) for m in samples]
         g = self.by_id.get(id(self.scene.gauge_measurement))
         # the corrected estimate's error is Σ_k W_k u_k - u_t with the budget's weights (the chain's
         # w_k I plus the drift correction's Δt G_k over every reference the drift estimate used)
-        age = run.reference_age()
         gains = run.drift_gains()
-        W = {k: w * np.eye(6) for k, w in run.chain.items()}
+        W = {k: w * np.eye(6) for k, w in chain.items()}
         for k, G in gains.items():
             W[k] = W.get(k, np.zeros((6, 6))) + age * G
         refs = {k: (g if k == "g" else self.refs.get(k)) for k in W}
@@ -222,17 +234,18 @@ class _Split:
         for k in src:
             x = sum(Wk @ refs[r].get(k, np.zeros(6)) for r, Wk in W.items())
             split[k] = x - np.mean([e.get(k, np.zeros(6)) for e in e_t], axis=0)
-        b = run.budget(samples, T_des, p_target)
+        rec = run.hold_record(samples)
+        b = run.budget_of(rec, T_des, p_target, dt=age, chain=chain)
         ev = np.mean([t[0] for t in truth], axis=0)
         av = np.mean([t[1] for t in truth], axis=0)
         dev = np.concatenate([av - b.angle_estimate, ev - b.position_estimate])  # against the corrected estimate
-        c = np.concatenate(run.drift_correction()[::-1])
+        c = np.concatenate(run.drift_correction(age)[::-1])
         alt = {}  # the same point with another drift term: (estimate shift, position cov, angle cov)
         for name, (cfg, keep) in self.alternatives.items():  # another prior: the whole budget again
             cfg0, run.cfg, run.PRIOR_AFTER_CHECKS = run.cfg, cfg, keep
             try:
-                b2 = run.budget(samples, T_des, p_target)
-                c2 = np.concatenate(run.drift_correction()[::-1])
+                b2 = run.budget_of(rec, T_des, p_target, dt=age, chain=chain)
+                c2 = np.concatenate(run.drift_correction(age)[::-1])
             finally:
                 run.cfg = cfg0
                 del run.PRIOR_AFTER_CHECKS
@@ -240,13 +253,13 @@ class _Split:
         # main's way: the estimate uncorrected, the chain with scalar weights and the drift's mean
         # square Δt² (v̂ v̂ᵀ + Σ_v̂) (a flat-prior posterior of the bias)
         (vp, Svp), (va, Sva) = run.drift_rate()
-        refs0 = run.references()
+        refs0 = run.references(dt=age, chain=chain)
         b0 = run.w.budget(samples, T_des, p_target, **({} if refs0 is None else {"references": refs0}))
         alt["uncorrected, mean square (main)"] = (
             -c, b0.position_covariance + age ** 2 * (np.outer(vp, vp) + Svp),
             b0.angle_covariance + age ** 2 * (np.outer(va, va) + Sva))
         self.points.append({"seed": self.scene.seed, "alternatives": alt, "index": out["index"], "split": split,
-                            "deviation": dev, "parts": b.parts, "chain": dict(run.chain), "age_s": age,
+                            "deviation": dev, "parts": b.parts, "chain": dict(chain), "age_s": age,
                             "P": b.position_covariance, "A": b.angle_covariance})
 
 
@@ -361,6 +374,11 @@ def main(argv=None) -> int:
                 pooled += pts
                 print(_line(f"seed {seed} ({time.perf_counter() - t0:.0f} s)", pts), flush=True)
     print(_line("pooled", pooled))
+    online = [p["at_measurement"] for p in pooled if p.get("at_measurement")]
+    if online:  # the results revised at the end of the run: what they were when the points were measured
+        print(f"{'at measurement (pooled)':<28} {len(online):6d} {100 * np.mean([p['true_position_in_U95'] for p in online]):8.1f}% "
+              f"{100 * np.mean([p['true_angle_in_U95'] for p in online]):8.1f}% "
+              f"{np.median([p['position_U95_um'] for p in online]):8.2f}  (the checks before each point only)")
     if split is not None and split.points:
         print(f"\nsplit of the true error's deviation from the measured one, {len(split.points)} points "
               "(position um, angle urad):")

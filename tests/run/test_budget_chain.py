@@ -294,14 +294,18 @@ def _pose_error(rec, theta, g):
     return u
 
 
-def _run_drift_scenario(cfg, v, theta, g, scenario, prior_after_checks="drop"):
+def _run_drift_scenario(cfg, v, theta, g, scenario, prior_after_checks="drop", t_pt=None):
     """The scenario through :meth:`_Run._use_reference` with drawn errors; returns the run and the
     corrected estimate's error ``ε - ê_corr`` (6,) at the point, from the transform the run composed
-    against the true one (independent of the budget's chain formula)."""
+    against the true one (independent of the budget's chain formula). ``t_pt``: the point measured
+    then instead (the transform in force then, the drift corrected with the estimate of every check,
+    also those after it, as :meth:`_Run.revise_results`); also returns its chain and reference age."""
     from finepose.geometry import invert, matrix_from_rotvec, transform_from
     from finepose.run.runner import _shift6
 
-    S, refs, point, t_pt = scenario
+    S, refs, point, t_end = scenario
+    t_pt = t_end if t_pt is None else float(t_pt)
+    at_point = None
 
     def X_true(t):  # the stand's drift: rotation v[:3] t, shift v[3:] t of the gauge centre
         return transform_from(matrix_from_rotvec(v[:3] * t), v[3:] * t)
@@ -311,6 +315,8 @@ def _run_drift_scenario(cfg, v, theta, g, scenario, prior_after_checks="drop"):
     run.w = _LinearWorld(S)
     run.ref_records = {"g": refs[0][3]}
     for key, t, R, rec in refs:
+        if at_point is None and t > t_pt:
+            at_point = (run.w.T_trk_inst.copy(), dict(run.chain), run.reference_age(t_pt))
         u = _pose_error(rec, theta, g)
         T_ref = transform_from(matrix_from_rotvec(u[:3]), u[3:]) @ X_true(t)
         run.w.t = t
@@ -319,10 +325,15 @@ def _run_drift_scenario(cfg, v, theta, g, scenario, prior_after_checks="drop"):
             run.baselines[0].update(T_ref=T_ref, T_at=T_ref)
         else:
             run._use_reference(R, T_ref, t, measurement=rec)
-    run.w.t = t_pt
+    run.w.t = t_end
     u_t = _pose_error(point, theta, g)
-    c = np.concatenate(run.drift_correction()[::-1])
-    dev = _shift6(run.w.T_trk_inst @ invert(X_true(t_pt)), np.zeros(3)) - u_t - c
+    if at_point is None:
+        at_point = (run.w.T_trk_inst, dict(run.chain), run.reference_age(t_pt))
+    T_in_force, chain, age = at_point
+    c = np.concatenate(run.drift_correction(age)[::-1])
+    dev = _shift6(T_in_force @ invert(X_true(t_pt)), np.zeros(3)) - u_t - c
+    if t_pt != t_end:
+        return run, dev, chain, age
     return run, dev
 
 
@@ -420,3 +431,34 @@ def test_the_stated_stability_alone_before_the_first_check():
                                    rtol=1e-10, atol=0.0, err_msg=f"{shift_rate} {mode}")
         assert run.drift_prior_state()["position"] == ("stated" if kept else ("refuted" if mode == "refuted"
                                                                               else "none"))
+
+
+@pytest.mark.parametrize("t_pt", [500.0, 1000.0])
+def test_revised_budget_of_a_point_measured_before_later_checks_against_monte_carlo(t_pt):
+    """:meth:`_Run.revise_results`: a point measured before some of the checks (at 500 s, before any;
+    at 1000 s, after the first re-reference, before the 30° baseline and its re-reference) is
+    re-evaluated at the end with the drift rate of every check, those after it included, over its own
+    reference age and transform in force. Over 1000 draws (drift rate 3.3 µm/h, the checks alone), the
+    run's own transform then and its correction with the final estimate match the revised budget
+    (:meth:`_Run.budget_of` with the point's chain and age): mean d² 3, position and angle, and the
+    deviation's mean is nil (the drift, 0.5-0.9 µm by then, corrected)."""
+    scenario = _drift_scenario(1)
+    S, refs, point, _ = scenario
+    cfg = RunConfig(rig_drift_um_per_h=0.0, rig_drift_deg_per_h=0.0)
+    g = np.random.default_rng(12)
+    v = np.r_[0.0, 0.0, 3e-9, 0.7e-9, -0.5e-9, 0.4e-9]
+    devs = []
+    for trial in range(1000):
+        run, dev, chain, age = _run_drift_scenario(cfg, v, g.multivariate_normal(np.zeros(4), S), g, scenario, "drop",
+                                                   t_pt=t_pt)
+        devs.append(dev)
+    devs = np.array(devs)
+    assert chain == ({"g": 1.0} if t_pt < 900 else {"check1": 1.0}) and age == pytest.approx(t_pt - (0 if t_pt < 900 else 900))
+    assert set(run.drift_gains()) == {"g", "check1", "check2", "check3"}
+    b = run.budget_of(point, point["T_meas"], point["p_target_sample"], dt=age, chain=chain)
+    d2_ang, d2_pos = _mean_d2(devs[:, :3], b.angle_covariance), _mean_d2(devs[:, 3:], b.position_covariance)
+    print(f"t {t_pt:g} s: mean d2 position {d2_pos:.3f} angle {d2_ang:.3f}")
+    assert 2.75 < d2_pos < 3.25, d2_pos
+    assert 2.75 < d2_ang < 3.25, d2_ang
+    # the mean deviation is the estimate's noise only: the drift itself (3.3 µm/h x age) is corrected
+    assert np.linalg.norm(devs[:, 3:].mean(axis=0)) < 0.15 * np.sqrt(np.trace(b.position_covariance))

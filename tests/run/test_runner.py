@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from finepose.run import Journal, RunConfig, check_journal, resume_run, start_run
+from finepose.run.results import run_summary
 
 DRIFT_UM_PER_H = float(np.linalg.norm([36.0, -30.0, 36.0]))
 
@@ -65,6 +66,8 @@ def test_run_measures_every_point_within_tolerance_and_rechecks_the_drifting_rig
             # the full budget, with the rig-drift term (up to 60 um/h x 20 min here)
             assert 0 < r["position_uncertainty_k2_um"] < 60.0
     assert check_journal(tmp_path / "run.db") == []
+    rev = run_summary(tmp_path / "run.db")["run"]["results_revised"]  # at the end: every done point, both checks
+    assert rev["points"] == 5 and rev["checks"] == 2 and rev["prior"]["position"] == "refuted"
     j = Journal.read(tmp_path / "run.db")
     checks = j.events("gauge_check")
     cal_t = j.events("calibration_done")[0]["world"]
@@ -79,26 +82,39 @@ def test_run_measures_every_point_within_tolerance_and_rechecks_the_drifting_rig
         assert expected > 10.0
         assert c["data"]["shift_um"] == pytest.approx(expected, abs=6.0)
         prev = c["world"]
-    # the budget's drift: the drift rate the re-references measured, over the time since the last one
-    # (one orientation cluster: the reference age), predicted (v Δt, the stand's velocity seen at the
-    # gauge centre) and corrected in the estimate, its error in the chain's matrix weights (no
-    # rig_drift share left once the checks measure it); before the first check the stated stability
-    # alone (RunConfig's default prior, rate × reference age), nothing predicted
+    # the budget's drift when the point was measured ("at_measurement"): the drift rate the
+    # re-references measured, over the time since the last one (one orientation cluster: the
+    # reference age), predicted (v Δt, the stand's velocity seen at the gauge centre) and corrected in
+    # the estimate, its error in the chain's matrix weights (no rig_drift share left once the checks
+    # measure it); before the first check the stated stability alone (RunConfig's default prior,
+    # rate × reference age), nothing predicted. The results, revised at the end of the run with both
+    # checks (the drift rate from checks before and after the point), predict the drift of every
+    # point, the first ones' too; a point after the last check is revised to what it was.
     for p in pts:
         if p["status"] != "done":
             continue
         r = p["result"]
+        m = r["at_measurement"]
         before = [c["world"] for c in checks if c["world"] <= r["world_time_s"]]
-        drift = r["uncertainty"]["budget_sigma_um"]["rig_drift"]
-        pred = np.asarray(r["rig_drift_predicted_um"])
+        drift = m["uncertainty"]["budget_sigma_um"]["rig_drift"]
+        pred = np.asarray(m["rig_drift_predicted_um"])
+        t_ref = before[-1] if before else cal_t
+        expected = np.array([36.0, -30.0, 36.0]) * (r["world_time_s"] - t_ref) / 3600.0
         if not before:
             age_h = (r["world_time_s"] - cal_t) / 3600.0
             assert drift == pytest.approx(RunConfig().rig_drift_um_per_h * age_h, rel=1e-6) and np.all(pred == 0.0)
         else:
-            expected = np.array([36.0, -30.0, 36.0]) * (r["world_time_s"] - before[-1]) / 3600.0
             np.testing.assert_allclose(pred, expected, atol=0.3 * np.linalg.norm(expected) + 2.0)
-            np.testing.assert_allclose(r["rig_drift_correction_um"], -pred, rtol=1e-12)
+            np.testing.assert_allclose(m["rig_drift_correction_um"], -pred, rtol=1e-12)
             assert drift == 0.0
+        assert np.linalg.norm(expected) > 5.0
+        np.testing.assert_allclose(r["rig_drift_predicted_um"], expected, atol=0.3 * np.linalg.norm(expected) + 2.0)
+        assert r["uncertainty"]["budget_sigma_um"]["rig_drift"] == 0.0 and r["rig_drift_prior"]["position"] == "refuted"
+        if len(before) == len(checks):
+            for k in ("position_U95_um", "angle_U95_deg", "rig_drift_predicted_um"):
+                np.testing.assert_allclose(r[k], m[k], rtol=1e-9)
+        else:
+            assert r["position_U95_um"] != pytest.approx(m["position_U95_um"], rel=1e-6)
 
 
 def test_without_gauge_checks_the_rig_drift_escapes_the_tracker(tmp_path, plan_file):

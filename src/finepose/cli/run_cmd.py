@@ -250,6 +250,11 @@ def _print_table(s) -> None:
             line += (f"; true error within U95: {100 * r['true_position_in_U95']:.1f} % (position), "
                      f"{100 * r['true_angle_in_U95']:.1f} % (angle)")
         print(line)
+    rev = r.get("results_revised")
+    if rev:
+        prior = ", ".join(f"{k} {v}" for k, v in sorted((rev.get("prior") or {}).items()))
+        print(f"uncertainty of {rev['points']} points revised with all {rev['checks']} gauge checks (those after "
+              f"each point too); the stand's stated stability: {prior}")
 
 
 def _show(args) -> int:

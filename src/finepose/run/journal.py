@@ -483,6 +483,14 @@ class Journal:
             c.execute("INSERT INTO events (session, wall, world, point, attempt, kind, data) VALUES (?,?,?,?,?,?,?)",
                       (self.session, wall, world, index, attempt, "point_" + status, dumps({"reason": reason})))
 
+    def revise_results(self, results: dict) -> None:
+        """Replace done points' results (``{index: result}``, one transaction): a re-evaluation of
+        their budget (:meth:`finepose.run.runner._Run.revise_results`); status and counts unchanged."""
+        wall, _ = self._now()
+        with self._txn("record the revised results") as c:
+            c.executemany("UPDATE points SET result = ?, updated_wall = ? WHERE idx = ? AND status = 'done'",
+                          [(dumps(r), wall, i) for i, r in results.items()])
+
     # instrument
     def instrument_started(self, measurement_id: str, *, point: int, attempt: int, duration_s: float) -> None:
         wall, world = self._now()

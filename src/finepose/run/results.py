@@ -91,7 +91,7 @@ def _flat(p: dict) -> dict:
     out["T_rig_sample_mm"] = r.get("T_rig_sample_mm")
     out["uncertainty"] = u or None
     for key in ("true_error_vector_um", "true_angle_vector_deg", "rig_drift_predicted_um", "rig_drift_correction_um",
-                "rig_drift_correction_deg", "rig_drift_prior"):
+                "rig_drift_correction_deg", "rig_drift_prior", "at_measurement"):
         if key in r:
             out[key] = r[key]
     return out
@@ -106,6 +106,7 @@ def run_summary(path) -> dict:
         counts = {s: sum(1 for p in pts if p["status"] == s) for s in ("pending", "done", "skipped", "failed")}
         done = [p["result"] for p in pts if p["status"] == "done" and p["result"]]
         checks = j.events("gauge_check")
+        revised = j.events("results_revised")
 
         def stat(key, f):
             v = [d[key] for d in done if d.get(key) is not None]
@@ -138,6 +139,9 @@ def run_summary(path) -> dict:
             "interrupted_commands": j.conn.execute("SELECT COUNT(*) FROM commands WHERE state='interrupted'").fetchone()[0],
             "partial_measurements": j.conn.execute("SELECT COUNT(*) FROM instrument WHERE state='partial'").fetchone()[0],
             "last_message": sessions[-1]["message"] if sessions else None,
+            # the last revision of the done points' budgets with every gauge check (points, checks,
+            # the stated stability's state per kind), None if none was made
+            "results_revised": revised[-1]["data"] if revised else None,
         }
         return {"run": run, "points": [_flat(p) for p in pts]}
     finally:

@@ -399,15 +399,20 @@ def execute(journal: Journal, plan, world, instrument, config: RunConfig, *, res
     raw_robot = world.robot
     robot = JournaledRobot(raw_robot, journal, stop=stop, on_moved=world.save_state)
     world.install_robot(robot)
+    run = _Run(journal, plan, world, instrument, config, robot, stop, progress, resumed)
     try:
-        return _Run(journal, plan, world, instrument, config, robot, stop, progress, resumed).go()
+        return run.go()
     except StopRequested:
         msg = f"stopped; the robot is at rest and the journal is consistent; continue with: finepose run --resume {journal.path}"
+        if hasattr(run, "drift_obs"):  # set up: the results so far with every check so far
+            run.revise_results()
         journal.end_session("stopped", msg)
         return RunOutcome("stopped", msg, _counts(journal))
     except RunHalted as exc:
         msg = f"{exc}; continue with: finepose run --resume {journal.path}"
         journal.event("halt", message=str(exc))
+        if hasattr(run, "drift_obs"):
+            run.revise_results()
         journal.end_session("halted", msg)
         return RunOutcome("halted", msg, _counts(journal))
     except KeyboardInterrupt:
@@ -567,6 +572,7 @@ class _Run:
             if self.progress is not None:
                 c = _counts(self.j)
                 self.progress(total - c["pending"], total)
+        self.revise_results()
         self.j.end_session("completed", "all points recorded")
         return RunOutcome("completed", "all points recorded", _counts(self.j))
 
@@ -868,48 +874,78 @@ class _Run:
         the correction's error enters through the references' matrix weights (its estimate is a
         weighted sum of their errors) and the ``rig_drift`` share is what neither the checks nor the
         correction know (:meth:`drift_covariance`)."""
+        return self.budget_of(self.hold_record(samples), T_des, p_target)
+
+    def hold_record(self, samples) -> dict:
+        """What the budget needs of a hold (:meth:`TwinWorld.hold_record`: its mean pose, the mean's
+        image-noise covariance, the mean Jacobians); for a world that says nothing of it, the mean pose,
+        the samples' mean image-noise covariance (their reported covariance if they give none: a hold's
+        samples are not taken as independent) and their mean Jacobians."""
+        if hasattr(self.w, "hold_record"):
+            return self.w.hold_record(samples)
+        T = np.stack([m.T_rig_sample for m in samples])
+
+        def mean_of(name):
+            v = [getattr(m, name, None) for m in samples]
+            return None if any(x is None for x in v) else np.mean(v, axis=0)
+
+        C = [getattr(m, "covariance_image", None) for m in samples]
+        C = [m.covariance if c is None else c for m, c in zip(samples, C)]
+        return {"T_meas": transform_from(chordal_mean(T[:, :3, :3]), T[:, :3, 3].mean(axis=0)),
+                "random_cov": np.mean(C, axis=0), "systematic_jacobian": mean_of("calibration_jacobian"),
+                "reference_jacobian": mean_of("reference_jacobian")}
+
+    def budget_of(self, rec, T_des, p_target, *, dt=None, chain=None):
+        """:meth:`budget` of a hold's record (:meth:`hold_record`) measured with the transform in force
+        ``chain`` (default: the one now) at the reference age ``dt`` (s, default: now), with the drift
+        estimate of every gauge check made so far (:meth:`revise_results`: also those made after it)."""
+        from types import SimpleNamespace
+
         from ..servo.uncertainty import TargetUncertainty, target_budget
 
         arm = {"arm_sigma_m": self.cfg.arm_sigma_um * 1e-6, "arm_sigma_rad": float(np.radians(self.cfg.arm_sigma_deg))}
-        refs = self.references(corrected=True) if hasattr(self.w, "budget") else None
+        dt = self.reference_age() if dt is None else float(dt)
+        refs = self.references(corrected=True, dt=dt, chain=chain) if hasattr(self.w, "budget") else None
         if hasattr(self.w, "budget"):
-            b = self.w.budget(samples, T_des, p_target, **arm, **({} if refs is None else {"references": refs}))
+            m = SimpleNamespace(T_rig_sample=rec["T_meas"], covariance=rec["random_cov"],
+                                covariance_image=rec["random_cov"], calibration_jacobian=rec.get("systematic_jacobian"),
+                                reference_jacobian=rec.get("reference_jacobian"))
+            b = self.w.budget([m], T_des, p_target, **arm, **({} if refs is None else {"references": refs}))
         else:
-            T = np.stack([m.T_rig_sample for m in samples])
-            T_ach = transform_from(chordal_mean(T[:, :3, :3]), T[:, :3, 3].mean(axis=0))
-            C = np.mean([m.covariance for m in samples], axis=0)
-            b = target_budget(T_ach, T_des, p_target, random_cov=C, **arm)
-        Sp, Sa = self.drift_covariance(exact=refs is not None)
-        cp, ca = self.drift_correction()
+            b = target_budget(rec["T_meas"], T_des, p_target, random_cov=rec["random_cov"], **arm)
+        Sp, Sa = self.drift_covariance(exact=refs is not None, dt=dt)
+        cp, ca = self.drift_correction(dt)
         return TargetUncertainty(b.position_estimate + cp, b.position_covariance + Sp, b.angle_estimate + ca,
                                  b.angle_covariance + Sa, {**b.parts, "position/rig_drift": Sp, "angle/rig_drift": Sa})
 
-    def references(self, corrected: bool = False):
+    def references(self, corrected: bool = False, *, dt=None, chain=None):
         """The transform in force as ``[(weight, reference measurement)]`` for the budget
         (``target_budget(references=)``), or None if one of them is not known (a journal of an
         earlier version: the calibration's measurement alone is used then). ``corrected``: with the
         drift correction's share, the weights ``W_k = w_k I + Δt G_k`` (6, 6) of every reference the
         transform or the drift estimate rests on (:meth:`drift_gains`); scalar weights if the drift
-        is not estimated from the checks."""
+        is not estimated from the checks. ``chain``, ``dt``: of a point measured earlier (default: now)."""
+        chain = self.chain if chain is None else chain
         gains = self.drift_gains() if corrected else {}
-        keys = list(self.chain) + [k for k in gains if k not in self.chain]
-        dt = self.reference_age()
+        keys = list(chain) + [k for k in gains if k not in chain]
+        dt = self.reference_age(chain=chain) if dt is None else float(dt)
         out = []
         for k in keys:
             rec = self.ref_records.get(k)
             if rec is None:
                 return None
-            w = self.chain.get(k, 0.0)
+            w = chain.get(k, 0.0)
             out.append((w * np.eye(6) + dt * gains[k], rec) if gains else (w, rec))
         return out
 
-    def reference_age(self, t=None) -> float:
+    def reference_age(self, t=None, *, chain=None) -> float:
         """Δt (s) over which the rig's drift is not corrected in the transform in force: its error is
         ``Σ w_k e_k`` over the references ``k`` taken at ``t_k`` (weights summing to 1), so a drift
         ``v t`` leaves ``v (t - Σ w_k t_k)`` at time ``t`` (a baseline at a new orientation corrects
         nothing: the drift before it stays in)."""
         t = self.w.now() if t is None else float(t)
-        return max(t - sum(w * self.ref_times[k] for k, w in self.chain.items()), 0.0)
+        chain = self.chain if chain is None else chain
+        return max(t - sum(w * self.ref_times[k] for k, w in chain.items()), 0.0)
 
     #: The stated stability once the gauge checks measure the drift: ``"refuted"`` (default) a prior
     #: until the checks' own estimate contradicts it at 95 % (``v̂_fᵀ (S_f + P₀)⁻¹ v̂_f > χ²₃(0.95)``,
@@ -1043,24 +1079,24 @@ class _Run:
                     out.setdefault(k, np.zeros((6, 6)))[sl, sl] += c * S @ g
         return out
 
-    def drift_correction(self):
+    def drift_correction(self, dt=None):
         """The correction of the measured error by the predicted rig drift (position m, rotation
         vector rad; (3,) each): ``-v̂ Δt`` (``Δt`` the :meth:`reference_age`), applied in the budget's
         estimate (not to the robot). Its error ``(v - v̂) Δt`` is a weighted sum of the references'
         errors, carried by the budget's matrix weights (:meth:`references`), plus what the prior
-        leaves (:meth:`drift_covariance`)."""
-        dt = self.reference_age()
+        leaves (:meth:`drift_covariance`). ``dt``: of a point measured earlier (default: now)."""
+        dt = self.reference_age() if dt is None else float(dt)
         (vp, _), (va, _) = self.drift_rate()
         return -vp * dt, -va * dt
 
-    def drift_covariance(self, exact: bool = True):
+    def drift_covariance(self, exact: bool = True, dt=None):
         """The rig-drift term of the budget, position and angle (3, 3) each: what the corrected
         estimate still misses of the drift ``v Δt`` (``Δt`` the :meth:`reference_age`) beyond the
         references' errors. ``v - v̂ = -Σ_k G_k u_k + S P₀⁻¹ v``: with the references in the budget
         (``exact``) the first part is there, and this term is the prior's share ``Δt² S P₀⁻¹ S``
         (GUM Type B, ``v ~ N(0, P₀)``: ``Δt² P₀`` before any check; 0 without a stated stability,
         the checks alone); otherwise the whole ``Δt² Σ_v̂``."""
-        dt = self.reference_age()
+        dt = self.reference_age() if dt is None else float(dt)
         out = []
         for S, _, _, P0 in self._drift_normal():
             if S is None:
@@ -1098,11 +1134,11 @@ class _Run:
         T = np.stack([m.T_rig_sample for m in samples])
         T_ach = transform_from(chordal_mean(T[:, :3, :3]), T[:, :3, 3].mean(axis=0))
         e_pos, e_ang = _pose_stats(T_ach, np.zeros((6, 6)), T_des, p_target)[:2]
-        b = self.budget(samples, T_des, p_target)
-        u = b.to_dict()
-        corr_pos, corr_ang = self.drift_correction()
-        s_pos = float(np.sqrt(max(np.linalg.eigvalsh(b.position_covariance)[-1], 0.0)))
-        s_ang = float(np.sqrt(max(np.linalg.eigvalsh(b.angle_covariance)[-1], 0.0)))
+        rec, dt, chain = self.hold_record(samples), self.reference_age(), dict(self.chain)
+        b = self.budget_of(rec, T_des, p_target, dt=dt, chain=chain)
+        # everything a later revision of the budget needs (revise_results), beside the point's result
+        self.j.event("hold_record", point=pp.index, attempt=attempt, record=rec, T_des=T_des, p_target_sample=p_target,
+                     reference_age_s=dt, chain=chain)
         T_plan = invert(self.T_inst_plan) @ invert(self.w.T_trk_inst) @ T_ach
         rec0 = res.records[0] if res.records else None
         ids = sorted({i for ms in (markers or []) if ms for i in ms}) or None  # every marker the hold used
@@ -1110,17 +1146,7 @@ class _Run:
             "index": pp.index, "attempt": attempt,
             "T_rig_sample_mm": _mm(T_plan),
             "position_error_um": e_pos * 1e6, "angle_error_deg": float(np.degrees(e_ang)),
-            # the full budget (docs/run.md, docs/uncertainty.md): largest axis, k = 2
-            "position_uncertainty_k2_um": 2 * s_pos * 1e6, "angle_uncertainty_k2_deg": float(np.degrees(2 * s_ang)),
-            "uncertainty": u,
-            "position_U95_um": u["position_U95_um"], "angle_U95_deg": u["angle_U95_deg"],
-            "position_bound95_um": u["position_bound95_um"], "angle_bound95_deg": u["angle_bound95_deg"],
-            # the stand's drift predicted since the transform in force was made (tracker axes), and the
-            # correction it makes to the measured error in the budget's estimate (not applied to the robot)
-            "rig_drift_predicted_um": (-corr_pos * 1e6).tolist(),
-            "rig_drift_correction_um": (corr_pos * 1e6).tolist(),
-            "rig_drift_correction_deg": np.degrees(corr_ang).tolist(),
-            "rig_drift_prior": self.drift_prior_state(),
+            **self._uncertainty_fields(b, dt),
             "marker_ids": ids,
             "servo_steps": int(res.steps), "servo_restarts": int(res.restarts),
             "initial_error_um": (rec0.error_pos * 1e6) if rec0 is not None else None,
@@ -1138,9 +1164,66 @@ class _Run:
             av = np.mean([t[1] for t in truth], axis=0)
             out["true_error_vector_um"] = ev * 1e6
             out["true_angle_vector_deg"] = np.degrees(av)
-            out["true_position_in_U95"] = bool(np.linalg.norm(ev - b.position_estimate) <= u["position_U95_um"] * 1e-6)
-            out["true_angle_in_U95"] = bool(np.linalg.norm(av - b.angle_estimate) <= np.radians(u["angle_U95_deg"]))
+            out.update(_coverage(b, out))
         return out
+
+    #: result keys that follow from the budget (:meth:`_uncertainty_fields`, twin: :func:`_coverage`);
+    #: a revision keeps their values at the time of the measurement in ``"at_measurement"``
+    BUDGET_KEYS = ("position_uncertainty_k2_um", "angle_uncertainty_k2_deg", "uncertainty", "position_U95_um",
+                   "angle_U95_deg", "position_bound95_um", "angle_bound95_deg", "rig_drift_predicted_um",
+                   "rig_drift_correction_um", "rig_drift_correction_deg", "rig_drift_prior", "true_position_in_U95",
+                   "true_angle_in_U95")
+
+    def _uncertainty_fields(self, b, dt) -> dict:
+        """The result's keys from the point's budget ``b`` (the full budget, docs/run.md,
+        docs/uncertainty.md: largest axis, k = 2; U95 radii) and the drift correction at reference age ``dt``."""
+        u = b.to_dict()
+        corr_pos, corr_ang = self.drift_correction(dt)
+        s_pos = float(np.sqrt(max(np.linalg.eigvalsh(b.position_covariance)[-1], 0.0)))
+        s_ang = float(np.sqrt(max(np.linalg.eigvalsh(b.angle_covariance)[-1], 0.0)))
+        return {
+            "position_uncertainty_k2_um": 2 * s_pos * 1e6, "angle_uncertainty_k2_deg": float(np.degrees(2 * s_ang)),
+            "uncertainty": u,
+            "position_U95_um": u["position_U95_um"], "angle_U95_deg": u["angle_U95_deg"],
+            "position_bound95_um": u["position_bound95_um"], "angle_bound95_deg": u["angle_bound95_deg"],
+            # the stand's drift predicted since the transform in force was made (tracker axes), and the
+            # correction it makes to the measured error in the budget's estimate (not applied to the robot)
+            "rig_drift_predicted_um": (-corr_pos * 1e6).tolist(),
+            "rig_drift_correction_um": (corr_pos * 1e6).tolist(),
+            "rig_drift_correction_deg": np.degrees(corr_ang).tolist(),
+            "rig_drift_prior": self.drift_prior_state(),
+        }
+
+    def revise_results(self) -> int:
+        """Re-evaluate every done point's budget with all the gauge checks made so far, also those made
+        after the point: the drift rate then rests on checks before and after it (interpolated, not
+        extrapolated from the checks before it alone), and whether the stated stability holds is
+        judged on all of them. The point's transform in force and reference age are its own (its
+        ``hold_record`` event). The values the run had when it measured the point (what its
+        uncertainty gate saw) stay in the result's ``"at_measurement"``. Returns how many points
+        changed; an event ``results_revised`` records it. Called at the end of every session."""
+        if not self.drift_obs:
+            return 0  # no check: nothing to add to what the run had
+        records = {e["point"]: e["data"] for e in self.j.events("hold_record")}  # the last attempt's
+        out = {}
+        for p in self.j.points():
+            r, d = p["result"], records.get(p["index"])
+            if p["status"] != "done" or not r or d is None:
+                continue
+            b = self.budget_of(_record_arrays(d["record"]), np.asarray(d["T_des"], float),
+                               np.asarray(d["p_target_sample"], float), dt=d["reference_age_s"], chain=d["chain"])
+            new = self._uncertainty_fields(b, d["reference_age_s"])
+            if "true_error_vector_um" in r:
+                new.update(_coverage(b, r))
+            if "at_measurement" not in r:
+                r["at_measurement"] = {k: r[k] for k in self.BUDGET_KEYS if k in r}
+            r.update(new)
+            out[p["index"]] = r
+        if out:
+            self.j.revise_results(out)
+            self.j.event("results_revised", points=len(out), checks=len(self.ref_records) - 1,
+                         drift_observations=len(self.drift_obs), prior=self.drift_prior_state(), commit=True)
+        return len(out)
 
     REFERENCE_SHARE_DEG = 10.0
 
@@ -1226,6 +1309,16 @@ def _shift6(S, g) -> np.ndarray:
     """A transform change ``S`` as the drift observation (6,): its rotation vector, then the shift it
     gives the gauge-volume centre ``g``."""
     return np.concatenate([rotvec_from_matrix(S[:3, :3]), apply(S, g) - g])
+
+
+def _coverage(b, r) -> dict:
+    """Twin only: whether the true error vectors of a result ``r`` (hold mean, tracker axes) lie
+    within the U95 radii of the budget ``b``'s estimate."""
+    u = b.to_dict()
+    ev = np.asarray(r["true_error_vector_um"], float) * 1e-6
+    av = np.radians(np.asarray(r["true_angle_vector_deg"], float))
+    return {"true_position_in_U95": bool(np.linalg.norm(ev - b.position_estimate) <= u["position_U95_um"] * 1e-6),
+            "true_angle_in_U95": bool(np.linalg.norm(av - b.angle_estimate) <= np.radians(u["angle_U95_deg"]))}
 
 
 def _record_arrays(d):

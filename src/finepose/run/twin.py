@@ -233,6 +233,26 @@ class TwinWorld:
                 "alignment_sigma_m": self.alignment_uncertainty_m if a is None else float(a)}
 
     # ------------------------------------------------------------------ uncertainty budget
+    @staticmethod
+    def hold_record(samples) -> dict:
+        """What the budget needs of a hold's pose measurements (SI; all a budget of the hold needs,
+        :meth:`budget` of ``[the record as one measurement]`` is the hold's): their mean pose
+        ``T_meas`` (the estimate), the image-noise covariance of that mean ``random_cov`` (the samples
+        independent: the mean over n), and the mean calibration and reference-scan Jacobians (None if
+        a sample has none)."""
+        from ..geometry import chordal_mean
+
+        T = np.stack([m.T_rig_sample for m in samples])
+        n = len(samples)
+        T_mean = transform_from(chordal_mean(T[:, :3, :3]) if n > 1 else T[0, :3, :3], T[:, :3, 3].mean(axis=0))
+
+        def mean_of(name):
+            v = [getattr(m, name, None) for m in samples]
+            return None if any(x is None for x in v) else np.mean(v, axis=0)
+
+        return {"T_meas": T_mean, "random_cov": sum(_image_cov(m) for m in samples) / n ** 2,
+                "systematic_jacobian": mean_of("calibration_jacobian"), "reference_jacobian": mean_of("reference_jacobian")}
+
     def budget(self, samples, T_des, p_target_sample, *, arm_sigma_m: float = 0.0, arm_sigma_rad: float = 0.0,
                references=None):
         """The per-point uncertainty budget (:func:`finepose.servo.uncertainty.target_budget`) of the
@@ -246,36 +266,28 @@ class TwinWorld:
         ``references`` (the run's): the reference measurements the tracker-to-instrument transform in
         force rests on, ``[(weight, measurement dict of reference())]`` (``target_budget(references=)``);
         without it, the gauge-volume calibration's measurement alone (the transform as calibrated)."""
-        from ..geometry import chordal_mean
         from ..servo.uncertainty import target_budget
 
-        T = np.stack([m.T_rig_sample for m in samples])
-        T_mean = transform_from(chordal_mean(T[:, :3, :3]) if len(samples) > 1 else T[0, :3, :3], T[:, :3, 3].mean(axis=0))
-        n = len(samples)
-        rand = sum(_image_cov(m) for m in samples) / n ** 2
-
-        def mean_of(name):
-            v = [getattr(m, name, None) for m in samples]
-            return None if any(x is None for x in v) else np.mean(v, axis=0)
-
+        h = self.hold_record(samples)
+        T_mean, rand = h["T_meas"], h["random_cov"]
         g = self.gauge_measurement or {}
         s = self.scene
         if references is not None:
             return target_budget(
-                T_mean, T_des, p_target_sample, random_cov=rand, systematic_jacobian=mean_of("calibration_jacobian"),
+                T_mean, T_des, p_target_sample, random_cov=rand, systematic_jacobian=h["systematic_jacobian"],
                 calibration_covariance=s.rig_covariance.covariance, arm_sigma_m=arm_sigma_m,
-                arm_sigma_rad=arm_sigma_rad, reference_jacobian=mean_of("reference_jacobian"),
+                arm_sigma_rad=arm_sigma_rad, reference_jacobian=h["reference_jacobian"],
                 reference_sigma_m=s.tracker.reference_sigma_m, references=references,
                 reference_covariance=getattr(s, "reference_covariance", None),
                 calibration_reference_covariance=getattr(s, "calibration_reference_covariance", None))
         return target_budget(
             T_mean, T_des, p_target_sample, random_cov=rand,
-            systematic_jacobian=mean_of("calibration_jacobian"),
+            systematic_jacobian=h["systematic_jacobian"],
             gauge_T_meas=g.get("T_rig_sample"), gauge_random_cov=g.get("covariance_image"),
             gauge_systematic_jacobian=g.get("calibration_jacobian"),
             calibration_covariance=s.rig_covariance.covariance,
             gauge_alignment_sigma_m=self.alignment_uncertainty_m, arm_sigma_m=arm_sigma_m, arm_sigma_rad=arm_sigma_rad,
-            reference_jacobian=mean_of("reference_jacobian"), gauge_reference_jacobian=g.get("reference_jacobian"),
+            reference_jacobian=h["reference_jacobian"], gauge_reference_jacobian=g.get("reference_jacobian"),
             reference_sigma_m=s.tracker.reference_sigma_m,
             reference_covariance=getattr(s, "reference_covariance", None),
             calibration_reference_covariance=getattr(s, "calibration_reference_covariance", None),
