@@ -879,8 +879,9 @@ class _Run:
     def hold_record(self, samples) -> dict:
         """What the budget needs of a hold (:meth:`TwinWorld.hold_record`: its mean pose, the mean's
         image-noise covariance, the mean Jacobians); for a world that says nothing of it, the mean pose,
-        the samples' mean image-noise covariance (their reported covariance if they give none: a hold's
-        samples are not taken as independent) and their mean Jacobians."""
+        the samples' mean covariance (not divided by their number: a hold's samples are not taken as
+        independent) — the image-noise part where the world has a budget of its own, else the tracker's
+        whole reported covariance, which then stands for everything — and their mean Jacobians."""
         if hasattr(self.w, "hold_record"):
             return self.w.hold_record(samples)
         T = np.stack([m.T_rig_sample for m in samples])
@@ -889,8 +890,9 @@ class _Run:
             v = [getattr(m, name, None) for m in samples]
             return None if any(x is None for x in v) else np.mean(v, axis=0)
 
-        C = [getattr(m, "covariance_image", None) for m in samples]
-        C = [m.covariance if c is None else c for m, c in zip(samples, C)]
+        whole = not hasattr(self.w, "budget")
+        C = [m.covariance if whole or getattr(m, "covariance_image", None) is None else m.covariance_image
+             for m in samples]
         return {"T_meas": transform_from(chordal_mean(T[:, :3, :3]), T[:, :3, 3].mean(axis=0)),
                 "random_cov": np.mean(C, axis=0), "systematic_jacobian": mean_of("calibration_jacobian"),
                 "reference_jacobian": mean_of("reference_jacobian")}
@@ -1200,8 +1202,9 @@ class _Run:
         extrapolated from the checks before it alone), and whether the stated stability holds is
         judged on all of them. The point's transform in force and reference age are its own (its
         ``hold_record`` event). The values the run had when it measured the point (what its
-        uncertainty gate saw) stay in the result's ``"at_measurement"``. Returns how many points
-        changed; an event ``results_revised`` records it. Called at the end of every session."""
+        uncertainty gate saw) stay in the result's ``"at_measurement"``. Returns how many points were
+        revised (0 without any drift observation: nothing to add); an event ``results_revised``
+        records it. Called at the end of every session (completed, stopped, halted)."""
         if not self.drift_obs:
             return 0  # no check: nothing to add to what the run had
         records = {e["point"]: e["data"] for e in self.j.events("hold_record")}  # the last attempt's
