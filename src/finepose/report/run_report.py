@@ -17,6 +17,17 @@ from ._html import pyplot as _plt
 __all__ = ["write_run_report"]
 
 
+
+def _revised(r) -> str:
+    """The sentence on the results' revision with every gauge check (docs/run.md), or nothing."""
+    rev = r.get("results_revised")
+    if not rev:
+        return ""
+    prior = ", ".join(f"{k} {v}" for k, v in sorted((rev.get("prior") or {}).items()))
+    return (f"The uncertainties of {rev['points']} points were revised at the end of the session with all "
+            f"{rev['checks']} gauge checks, those after each point too (the stand's stated stability: {prior}); "
+            "the values at the time of each measurement are kept in results.json (<code>at_measurement</code>).")
+
 def _figures(summary) -> list[tuple[str, str]]:
     plt = _plt()
     pts = [p for p in summary["points"] if p["status"] == "done"]
@@ -116,7 +127,8 @@ instrument measurement(s).</p>
 (mean of the hold samples); U95 is the radius around the measured error vector that holds the true one
 with 95 % by the full budget (tracker random and systematic parts, the gauge-volume measurement, the
 rig's drift since the last re-reference, the arm after acceptance; docs/run.md); the error bars are
-k = 2 along the largest axis. In the twin the true errors (worst during the hold) are shown beside them.</p>
+k = 2 along the largest axis. In the twin the true errors (worst during the hold) are shown beside them.
+{_revised(r)}</p>
 <h2>Time split (world time)</h2><p>motion {tot['time_motion_s'] / 60:.1f} min, servo {tot['time_servo_s'] / 60:.1f} min,
 measurement {tot['time_measurement_s'] / 60:.1f} min; wall time {r['wall_time_s']:.1f} s.</p>
 <h2>Gauge-volume checks</h2><ul>{checks or '<li>none</li>'}</ul>
