@@ -161,6 +161,37 @@ def test_stop_then_resume_measures_each_point_once(tmp_path, plan_file, scene_fi
     assert check_journal(tmp_path / "run.db") == []
 
 
+def test_results_are_revised_at_each_session_end_and_keep_what_was_measured(tmp_path, plan_file, scene_file):
+    """A run stopped after two points (a gauge check after them), then resumed to the end (a second
+    check): each session's end revises the done points' budgets with the checks made so far, and
+    ``at_measurement`` keeps what the run had when it measured the point — for point 0, before any
+    check, no predicted drift — through both revisions."""
+    stop = threading.Event()
+
+    def progress(done, total):
+        if done >= 2:
+            stop.set()
+
+    cfg = RunConfig(recheck_points=2, recheck_minutes=0.0)
+    out, j = start_run(plan_file, tmp_path / "run.db", scene_path=scene_file, stop=stop, progress=progress,
+                       config=cfg)
+    first = {p["index"]: p["result"] for p in j.points() if p["status"] == "done"}
+    j.close()
+    assert out.state == "stopped" and sorted(first) == [0, 1]
+    out2, j = resume_run(tmp_path / "run.db")
+    pts = {p["index"]: p["result"] for p in j.points() if p["status"] == "done"}
+    revised = [e["data"] for e in j.events("results_revised")]
+    j.close()
+    assert out2.state == "completed" and sorted(pts) == [0, 1, 3, 4, 6]
+    assert [(r["points"], r["checks"]) for r in revised] == [(2, 1), (5, 2)]
+    for i in (0, 1):  # what the run had at the time survives the second revision unchanged
+        assert pts[i]["at_measurement"] == first[i]["at_measurement"]
+    assert np.all(np.asarray(pts[0]["at_measurement"]["rig_drift_predicted_um"]) == 0.0)
+    assert np.linalg.norm(pts[0]["rig_drift_predicted_um"]) > 0.0
+    assert pts[0]["position_U95_um"] != first[0]["position_U95_um"]  # the second check is in
+    assert check_journal(tmp_path / "run.db") == []
+
+
 def test_instrument_failures_are_retried_then_the_point_fails(tmp_path, plan_file, scene_file):
     cfg = RunConfig(instrument_retries=2, count_s=30.0)
     out, pts = _run(plan_file, tmp_path, scene_file, config=cfg, twin_instrument={"fail": {0: 1, 1: 5}})
