@@ -683,7 +683,8 @@ class MarkerRigRefinement:
     ``rig`` the refined cameras (datum: the rigid transform that keeps the cameras closest to the
     starting rig, so the rig frame does not move); ``T_rig_sample`` (V, 4, 4) the views' poses in
     it; ``rms_px`` the weighted reprojection RMS before and after (per coordinate, in units of each
-    detection's σ); ``n_observations`` the marker images used; ``camera_covariance`` the refined
+    detection's σ); ``n_observations`` the marker images used and ``n_rejected`` those rejected as
+    gross outliers (``reject_chi2``); ``camera_covariance`` the refined
     cameras' covariance in the :mod:`finepose.camera.uncertainty` layout (23 per camera),
     ``(JᵀJ)⁻¹`` scaled by the a-posteriori variance factor ``sigma0²`` (at least 1); ``P_sample``
     the adjusted marker positions (sample frame; the scan when they were held) and
@@ -707,6 +708,7 @@ class MarkerRigRefinement:
     points_covariance: np.ndarray | None = None
     camera_points_covariance: np.ndarray | None = None
     reference: int = 0
+    n_rejected: int = 0
 
 
 def _align_datum(rig_from: CameraRig, rig_to: CameraRig) -> np.ndarray:
@@ -742,7 +744,8 @@ def _align_datum(rig_from: CameraRig, rig_to: CameraRig) -> np.ndarray:
 
 def refine_rig_with_markers(rig: CameraRig, views, P_sample, *, normals=None, diameters=None,
                             free=MARKER_REFINE_INTRINSICS, reference: int = 0, points_sigma_m: float | None = None,
-                            min_views: int = 6, max_iter: int = 30) -> MarkerRigRefinement:
+                            min_views: int = 6, max_iter: int = 30,
+                            reject_chi2: float | None = None) -> MarkerRigRefinement:
     """Refine a calibrated rig with the sample's own markers seen at many poses (a bundle adjustment).
 
     The sample's marker set is the calibration object. Over every view (:class:`MarkerView`: the
@@ -760,8 +763,16 @@ def refine_rig_with_markers(rig: CameraRig, views, P_sample, *, normals=None, di
     the cameras closest to it (:func:`_align_datum`), so transforms calibrated in the old frame
     stay nearly valid.
 
+    Gross outliers are rejected: after convergence every marker image whose weighted residual
+    ``χ² = |r / σ|²`` (2 dof) exceeds ``reject_chi2`` is dropped and the bundle solved again, until
+    none is left (at most 5 rounds). A mislabelled detection (a spurious blob taken for a marker in
+    one frame of a view: 2.6 px, 110 σ, on seed 8 of the six-camera twin) otherwise stays in the fit
+    and raises ``sigma0`` (1.39 there), which scales the whole posterior by ``sigma0²``. Default
+    ``2 ln(100 n)`` for ``n`` marker images: the 2-dof χ² that a clean set of ``n`` exceeds with
+    probability ~1 % (``P(χ²₂ > t) = e^{-t/2}``); ``inf`` keeps every image. ``n_rejected`` counts them.
+
     Raises :class:`CalibrationError` with fewer than ``min_views`` views or a singular problem;
-    :class:`InputError` for an unknown ``free`` name.
+    :class:`InputError` for an unknown ``free`` name or a ``reject_chi2`` that is not positive.
     """
     from .model import _to_pixels, distort, project_intrinsics_jacobian, project_jacobian
     from .simulate import ellipse_centres
@@ -803,6 +814,11 @@ def refine_rig_with_markers(rig: CameraRig, views, P_sample, *, normals=None, di
             w.append(1.0 / np.asarray(s_, float).reshape(-1))
         obs.append((np.concatenate(vi), np.concatenate(ids), np.concatenate(uv), np.concatenate(w)))
     m = 2 * sum(o[0].size for o in obs)
+    if reject_chi2 is None:
+        reject_chi2 = 2.0 * np.log(100.0 * max(m // 2, 1))
+    reject_chi2 = float(reject_chi2)
+    if not reject_chi2 > 0:
+        raise InputError(f"reject_chi2: expected a positive χ² threshold (or inf), got {reject_chi2}")
     intr = [cam.intrinsics for cam in rig]
     Rc = [cam.T_cam_rig[:3, :3].copy() for cam in rig]
     tc = [cam.T_cam_rig[:3, 3].copy() for cam in rig]
@@ -873,40 +889,63 @@ def refine_rig_with_markers(rig: CameraRig, views, P_sample, *, normals=None, di
             Pm = Pm + d[ni + no + nv:].reshape(N, 3)
         return intr, Rc, tc, Rv, tv, Pm
 
-    state = (intr, Rc, tc, Rv, tv, Pm)
-    r, J = evaluate(*state, True)
-    cost0 = cost = float(r @ r)
-    lam = 1e-3
-    for _ in range(int(max_iter)):
-        H = J.T @ J
-        g = J.T @ r
-        dH = np.diag(H).copy()
-        dH[dH <= 0] = 1.0
-        improved = False
-        for _ in range(10):
-            try:
-                d = -np.linalg.solve(H + lam * np.diag(dH), g)
-            except np.linalg.LinAlgError:
-                lam *= 10.0
-                continue
-            cand = step(state, d)
-            try:
-                r1, _ = evaluate(*cand, False)
-            except CalibrationError:
-                lam *= 10.0
-                continue
-            c1 = float(r1 @ r1)
-            if c1 < cost:
-                state, lam, improved = cand, max(lam / 10.0, 1e-9), True
-                done = cost - c1 < 1e-7 * cost or c1 < 1e-12 * m
-                cost = c1
-                break
-            lam *= 10.0
-        if not improved:
-            break
+    def solve(state):
+        """Levenberg-Marquardt from ``state`` on the current observations: (state, r, J, cost)."""
         r, J = evaluate(*state, True)
-        if done:
+        cost = float(r @ r)
+        lam = 1e-3
+        for _ in range(int(max_iter)):
+            H = J.T @ J
+            g = J.T @ r
+            dH = np.diag(H).copy()
+            dH[dH <= 0] = 1.0
+            improved = False
+            for _ in range(10):
+                try:
+                    d = -np.linalg.solve(H + lam * np.diag(dH), g)
+                except np.linalg.LinAlgError:
+                    lam *= 10.0
+                    continue
+                cand = step(state, d)
+                try:
+                    r1, _ = evaluate(*cand, False)
+                except CalibrationError:
+                    lam *= 10.0
+                    continue
+                c1 = float(r1 @ r1)
+                if c1 < cost:
+                    state, lam, improved = cand, max(lam / 10.0, 1e-9), True
+                    done = cost - c1 < 1e-7 * cost or c1 < 1e-12 * m
+                    cost = c1
+                    break
+                lam *= 10.0
+            if not improved:
+                break
+            r, J = evaluate(*state, True)
+            if done:
+                break
+        return state, r, J, cost
+
+    state = (intr, Rc, tc, Rv, tv, Pm)
+    r0, _ = evaluate(*state, False)
+    cost0, m0 = float(r0 @ r0), m
+    n_rejected = 0
+    for rnd in range(6):
+        state, r, J, cost = solve(state)
+        # each marker image's χ² (its two weighted residuals), camera by camera as ``r`` lists them
+        chi2 = r[:m].reshape(-1, 2) ** 2
+        chi2 = chi2.sum(axis=1)
+        bad = chi2 > reject_chi2
+        if not bad.any() or rnd == 5:
             break
+        k0 = 0
+        for c in range(C):
+            sz = obs[c][0].size
+            keep = ~bad[k0 : k0 + sz]
+            obs[c] = tuple(a[keep] for a in obs[c])
+            k0 += sz
+        n_rejected += int(bad.sum())
+        m = 2 * sum(o[0].size for o in obs)
     dof = m + npnt - n
     if dof <= 0:
         raise CalibrationError(f"refine_rig_with_markers: {m} residuals do not determine {n} parameters")
@@ -927,9 +966,9 @@ def refine_rig_with_markers(rig: CameraRig, views, P_sample, *, normals=None, di
     L = _marker_bundle_camera_map(out_rig, fidx, reference)
     cam_cov = L @ cov[: ni + no, : ni + no] @ L.T
     cross = L @ cov[: ni + no, ni + no + nv:] if npnt else None
-    return MarkerRigRefinement(out_rig, T_views, float(np.sqrt(cost0 / (m + npnt))), float(np.sqrt(cost / (m + npnt))),
+    return MarkerRigRefinement(out_rig, T_views, float(np.sqrt(cost0 / (m0 + npnt))), float(np.sqrt(cost / (m + npnt))),
                                m // 2, V, sigma0, cam_cov, tuple(free), Pm, cov[ni + no + nv:, ni + no + nv:] if npnt else None,
-                               cross, int(reference))
+                               cross, int(reference), n_rejected)
 
 
 def skew_batch(v) -> np.ndarray:
