@@ -54,6 +54,7 @@ def draw(scene_path, seed: int, poses, max_points: int) -> dict:
     from finepose.tracking import Tracker
 
     sc = Scene(twin_scene_config(scene_path), seed=seed)
+    P_scan = sc.P_sample_ref.copy()  # the reference scan (calibrate() replaces it with the refined markers)
     sc.calibrate()
     S = np.asarray(sc.reference_covariance, float)
     dP = (sc.P_sample_ref - sc.P_sample_true).ravel()
@@ -62,8 +63,19 @@ def draw(scene_path, seed: int, poses, max_points: int) -> dict:
            for i in range(N)]
     Q = _rigid_basis(sc.P_sample_true)
     c = Q.T @ dP
+    # the draw's own luck: the scan's rigid part under its prior σ² I (what the refined set's rigid
+    # part inherits: no view sees it), and δP in the posterior's eigen-directions (largest first)
+    c_scan = Q.T @ (P_scan - sc.P_sample_true).ravel()
+    lam, U = np.linalg.eigh(S)
+    z2 = ((U.T @ dP) ** 2 / lam)[::-1]
+    # the part of δP the views see: its complement of the rigid motions, 3 N - 6 dof
+    B = np.linalg.svd(np.eye(3 * N) - Q @ Q.T)[0][:, : 3 * N - 6]
+    e = B.T @ dP
     out = {"marker_d2": float(np.mean(per)), "set_d2_per_dof": float(dP @ np.linalg.solve(S, dP)) / (3 * N),
            "rigid_d2": float(c @ np.linalg.solve(Q.T @ S @ Q, c)), "sigma0": sc.rig_refinement.sigma0,
+           "n_rejected": int(getattr(sc.rig_refinement, "n_rejected", 0)),
+           "scan_rigid_d2": float(c_scan @ c_scan) / sc.scan_error_m ** 2 * 3.0,
+           "nonrigid_d2_per_dof": float(e @ np.linalg.solve(B.T @ S @ B, e)) / (3 * N - 6), "eig_z2": z2,
            "pos": [], "ang": [], "sys_pos": [], "sys_ang": []}
     exact = DetectionNoise(noise=False, spurious_per_image=0.0, perspective_bias=False)
     kw = dict(normals=sc.normals_sample, tolerance=sc.tolerance, reference_sigma_m=sc.tracker.reference_sigma_m)
@@ -149,7 +161,8 @@ def main(argv=None) -> int:
             poses.append(T)
     t0 = time.perf_counter()
     rows = []
-    print(f"{'seed':>5} {'sigma0':>7} {'marker d2':>10} {'set d2/dof':>11} {'rigid d2':>9} "
+    print(f"{'seed':>5} {'sigma0':>7} {'rej':>4} {'marker d2':>10} {'set d2/dof':>11} {'rigid d2':>9} {'scan rigid':>10} "
+          f"{'seen d2/dof':>11} "
           f"{'pos rms':>8} {'pred':>6} {'d2':>5} {'ang rms':>8} {'pred':>6} {'d2':>5}")
 
     def stats(items):
@@ -164,7 +177,8 @@ def main(argv=None) -> int:
         rows.append(r)
         ps, an = stats(r["pos"]), stats(r["ang"])
         sp, sa = stats(r["sys_pos"]), stats(r["sys_ang"])
-        print(f"{s:5d} {r['sigma0']:7.3f} {r['marker_d2']:10.2f} {r['set_d2_per_dof']:11.3f} {r['rigid_d2']:9.2f} "
+        print(f"{s:5d} {r['sigma0']:7.3f} {r['n_rejected']:4d} {r['marker_d2']:10.2f} {r['set_d2_per_dof']:11.3f} "
+              f"{r['rigid_d2']:9.2f} {r['scan_rigid_d2']:10.2f} {r['nonrigid_d2_per_dof']:11.3f} "
               f"{ps[0]:8.2f} {ps[1]:6.2f} {ps[2]:5.2f} {an[0]:8.2f} {an[1]:6.2f} {an[2]:5.2f}   "
               f"systematic {sp[0]:6.2f} {sp[1]:6.2f} {sp[2]:5.2f} {sa[0]:7.2f} {sa[1]:7.2f} {sa[2]:5.2f}", flush=True)
     ps = stats([x for r in rows for x in r["pos"]])
@@ -173,6 +187,15 @@ def main(argv=None) -> int:
     print(f"markers: mean d2 per marker {np.mean([r['marker_d2'] for r in rows]):.2f} (3 if right), "
           f"whole set per dof {np.mean([r['set_d2_per_dof'] for r in rows]):.3f} (1), "
           f"rigid part {np.mean([r['rigid_d2'] for r in rows]):.2f} (6)")
+    print(f"  the scan's own rigid part on these seeds (under its prior; the refined set inherits it): "
+          f"{np.mean([r['scan_rigid_d2'] for r in rows]):.2f} (6 over many seeds); the part the views see "
+          f"(3 N - 6 dof) d2 per dof {np.mean([r['nonrigid_d2_per_dof'] for r in rows]):.3f} (1); "
+          f"{sum(r['n_rejected'] for r in rows)} marker images rejected, sigma0 max {max(r['sigma0'] for r in rows):.3f}")
+    z2 = np.array([r["eig_z2"] for r in rows if r["eig_z2"].size == rows[0]["eig_z2"].size])
+    bins = np.array_split(np.arange(z2.shape[1]), 6)
+    print("  deltaP in the posterior's eigen-directions (largest variance first; 1 if right): " + ", ".join(
+        f"{'top 6' if k == 0 else f'{b[0]}-{b[-1]}'}: {z2[:, b].mean():.2f}" for k, b in enumerate([np.arange(6)] + [
+            b[b >= 6] for b in bins])))
     print(f"points' reference_scan share, position: rms {ps[0]:.2f} um, predicted {ps[1]:.2f} um, mean d2 {ps[2]:.2f}, "
           f"in own U95 {ps[3]:.1f} %")
     print(f"points' reference_scan share, angle:    rms {an[0]:.2f} urad, predicted {an[1]:.2f} urad, mean d2 {an[2]:.2f}, "
