@@ -20,7 +20,7 @@ draws); this draws many::
 
     PYTHONPATH=src python benchmarks/reference_scan_mc.py --plan examples/weld/plan-stress-spec/plan.json --draws 20
     PYTHONPATH=src python benchmarks/reference_scan_mc.py --plan examples/weld/plan-engin-x/plan.json --draws 10
-    PYTHONPATH=src python benchmarks/reference_scan_mc.py --scan-only --draws 40   # the scan's rigid part, per seed
+    PYTHONPATH=src python benchmarks/reference_scan_mc.py --scan-only --draws 40   # the scan's rigid part and scale, per seed
 """
 
 from __future__ import annotations
@@ -71,11 +71,27 @@ def draw(scene_path, seed: int, poses, max_points: int) -> dict:
     # the part of δP the views see: its complement of the rigid motions, 3 N - 6 dof
     B = np.linalg.svd(np.eye(3 * N) - Q @ Q.T)[0][:, : 3 * N - 6]
     e = B.T @ dP
+    # the prior-only part: the rigid motions and the scale of the set (images are blind to a common
+    # scale of the rig, the views and the markers: only the scan fixes it), 7 dof. Regressing δP on
+    # its coordinates c = Q7ᵀ δP under the posterior, δP = K c + r with r independent of c: given this
+    # draw's c, a point's error has mean A K c and covariance A S_r Aᵀ, so its expected d² is
+    # tr(C⁻¹ A S_r Aᵀ) + |A K c|²_C (A the point's linear map, applied through the budget)
+    sc_dir = sc.P_sample_true.ravel() - Q @ (Q.T @ sc.P_sample_true.ravel())
+    Q7 = np.column_stack([Q, sc_dir / np.linalg.norm(sc_dir)])
+    c7 = Q7.T @ dP
+    K = S @ Q7 @ np.linalg.inv(Q7.T @ S @ Q7)
+    S_r = S - K @ Q7.T @ S
+    S_r = 0.5 * (S_r + S_r.T)
+    m_c = K @ c7
+    scale_dir = Q7[:, 6]
     out = {"marker_d2": float(np.mean(per)), "set_d2_per_dof": float(dP @ np.linalg.solve(S, dP)) / (3 * N),
            "rigid_d2": float(c @ np.linalg.solve(Q.T @ S @ Q, c)), "sigma0": sc.rig_refinement.sigma0,
            "n_rejected": int(getattr(sc.rig_refinement, "n_rejected", 0)),
            "scan_rigid_d2": float(c_scan @ c_scan) / sc.scan_error_m ** 2 * 3.0,
            "nonrigid_d2_per_dof": float(e @ np.linalg.solve(B.T @ S @ B, e)) / (3 * N - 6), "eig_z2": z2,
+           "similarity_d2": float(c7 @ np.linalg.solve(Q7.T @ S @ Q7, c7)),
+           "scan_scale_z2": float(scale_dir @ (P_scan - sc.P_sample_true).ravel()) ** 2 / sc.scan_error_m ** 2 * 3.0,
+           "pos_cond": [], "ang_cond": [],
            "pos": [], "ang": [], "sys_pos": [], "sys_ang": []}
     exact = DetectionNoise(noise=False, spurious_per_image=0.0, perspective_bias=False)
     kw = dict(normals=sc.normals_sample, tolerance=sc.tolerance, reference_sigma_m=sc.tracker.reference_sigma_m)
@@ -118,6 +134,14 @@ def draw(scene_path, seed: int, poses, max_points: int) -> dict:
                           reference_covariance=S)
         for key, x, C in (("ang", e[:3], b.parts["angle/reference_scan"]), ("pos", e[3:], b.parts["position/reference_scan"])):
             out[key].append((x, C, np.linalg.norm(x) <= u95_radius(C)))
+        # the same share's expected d² given this draw's prior-only part (see above)
+        kw_b = dict(random_cov=np.zeros((6, 6)), reference_jacobian=m.reference_jacobian,
+                    reference_sigma_m=sc.tracker.reference_sigma_m, references=[(1.0, ref)])
+        b_r = target_budget(m.T_rig_sample, T, p, reference_covariance=S_r, **kw_b)
+        b_m = target_budget(m.T_rig_sample, T, p, reference_covariance=np.outer(m_c, m_c), **kw_b)
+        for key, k in (("ang_cond", "angle/reference_scan"), ("pos_cond", "position/reference_scan")):
+            C = b.parts[k]
+            out[key].append(float(np.trace(np.linalg.solve(C, b_r.parts[k] + b_m.parts[k]))))
         e = eg_sys - d6(mr.T_rig_sample, T_true, p)
         b = target_budget(mr.T_rig_sample, T, p, random_cov=np.zeros((6, 6)), systematic_jacobian=mr.calibration_jacobian,
                           calibration_covariance=sc.rig_covariance.covariance, reference_jacobian=mr.reference_jacobian,
@@ -145,13 +169,18 @@ def main(argv=None) -> int:
         from finepose.sim.scene import Scene
 
         cfg = twin_scene_config(scene)
-        d2 = []
+        d2, z2 = [], []
         for s in range(a.first_seed, a.first_seed + a.draws):
             sc = Scene(cfg, seed=s)
-            c = _rigid_basis(sc.P_sample_true).T @ (sc.P_sample_ref - sc.P_sample_true).ravel()
+            Q = _rigid_basis(sc.P_sample_true)
+            dP = (sc.P_sample_ref - sc.P_sample_true).ravel()
+            c = Q.T @ dP
+            u = sc.P_sample_true.ravel() - Q @ (Q.T @ sc.P_sample_true.ravel())  # the set's scale
             d2.append(float(c @ c) / sc.reference_sigma_m ** 2)
-            print(f"seed {s}: the scan's rigid part d2 {d2[-1]:.2f}", flush=True)
-        print(f"{a.draws} seeds: mean {np.mean(d2):.2f} (6 if right); first five {np.mean(d2[:5]):.2f}")
+            z2.append(float(u @ dP) ** 2 / float(u @ u) / sc.reference_sigma_m ** 2)
+            print(f"seed {s}: the scan's rigid part d2 {d2[-1]:.2f}, its scale z2 {z2[-1]:.2f}", flush=True)
+        print(f"{a.draws} seeds: rigid part mean {np.mean(d2):.2f} (6 if right), first five {np.mean(d2[:5]):.2f}; "
+              f"scale mean {np.mean(z2):.2f} (1 if right), first five {np.mean(z2[:5]):.2f}")
         return 0
     poses = []
     for pt in plan["points"]:
@@ -162,7 +191,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     rows = []
     print(f"{'seed':>5} {'sigma0':>7} {'rej':>4} {'marker d2':>10} {'set d2/dof':>11} {'rigid d2':>9} {'scan rigid':>10} "
-          f"{'seen d2/dof':>11} "
+          f"{'seen d2/dof':>11} {'sim7':>6} {'E pos':>6} {'E ang':>6} "
           f"{'pos rms':>8} {'pred':>6} {'d2':>5} {'ang rms':>8} {'pred':>6} {'d2':>5}")
 
     def stats(items):
@@ -179,6 +208,7 @@ def main(argv=None) -> int:
         sp, sa = stats(r["sys_pos"]), stats(r["sys_ang"])
         print(f"{s:5d} {r['sigma0']:7.3f} {r['n_rejected']:4d} {r['marker_d2']:10.2f} {r['set_d2_per_dof']:11.3f} "
               f"{r['rigid_d2']:9.2f} {r['scan_rigid_d2']:10.2f} {r['nonrigid_d2_per_dof']:11.3f} "
+              f"{r['similarity_d2']:6.2f} {np.mean(r['pos_cond']):6.2f} {np.mean(r['ang_cond']):6.2f} "
               f"{ps[0]:8.2f} {ps[1]:6.2f} {ps[2]:5.2f} {an[0]:8.2f} {an[1]:6.2f} {an[2]:5.2f}   "
               f"systematic {sp[0]:6.2f} {sp[1]:6.2f} {sp[2]:5.2f} {sa[0]:7.2f} {sa[1]:7.2f} {sa[2]:5.2f}", flush=True)
     ps = stats([x for r in rows for x in r["pos"]])
@@ -200,6 +230,10 @@ def main(argv=None) -> int:
           f"in own U95 {ps[3]:.1f} %")
     print(f"points' reference_scan share, angle:    rms {an[0]:.2f} urad, predicted {an[1]:.2f} urad, mean d2 {an[2]:.2f}, "
           f"in own U95 {an[3]:.1f} %")
+    print(f"  expected mean d2 given the draws' prior-only part (rigid + scale, mean d2 "
+          f"{np.mean([r['similarity_d2'] for r in rows]):.2f} of 7; the scan's scale alone "
+          f"{np.mean([r['scan_scale_z2'] for r in rows]):.2f} of 1): position "
+          f"{np.mean([x for r in rows for x in r['pos_cond']]):.2f}, angle {np.mean([x for r in rows for x in r['ang_cond']]):.2f}")
     sp = stats([x for r in rows for x in r["sys_pos"]])
     sa = stats([x for r in rows for x in r["sys_ang"]])
     print(f"points' whole systematic error (calibration + scan + their cross-covariance), position: rms {sp[0]:.2f} um, "
