@@ -15,6 +15,13 @@ compares the refined markers with the truth in two ways:
   calibration's gauge measurement alone) is compared with the ``reference_scan`` share of
   ``target_budget(references=...)``: RMS, predicted RMS, mean d² (3 if right), in its own U95.
 
+Per draw it also prints the marker images the bundle rejected as gross outliers, the scan's own
+rigid part under its prior (the refined set inherits it: no view sees a rigid motion of the whole
+set), the part the views see (3 N - 6 dof, d² per dof), the 7 prior-only directions (rigid + the
+set's scale) and each point's d² expected given this draw's prior-only part — the points' scan share
+is mostly that part, so a shortfall against 3 that the expected d² shares is the draws', not the
+posterior's (docs/uncertainty.md, "The six-camera rig's refined markers").
+
 The points of one draw share its markers' error, so a few draws say little (a run of 5 seeds is 5
 draws); this draws many::
 
