@@ -6,9 +6,9 @@ free): their posterior is the scan's prior, and the refined set's rigid error is
 import numpy as np
 
 from finepose.camera import CameraRig
-from finepose.camera.calibrate import MarkerView, refine_rig_with_markers
-from finepose.camera.simulate import CalibrationError, DetectionNoise, perturb_rig, simulate_detections
-from finepose.geometry import apply, matrix_from_rotvec, transform_from
+from finepose.camera.calibrate import refine_rig_with_markers
+from finepose.camera.simulate import CalibrationError, DetectionNoise, perturb_rig, simulate_marker_views
+from finepose.geometry import matrix_from_rotvec, transform_from
 from finepose.sim.layouts import plate_layout
 from finepose.sim.scene import facing_rotation
 
@@ -43,14 +43,7 @@ def test_refined_markers_posterior_against_monte_carlo_of_refinements():
     for _ in range(DRAWS):
         start = perturb_rig(rig_true, err, rng=rng)
         P_scan = P + rng.normal(scale=sigma, size=P.shape)
-        views = []
-        for T in poses:
-            sd = simulate_detections(rig_true, apply(T, P), N @ T[:3, :3].T, D, rng=rng, noise=noise)
-            cams = []
-            for c in range(len(rig_true)):
-                ok = sd.marker[c] >= 0
-                cams.append((sd.marker[c][ok], sd.detections.uv[c][ok], np.sqrt(sd.detections.cov[c][ok, 0, 0])))
-            views.append(MarkerView(T, tuple(cams)))
+        views = simulate_marker_views(rig_true, P, N, D, poses, rng=rng, noise=noise)
         r = refine_rig_with_markers(start, views, P_scan, normals=N, diameters=D, points_sigma_m=sigma)
         S = r.points_covariance
         d = (r.P_sample - P).ravel()

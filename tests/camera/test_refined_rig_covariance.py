@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from finepose.camera import CameraRig
-from finepose.camera.calibrate import MarkerView, refine_rig_with_markers
-from finepose.camera.simulate import CalibrationError, DetectionNoise, perturb_rig, simulate_detections
+from finepose.camera.calibrate import refine_rig_with_markers
+from finepose.camera.simulate import CalibrationError, DetectionNoise, perturb_rig, simulate_detections, simulate_marker_views
 from finepose.camera.uncertainty import RigCovariance, camera_deltas, datum_projection, marker_cross_covariance
 from finepose.geometry import apply, matrix_from_rotvec, rotvec_from_matrix, transform_from
 from finepose.servo.uncertainty import target_budget
@@ -31,16 +31,7 @@ def _world(n_views, seed=0):
 
 
 def _views(rig_true, P, N, D, poses, rng):
-    views = []
-    for T in poses:
-        sd = simulate_detections(rig_true, apply(T, P), N @ T[:3, :3].T, D, rng=rng,
-                                 noise=DetectionNoise(spurious_per_image=0.0))
-        cams = []
-        for c in range(len(rig_true)):
-            ok = sd.marker[c] >= 0
-            cams.append((sd.marker[c][ok], sd.detections.uv[c][ok], np.sqrt(sd.detections.cov[c][ok, 0, 0])))
-        views.append(MarkerView(T, tuple(cams)))
-    return views
+    return simulate_marker_views(rig_true, P, N, D, poses, rng=rng)
 
 
 def test_datum_projection_removes_exactly_the_rigid_motions_of_the_rig():

@@ -11,9 +11,9 @@ import pytest
 
 from finepose.camera import CameraRig
 from finepose.camera.calibrate import MarkerView, refine_rig_with_markers
-from finepose.camera.simulate import CalibrationError, DetectionNoise, perturb_rig, simulate_detections
+from finepose.camera.simulate import CalibrationError, perturb_rig, simulate_marker_views
 from finepose.errors import InputError
-from finepose.geometry import apply, matrix_from_rotvec, transform_from
+from finepose.geometry import matrix_from_rotvec, transform_from
 from finepose.sim.layouts import plate_layout
 from finepose.sim.scene import facing_rotation
 
@@ -42,16 +42,7 @@ def _world(seed, n_markers=14, n_views=10):
 
 
 def _views(rig, P, N, D, poses, rng):
-    noise = DetectionNoise(spurious_per_image=0.0)
-    views = []
-    for T in poses:
-        sd = simulate_detections(rig, apply(T, P), N @ T[:3, :3].T, D, rng=rng, noise=noise)
-        cams = []
-        for c in range(len(rig)):
-            ok = sd.marker[c] >= 0
-            cams.append((sd.marker[c][ok], sd.detections.uv[c][ok], np.sqrt(sd.detections.cov[c][ok, 0, 0])))
-        views.append(MarkerView(T, tuple(cams)))
-    return views
+    return simulate_marker_views(rig, P, N, D, poses, rng=rng)
 
 
 SIGMA = 8e-6 / np.sqrt(3.0)  # the reference scan's σ per axis (scan_error_um = 8)

@@ -5,7 +5,7 @@ import pytest
 
 from finepose.camera import CameraRig
 from finepose.camera.calibrate import MarkerView, refine_rig_with_markers
-from finepose.camera.simulate import CalibrationError, DetectionNoise, perturb_rig, simulate_detections
+from finepose.camera.simulate import CalibrationError, DetectionNoise, perturb_rig, simulate_marker_views
 from finepose.errors import CalibrationError as CalibrationFailed
 from finepose.errors import InputError
 from finepose.geometry import apply, invert, kabsch, matrix_from_rotvec, transform_from
@@ -30,17 +30,7 @@ def _world(n_views=10, seed=0):
 
 
 def _views(rig_true, P, N, D, poses, noise, rng):
-    views = []
-    for T in poses:
-        sd = simulate_detections(rig_true, apply(T, P), N @ T[:3, :3].T, D, rng=rng, noise=noise)
-        cams = []
-        for c in range(len(rig_true)):
-            lab = sd.marker[c]
-            ok = lab >= 0
-            sig = np.sqrt(sd.detections.cov[c][ok, 0, 0])
-            cams.append((lab[ok], sd.detections.uv[c][ok], sig))
-        views.append(MarkerView(T, tuple(cams)))
-    return views
+    return simulate_marker_views(rig_true, P, N, D, poses, rng=rng, noise=noise)
 
 
 def _relative_poses(Ts):

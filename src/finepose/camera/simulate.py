@@ -50,6 +50,7 @@ __all__ = [
     "perturb_rig",
     "plate_markers",
     "simulate_detections",
+    "simulate_marker_views",
 ]
 
 
@@ -450,3 +451,26 @@ def plate_markers(
     P = np.column_stack([np.array(P), np.full(n, H / 2)])
     normals = np.tile([0.0, 0.0, 1.0], (n, 1))
     return P, normals, np.array(D)
+
+
+def simulate_marker_views(rig, P_sample, normals_sample, diameters, poses, *, rng, noise=None) -> list:
+    """Labelled calibration views of a marker set (:class:`~finepose.camera.calibrate.MarkerView`,
+    the input of :func:`~finepose.camera.calibrate.refine_rig_with_markers`): per pose ``T_rig_sample``
+    of ``poses``, :func:`simulate_detections` of the markers (sample frame ``P_sample``, ``normals_sample``,
+    ``diameters``) and, per camera, the true labels of the detections that have one (spurious ones
+    dropped), their pixel centres and σ (the detections' own, x axis). ``noise``: the
+    :class:`DetectionNoise` (default: the default model without spurious detections)."""
+    from .calibrate import MarkerView
+
+    noise = DetectionNoise(spurious_per_image=0.0) if noise is None else noise
+    P, N = np.asarray(P_sample, float), np.asarray(normals_sample, float)
+    views = []
+    for T in poses:
+        T = np.asarray(T, float)
+        sd = simulate_detections(rig, apply(T, P), N @ T[:3, :3].T, diameters, rng=rng, noise=noise)
+        cams = []
+        for c in range(len(rig)):
+            ok = sd.marker[c] >= 0
+            cams.append((sd.marker[c][ok], sd.detections.uv[c][ok], np.sqrt(sd.detections.cov[c][ok, 0, 0])))
+        views.append(MarkerView(T, tuple(cams)))
+    return views
