@@ -40,17 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from finepose.geometry import apply, invert, rotvec_from_matrix
-
-
-def _rigid_basis(P) -> np.ndarray:
-    """(3 N, 6) orthonormal basis of the small rigid motions of the point set ``P`` (N, 3)."""
-    N = P.shape[0]
-    A = np.zeros((3 * N, 6))
-    for i, (x, y, z) in enumerate(P):
-        A[3 * i:3 * i + 3, :3] = -np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-        A[3 * i:3 * i + 3, 3:] = np.eye(3)
-    return np.linalg.qr(A)[0]
+from finepose.geometry import apply, invert, rigid_motion_basis, rotvec_from_matrix
 
 
 def draw(scene_path, seed: int, poses, max_points: int) -> dict:
@@ -68,7 +58,7 @@ def draw(scene_path, seed: int, poses, max_points: int) -> dict:
     N = sc.P_sample_true.shape[0]
     per = [dP[3 * i:3 * i + 3] @ np.linalg.solve(S[3 * i:3 * i + 3, 3 * i:3 * i + 3], dP[3 * i:3 * i + 3])
            for i in range(N)]
-    Q = _rigid_basis(sc.P_sample_true)
+    Q = rigid_motion_basis(sc.P_sample_true)
     c = Q.T @ dP
     # the draw's own luck: the scan's rigid part under its prior σ² I (what the refined set's rigid
     # part inherits: no view sees it), and δP in the posterior's eigen-directions (largest first)
@@ -179,7 +169,7 @@ def main(argv=None) -> int:
         d2, z2 = [], []
         for s in range(a.first_seed, a.first_seed + a.draws):
             sc = Scene(cfg, seed=s)
-            Q = _rigid_basis(sc.P_sample_true)
+            Q = rigid_motion_basis(sc.P_sample_true)
             dP = (sc.P_sample_ref - sc.P_sample_true).ravel()
             c = Q.T @ dP
             u = sc.P_sample_true.ravel() - Q @ (Q.T @ sc.P_sample_true.ravel())  # the set's scale

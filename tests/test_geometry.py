@@ -173,3 +173,22 @@ def test_validation_messages():
         g.as_points("abc")
     T = g.as_transform(np.eye(4))
     assert T.dtype == np.float64
+
+
+def test_rigid_motion_basis_spans_the_small_rigid_motions_of_a_point_set():
+    """Against first-order rigid motions built directly (a small rotation about a random axis and a
+    shift, applied with matrix_from_rotvec): the basis is orthonormal, holds every such motion and
+    nothing of a non-rigid one (a scale)."""
+    from finepose.geometry import matrix_from_rotvec, rigid_motion_basis
+
+    g = np.random.default_rng(3)
+    P = g.normal(size=(9, 3)) * 0.05
+    Q = rigid_motion_basis(P)
+    assert Q.shape == (27, 6)
+    np.testing.assert_allclose(Q.T @ Q, np.eye(6), atol=1e-12)
+    for _ in range(5):
+        w, t = g.normal(size=3) * 1e-7, g.normal(size=3) * 1e-7
+        d = (P @ matrix_from_rotvec(w).T + t - P).ravel()
+        np.testing.assert_allclose(Q @ (Q.T @ d), d, atol=1e-6 * np.linalg.norm(d))
+    scale = (P - P.mean(axis=0)).ravel()
+    assert np.linalg.norm(Q.T @ scale) < 1e-12 * np.linalg.norm(scale) + 1e-14

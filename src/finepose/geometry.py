@@ -34,6 +34,7 @@ __all__ = [
     "rotation_angle_between",
     "rotation_between_vectors",
     "rotvec_from_matrix",
+    "rigid_motion_basis",
     "skew",
     "transform_from",
     "transform_from_rotvec",
@@ -148,6 +149,18 @@ def apply(T, P) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- SO(3)
+def rigid_motion_basis(P) -> np.ndarray:
+    """(3 N, 6) orthonormal basis of the small rigid motions of the point set ``P`` (N, 3), stacked
+    as ``P.ravel()``: a rotation ``δθ`` moves point ``p`` by ``δθ × p``, a shift by itself (the
+    directions a marker set's error has that no relative measurement of its points sees)."""
+    P = as_points(P, "P")
+    A = np.zeros((3 * P.shape[0], 6))
+    for i, p in enumerate(P):
+        A[3 * i:3 * i + 3, :3] = -skew(p)
+        A[3 * i:3 * i + 3, 3:] = np.eye(3)
+    return np.linalg.qr(A)[0]
+
+
 def skew(v) -> np.ndarray:
     """Cross-product matrices ``(..., 3, 3)`` of vectors ``(..., 3)``: ``skew(a) @ b = a x b``."""
     v = _as_float_array(v, "v")

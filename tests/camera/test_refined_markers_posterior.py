@@ -8,18 +8,9 @@ import numpy as np
 from finepose.camera import CameraRig
 from finepose.camera.calibrate import refine_rig_with_markers
 from finepose.camera.simulate import CalibrationError, DetectionNoise, perturb_rig, simulate_marker_views
-from finepose.geometry import matrix_from_rotvec, transform_from
+from finepose.geometry import matrix_from_rotvec, rigid_motion_basis, transform_from
 from finepose.sim.layouts import plate_layout
 from finepose.sim.scene import facing_rotation
-
-
-def _rigid_basis(P):
-    """(3 N, 6) orthonormal basis of the small rigid motions of the point set P (N, 3)."""
-    A = np.zeros((3 * P.shape[0], 6))
-    for i, (x, y, z) in enumerate(P):
-        A[3 * i:3 * i + 3, :3] = -np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-        A[3 * i:3 * i + 3, 3:] = np.eye(3)
-    return np.linalg.qr(A)[0]
 
 
 DRAWS = 6  # ≈ 3 s each
@@ -37,7 +28,7 @@ def test_refined_markers_posterior_against_monte_carlo_of_refinements():
         R = matrix_from_rotvec(ax / np.linalg.norm(ax) * np.radians(rng.uniform(0, 60))) @ f
         poses.append(transform_from(R, rng.uniform(-0.02, 0.02, 3)))
     sigma, err = 8e-6 / np.sqrt(3.0), CalibrationError()
-    Q = _rigid_basis(P)
+    Q = rigid_motion_basis(P)
     noise = DetectionNoise(spurious_per_image=0.0)
     per_marker, whole, rigid, rigid_pred, scan_rigid = [], [], [], [], []
     for _ in range(DRAWS):

@@ -13,18 +13,9 @@ from finepose.camera import CameraRig
 from finepose.camera.calibrate import MarkerView, refine_rig_with_markers
 from finepose.camera.simulate import CalibrationError, perturb_rig, simulate_marker_views
 from finepose.errors import InputError
-from finepose.geometry import matrix_from_rotvec, transform_from
+from finepose.geometry import matrix_from_rotvec, rigid_motion_basis, transform_from
 from finepose.sim.layouts import plate_layout
 from finepose.sim.scene import facing_rotation
-
-
-def _rigid_basis(P):
-    """(3 N, 6) orthonormal basis of the small rigid motions of the point set P (N, 3)."""
-    A = np.zeros((3 * P.shape[0], 6))
-    for i, (x, y, z) in enumerate(P):
-        A[3 * i:3 * i + 3, :3] = -np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-        A[3 * i:3 * i + 3, 3:] = np.eye(3)
-    return np.linalg.qr(A)[0]
 
 
 def _world(seed, n_markers=14, n_views=10):
@@ -56,7 +47,7 @@ def test_six_camera_markers_posterior_against_monte_carlo_of_refinements():
     in shape fails one of them)."""
     rig, P, N, D, poses = _world(11)
     rng = np.random.default_rng(12)
-    Q = _rigid_basis(P)
+    Q = rigid_motion_basis(P)
     n = P.size
     B = np.linalg.svd(np.eye(n) - Q @ Q.T)[0][:, : n - 6]  # the complement of the rigid motions
     seen, rigid, big, small, sigma0 = [], [], [], [], []
