@@ -973,7 +973,19 @@ class _Run:
         two observations that share a reference the cross-covariance of :attr:`drift_cross`; zero where
         it is not known): ``H = Σ_ij Δt_i Δt_j (Σ_s⁻¹)_ij`` (+ the prior's inverse), its inverse ``S``
         (None if nothing is known), ``b = Σ_ij Δt_i (Σ_s⁻¹)_ij s_j`` and each observation's gain
-        ``Σ_i Δt_i (Σ_s⁻¹)_ij`` (so ``v̂ = S Σ_j gain_j s_j``) with its coefficients over the references."""
+        ``Σ_i Δt_i (Σ_s⁻¹)_ij`` (so ``v̂ = S Σ_j gain_j s_j``) with its coefficients over the references.
+        Kept until an observation is added or the prior's settings change: every point's budget (and
+        :meth:`revise_results`, every done point's) asks it several times over the same checks."""
+        key = (id(self.drift_obs), len(self.drift_obs), id(self.drift_cross), len(self.drift_cross),
+               self.PRIOR_AFTER_CHECKS, self.cfg.rig_drift_um_per_h, self.cfg.rig_drift_deg_per_h)
+        if self._normal_cache is None or self._normal_cache[0] != key:
+            self._normal_cache = (key, self._solve_drift_normal())
+        return self._normal_cache[1]
+
+    _normal_cache = None  # (key, _solve_drift_normal()) of the checks it was solved for
+
+    def _solve_drift_normal(self):
+        """:meth:`_drift_normal`, solved."""
         out = []
         obs = self.drift_obs
         cross = self.drift_cross
